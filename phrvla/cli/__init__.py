@@ -1,0 +1,1 @@
+"""Console entry points: `phrvla-precompute` and `phrvla-inspect`."""

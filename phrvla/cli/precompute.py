@@ -1,0 +1,78 @@
+"""`phrvla-precompute`: write frozen-encoder latents of every LeRobot frame to a target store."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from phrvla.errors import run_cli
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from phrvla.store import StoreLayout
+
+    d = StoreLayout()
+    p = argparse.ArgumentParser(
+        prog="phrvla-precompute",
+        description="Run a frozen vision encoder once over every frame of a LeRobot v3.0 dataset and write "
+        "patch latents, mean latents and their Δ-dynamics to a Zarr v3 target store (resumable).",
+    )
+    p.add_argument("--dataset", required=True, help="LeRobot repo id (with --root: the local dataset's id)")
+    p.add_argument("--root", type=Path, help="local dataset directory (default: lerobot's cache, else the hub)")
+    p.add_argument("--encoder", required=True, help="registered encoder: siglip or vjepa2")
+    p.add_argument("--encoder-path", help="hub id or local checkpoint directory (default: the encoder's default)")
+    p.add_argument("--cameras", help="comma-separated camera keys (default: every video feature)")
+    p.add_argument("--episodes", help="episodes to compute, e.g. '0-9,15,20-' (default: all)")
+    p.add_argument("--out", type=Path, required=True, help="target store directory, e.g. stores/NAME.zarr")
+    p.add_argument("--batch-size", type=int, default=32, help="frames per encoder forward (default: 32)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (bf16 autocast on cuda)")
+    p.add_argument("--dtype", default=d.dtype, help=f"storage dtype, float16 or float32 (default: {d.dtype})")
+    p.add_argument("--overwrite", action="store_true", help="replace a store made with another dataset/encoder/cameras")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from phrvla.precompute import PrecomputeConfig, run_precompute
+    from phrvla.store import StoreLayout
+
+    cfg = PrecomputeConfig(
+        dataset=args.dataset,
+        root=args.root,
+        encoder=args.encoder,
+        encoder_path=args.encoder_path,
+        cameras=tuple(c.strip() for c in args.cameras.split(",") if c.strip()) if args.cameras else None,
+        episodes=args.episodes,
+        out=args.out,
+        batch_size=args.batch_size,
+        device=args.device,
+        overwrite=args.overwrite,
+        layout=StoreLayout(dtype=args.dtype),
+        progress=not args.no_progress,
+    )
+    report = run_precompute(cfg)
+    print(
+        f"phrvla-precompute: {report.store}: {report.episodes_done} episodes written, {report.episodes_skipped} "
+        f"already complete, {report.frames_encoded} frames in {report.seconds:.1f} s ({report.fps:.1f} frames/s)"
+    )
+    if report.failures:
+        for f in report.failures:
+            print(f"phrvla-precompute: failed: {f}", file=sys.stderr)
+        print(
+            f"phrvla-precompute: error: {len(report.failures)} episodes failed and were left incomplete; "
+            "fix them and re-run the same command to complete only those",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
+def entry() -> None:
+    sys.exit(run_cli("phrvla-precompute", main, None))
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,242 @@
+"""A LeRobot v3.0 dataset as phrvla reads it: episodes, cameras, a fingerprint, decoded frames.
+
+Metadata comes from lerobot's `LeRobotDatasetMetadata`, frames from lerobot's own torchcodec
+decoding path (`decode_video_frames_torchcodec`), so phrvla sees exactly the pixels that a
+`LeRobotDataset` item carries.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.dataset as pads
+import torch
+
+from phrvla.errors import PhrvlaError
+
+CODEBASE_VERSION = "v3.0"
+TOLERANCE_S = 1e-4  # LeRobotDataset's default timestamp tolerance
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One episode: its index and its global frame rows `first..last` (inclusive)."""
+
+    index: int
+    first: int
+    last: int
+    tasks: tuple[str, ...]
+
+    @property
+    def length(self) -> int:
+        return self.last - self.first + 1
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A visual feature of the dataset."""
+
+    key: str
+    height: int
+    width: int
+    stored_as: str  # "video" or "image"
+    codec: str | None
+
+
+def _load_metadata(repo_id: str, root: Path | None):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    local = root if root is not None else HF_LEROBOT_HOME / repo_id
+    if root is not None:
+        if not root.exists():
+            raise PhrvlaError(f"dataset root {root} does not exist; pass --root with a LeRobot v3.0 dataset directory")
+        if not (root / "meta" / "info.json").is_file():
+            raise PhrvlaError(f"{root} is not a LeRobot dataset (no meta/info.json); pass --root with a LeRobot v3.0 dataset")
+    if (local / "meta" / "info.json").is_file():
+        info = json.loads((local / "meta" / "info.json").read_text())
+        version = info.get("codebase_version")
+        if version != CODEBASE_VERSION:
+            raise PhrvlaError(
+                f"{local} is a LeRobot {version} dataset, phrvla reads {CODEBASE_VERSION}; convert it with "
+                "`python -m lerobot.datasets.v30.convert_dataset_v21_to_v30`"
+            )
+        try:
+            return LeRobotDatasetMetadata(repo_id, root=local)
+        except Exception as e:  # a malformed dataset: name it, do not dump lerobot's traceback
+            raise PhrvlaError(f"cannot read LeRobot metadata of {local}: {type(e).__name__}: {e}") from e
+    try:  # not on disk: let lerobot fetch it from the hub, metadata and videos
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        return LeRobotDataset(repo_id, root=root).meta
+    except Exception as e:
+        raise PhrvlaError(
+            f"dataset '{repo_id}' is not at {local} and could not be fetched from the hub "
+            f"({type(e).__name__}); pass --root with a local LeRobot v3.0 dataset"
+        ) from e
+
+
+class LeRobotSource:
+    """Read-only view of a LeRobot v3.0 dataset for precomputing targets.
+
+    Args:
+        repo_id: the dataset's repo id (its identity; also the hub id when `root` is missing).
+        root: local dataset directory; None means lerobot's cache (`HF_LEROBOT_HOME/repo_id`).
+    """
+
+    def __init__(self, repo_id: str, root: str | Path | None = None):
+        from lerobot.datasets.video_utils import VideoDecoderCache
+
+        self.repo_id = repo_id
+        self.meta = _load_metadata(repo_id, Path(root).expanduser() if root is not None else None)
+        self.root = Path(self.meta.root).resolve()
+        self.fps = int(self.meta.fps)
+        self.total_frames = int(self.meta.total_frames)
+        self.episodes = self._read_episodes()
+        self.cameras = self._read_cameras()
+        self._timestamps = self._read_timestamps()
+        self._video_offsets = self._read_video_offsets()
+        self._decoders = VideoDecoderCache()
+
+    def _read_episodes(self) -> list[Episode]:
+        eps = self.meta.episodes
+        if eps is None or len(eps) == 0:
+            raise PhrvlaError(f"dataset {self.root} has no episodes; record or convert some first")
+        cols = eps.select_columns(["episode_index", "dataset_from_index", "dataset_to_index", "tasks"]).to_dict()
+        episodes = [
+            Episode(index=int(i), first=int(a), last=int(b) - 1, tasks=tuple(t))
+            for i, a, b, t in zip(
+                cols["episode_index"], cols["dataset_from_index"], cols["dataset_to_index"], cols["tasks"], strict=True
+            )
+        ]
+        episodes.sort(key=lambda e: e.first)
+        expected = 0
+        for e in episodes:
+            if e.first != expected or e.length <= 0:
+                raise PhrvlaError(
+                    f"dataset {self.root} is inconsistent: episode {e.index} starts at frame {e.first}, expected {expected}"
+                )
+            expected = e.last + 1
+        if expected != self.total_frames:
+            raise PhrvlaError(
+                f"dataset {self.root} is inconsistent: episodes cover {expected} frames, info.json says {self.total_frames}"
+            )
+        return episodes
+
+    def _read_cameras(self) -> dict[str, Camera]:
+        cams = {}
+        for key in self.meta.camera_keys:
+            ft = self.meta.features[key]
+            names = list(ft.get("names") or [])
+            shape = dict(zip(names, ft["shape"], strict=False)) if names else {}
+            h = int(shape.get("height", ft["shape"][0]))
+            w = int(shape.get("width", ft["shape"][1]))
+            codec = (ft.get("info") or {}).get("video.codec")
+            cams[key] = Camera(key=key, height=h, width=w, stored_as=ft["dtype"], codec=codec)
+        return cams
+
+    def _read_video_offsets(self) -> dict[tuple[int, str], float]:
+        keys = [k for k, c in self.cameras.items() if c.stored_as == "video"]
+        cols = self.meta.episodes.select_columns(
+            ["episode_index"] + [f"videos/{k}/from_timestamp" for k in keys]
+        ).to_dict()
+        return {
+            (int(i), k): float(cols[f"videos/{k}/from_timestamp"][row])
+            for row, i in enumerate(cols["episode_index"])
+            for k in keys
+        }
+
+    def _read_timestamps(self) -> np.ndarray:
+        files = sorted((self.root / "data").rglob("*.parquet"))
+        if not files:
+            raise PhrvlaError(f"dataset {self.root} has no data/*.parquet files; it is incomplete")
+        table = pads.dataset([str(f) for f in files], format="parquet").to_table(columns=["index", "timestamp"])
+        index = table.column("index").to_numpy()
+        order = np.argsort(index, kind="stable")
+        if not np.array_equal(index[order], np.arange(self.total_frames)):
+            raise PhrvlaError(
+                f"dataset {self.root} is inconsistent: frame `index` column is not 0..{self.total_frames - 1}"
+            )
+        return table.column("timestamp").to_numpy()[order].astype(np.float64)  # [N]
+
+    def fingerprint(self) -> str:
+        """sha256 of the dataset's info.json and its episode table (index, rows, tasks)."""
+        info = json.loads((self.root / "meta" / "info.json").read_text())
+        table = [[e.index, e.first, e.last, list(e.tasks)] for e in self.episodes]
+        blob = json.dumps({"info": info, "episodes": table}, sort_keys=True).encode()
+        return "sha256:" + hashlib.sha256(blob).hexdigest()
+
+    def identity(self) -> dict:
+        """JSON-serialisable identity of the dataset, as recorded in a target store."""
+        return {
+            "repo_id": self.repo_id,
+            "root": str(self.root),
+            "codebase_version": CODEBASE_VERSION,
+            "fps": self.fps,
+            "total_frames": self.total_frames,
+            "total_episodes": len(self.episodes),
+            "fingerprint": self.fingerprint(),
+        }
+
+    def select_cameras(self, keys: list[str] | None) -> list[str]:
+        """Checks requested camera keys (None means every visual feature) and returns them."""
+        keys = list(self.cameras) if not keys else keys
+        if not keys:
+            raise PhrvlaError(f"dataset {self.root} has no camera features")
+        for key in keys:
+            if key not in self.cameras:
+                raise PhrvlaError(f"camera '{key}' is not in the dataset; its cameras are: {', '.join(self.cameras)}")
+            if self.cameras[key].stored_as != "video":
+                raise PhrvlaError(
+                    f"camera '{key}' is stored as images, not video; phrvla reads video cameras only, "
+                    f"pass --cameras with some of: {', '.join(k for k, c in self.cameras.items() if c.stored_as == 'video')}"
+                )
+        return keys
+
+    def select_episodes(self, spec: str | None) -> list[Episode]:
+        """Episodes named by `spec` ("0-9,15,20-"; None means all), in row order."""
+        if spec is None or spec.strip() in ("", "all"):
+            return list(self.episodes)
+        by_index = {e.index: e for e in self.episodes}
+        wanted: set[int] = set()
+        last = max(by_index)
+        for part in spec.split(","):
+            part = part.strip()
+            try:
+                if "-" in part:
+                    a, b = part.split("-", 1)
+                    lo, hi = int(a) if a else 0, int(b) if b else last
+                    wanted.update(range(lo, hi + 1))
+                else:
+                    wanted.add(int(part))
+            except ValueError:
+                raise PhrvlaError(f"--episodes '{spec}' is not a list like '0-9,15,20-'") from None
+        missing = sorted(wanted - by_index.keys())
+        if missing:
+            raise PhrvlaError(f"--episodes names episodes {missing[:5]} that the dataset lacks (it has 0..{last})")
+        return [e for e in self.episodes if e.index in wanted]
+
+    def video_path(self, episode: Episode, camera: str) -> Path:
+        return self.root / self.meta.get_video_file_path(episode.index, camera)
+
+    def decode(self, episode: Episode, camera: str, start: int, stop: int) -> torch.Tensor:
+        """Decodes frames `start..stop-1` of an episode through lerobot's torchcodec path.
+
+        Returns:
+            uint8 frames of shape (T, 3, H, W).
+        """
+        from lerobot.datasets.video_utils import decode_video_frames_torchcodec
+
+        offset = self._video_offsets[(episode.index, camera)]
+        ts = (offset + self._timestamps[episode.first + start : episode.first + stop]).tolist()
+        frames = decode_video_frames_torchcodec(
+            self.video_path(episode, camera), ts, TOLERANCE_S, decoder_cache=self._decoders
+        )  # (T, 3, H, W) float in [0, 1]
+        return (frames * 255.0).round_().to(torch.uint8)
+
+    def close(self) -> None:
+        self._decoders.clear()

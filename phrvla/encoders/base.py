@@ -1,0 +1,158 @@
+"""The frozen-encoder interface and the checkpoint checks every encoder shares."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from abc import ABC, abstractmethod
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from phrvla.errors import PhrvlaError
+
+log = logging.getLogger(__name__)
+
+RANDOM_INIT_FLAG = "phrvla_random_init"  # config attribute set by phrvla.tiny on untrained models
+
+
+@dataclass(frozen=True)
+class EncoderInfo:
+    """What a target store records about the encoder that produced it."""
+
+    name: str  # registry name, e.g. "siglip"
+    checkpoint: str  # --encoder-path as given (hub id or directory)
+    source: str  # "local" or "hub"
+    resolved_path: str  # directory the weights were read from
+    revision: str | None  # hub commit for hub checkpoints, None for local directories
+    weights_sha256: str  # sha256 over the checkpoint's weight files, in name order
+    random_init: bool  # True when the checkpoint was built untrained (tests, demos)
+    model_class: str  # transformers class used
+    preprocessing: str  # processor class applied to decoded RGB frames
+    num_parameters: int
+    image_size: tuple[int, int]  # (H, W) the encoder sees
+    patch_size: int
+    patch_grid: tuple[int, int]  # (rows, cols) of patch tokens; P = rows * cols
+    dim: int  # latent width D
+    frame_latent: str  # how one frame's latent is formed
+
+    @property
+    def num_patches(self) -> int:
+        return self.patch_grid[0] * self.patch_grid[1]
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["image_size"], d["patch_grid"] = list(self.image_size), list(self.patch_grid)
+        d["num_patches"] = self.num_patches
+        return d
+
+
+class FrameEncoder(ABC):
+    """A frozen vision encoder that maps single RGB frames to patch latents.
+
+    `preprocess` runs on the CPU in the pipeline's main loop; `encode` runs on `device`.
+    """
+
+    info: EncoderInfo
+    device: torch.device
+
+    @abstractmethod
+    def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 frames (T, 3, H, W) -> model input with leading dim T."""
+
+    @abstractmethod
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        """Model input (B, ...) on `device` -> patch latents (B, P, D), any float dtype."""
+
+    @torch.inference_mode()
+    def encode(self, pixels: torch.Tensor) -> torch.Tensor:
+        """Model input (B, ...) -> float32 patch latents (B, P, D) on the CPU; bf16 autocast on CUDA."""
+        pixels = pixels.to(self.device, non_blocking=True)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"):
+            out = self.forward(pixels)
+        return out.float().cpu()
+
+
+def resolve_checkpoint(path: str) -> tuple[Path, str, str | None]:
+    """Finds the directory of a checkpoint given as a local directory or a hub id.
+
+    Returns:
+        (directory, "local" | "hub", hub revision or None).
+    """
+    p = Path(path).expanduser()
+    if p.exists():
+        if not p.is_dir():
+            raise PhrvlaError(f"encoder path {path} is a file; pass the checkpoint directory (the one with config.json)")
+        return p.resolve(), "local", None
+    if path.count("/") != 1 or path.startswith((".", "/", "~")):
+        raise PhrvlaError(f"encoder path {path} does not exist; pass a checkpoint directory or a hub id like org/name")
+    from huggingface_hub import snapshot_download
+
+    patterns = ["*.json", "*.safetensors", "*.txt", "*.model"]
+    try:
+        local = snapshot_download(path, allow_patterns=patterns, local_files_only=True)
+    except Exception:
+        try:
+            local = snapshot_download(path, allow_patterns=patterns)
+        except Exception as e:
+            raise PhrvlaError(
+                f"encoder '{path}' is neither a local directory nor reachable on the hub ({type(e).__name__}); "
+                "download it where the hub is reachable and pass --encoder-path DIR"
+            ) from e
+    return Path(local), "hub", Path(local).name
+
+
+def weights_sha256(directory: Path) -> str:
+    """sha256 over the weight files of a checkpoint (safetensors preferred), in name order."""
+    files = sorted(directory.glob("*.safetensors")) or sorted(directory.glob("*.bin"))
+    if not files:
+        raise PhrvlaError(f"{directory} holds no weight files (*.safetensors); refusing to run an encoder without weights")
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        with f.open("rb") as fh:
+            while block := fh.read(1 << 22):
+                h.update(block)
+    return "sha256:" + h.hexdigest()
+
+
+def load_frozen(model_cls, directory: Path, *, accepted_types: tuple[str, ...], kind: str):
+    """Loads a transformers model and refuses checkpoints that are the wrong kind or lack weights.
+
+    Args:
+        model_cls: transformers model class, e.g. `SiglipVisionModel`.
+        directory: checkpoint directory.
+        accepted_types: `config.model_type` values that hold this encoder.
+        kind: human name used in messages, e.g. "SigLIP vision".
+
+    Returns:
+        (model in eval mode with requires_grad False, its config, random_init flag).
+    """
+    from transformers import AutoConfig
+
+    if not (directory / "config.json").is_file():
+        raise PhrvlaError(f"{directory} is not a Hugging Face model directory (no config.json)")
+    try:
+        config = AutoConfig.from_pretrained(directory)
+    except Exception as e:
+        raise PhrvlaError(f"cannot read the model config in {directory}: {type(e).__name__}: {e}") from e
+    if config.model_type not in accepted_types:
+        raise PhrvlaError(
+            f"{directory} holds a '{config.model_type}' model, not a {kind} model ({' or '.join(accepted_types)})"
+        )
+    model, loading = model_cls.from_pretrained(directory, output_loading_info=True)
+    if loading["missing_keys"]:
+        raise PhrvlaError(
+            f"checkpoint {directory} lacks weights for {len(loading['missing_keys'])} parameters "
+            f"(e.g. {loading['missing_keys'][0]}); refusing to run with randomly initialised weights"
+        )
+    model.eval().requires_grad_(False)
+    random_init = bool(getattr(config, RANDOM_INIT_FLAG, False))
+    if random_init:
+        log.warning(
+            "WARNING: encoder weights in %s are randomly initialised (built by phrvla.tiny for tests and demos); "
+            "its latents carry no pretrained meaning",
+            directory,
+        )
+    return model, config, random_init

@@ -1,0 +1,57 @@
+"""V-JEPA 2: per-frame patch tokens of `VJEPA2Model`'s encoder (the predictor is skipped).
+
+V-JEPA 2 embeds tubelets of `tubelet_size` (2) frames. phrvla feeds each frame alone as a still
+clip, which `VJEPA2Model` repeats over the tubelet, exactly as it does for any input shorter than a
+tubelet (images included). A frame's latent thus depends on that frame only, like SigLIP's, and
+Δ-dynamics never mix frames other than t and t+1 nor cross an episode boundary.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from phrvla.encoders.base import EncoderInfo, FrameEncoder, load_frozen, resolve_checkpoint, weights_sha256
+from phrvla.encoders.registry import register_encoder
+
+
+@register_encoder("vjepa2", default_checkpoint="facebook/vjepa2-vitl-fpc64-256")
+class VJEPA2Encoder(FrameEncoder):
+    """V-JEPA 2 video encoder applied frame by frame; its video processor prepares the frames."""
+
+    def __init__(self, checkpoint: str, device: torch.device):
+        from transformers import AutoVideoProcessor, VJEPA2Model
+
+        directory, source, revision = resolve_checkpoint(checkpoint)
+        model, config, random_init = load_frozen(VJEPA2Model, directory, accepted_types=("vjepa2",), kind="V-JEPA 2")
+        self.processor = AutoVideoProcessor.from_pretrained(directory)
+        self.model = model.to(device)
+        self.device = device
+        crop = config.crop_size
+        grid = crop // config.patch_size
+        self.info = EncoderInfo(
+            name="vjepa2",
+            checkpoint=checkpoint,
+            source=source,
+            resolved_path=str(directory),
+            revision=revision,
+            weights_sha256=weights_sha256(directory),
+            random_init=random_init,
+            model_class=type(self.model).__name__,
+            preprocessing=type(self.processor).__name__,
+            num_parameters=sum(p.numel() for p in self.model.parameters()),
+            image_size=(crop, crop),
+            patch_size=config.patch_size,
+            patch_grid=(grid, grid),
+            dim=config.hidden_size,
+            frame_latent=(
+                f"encoder last_hidden_state of the frame as a still clip (repeated over the {config.tubelet_size}-frame "
+                "tubelet), predictor skipped, patch tokens in row-major grid order"
+            ),
+        )
+
+    def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
+        # frames: (T, 3, H, W) uint8 -> (T, 1, 3, S, S): each frame a one-frame video
+        return self.processor(videos=[f[None] for f in frames], return_tensors="pt")["pixel_values_videos"]
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return self.model(pixel_values_videos=pixels, skip_predictor=True).last_hidden_state  # (B, P, D)

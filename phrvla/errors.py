@@ -1,0 +1,33 @@
+"""User-facing errors and the CLI wrapper that turns them into one-line messages."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable, Sequence
+
+
+class PhrvlaError(Exception):
+    """An error caused by the user's input; its message says what is wrong and what to do."""
+
+
+def run_cli(prog: str, main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None) -> int:
+    """Runs a CLI main function; a `PhrvlaError` becomes one line on stderr and exit code 2.
+
+    Args:
+        prog: program name used as the message prefix.
+        main: the CLI body; returns the exit code.
+        argv: command-line arguments (None means `sys.argv[1:]`).
+
+    Returns:
+        The process exit code.
+    """
+    logging.basicConfig(level=logging.INFO, format=f"{prog}: %(message)s")
+    try:
+        return main(argv)
+    except PhrvlaError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted; completed work is kept, re-run the same command to resume", file=sys.stderr)
+        return 130

@@ -1,0 +1,433 @@
+"""Stage one: run a frozen encoder once over every frame and write the target store.
+
+Three stages run concurrently, joined by bounded queues:
+
+    decode thread (lerobot/torchcodec)  ->  main loop (preprocess, encode, Δ)  ->  write thread (zarr)
+
+Frames are batched across episode and camera boundaries so the encoder always sees full batches.
+An episode is marked complete only after every camera's rows of it are on disk, so a run killed
+at any moment resumes by recomputing just the incomplete episodes.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import shutil
+import threading
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from phrvla import __version__
+from phrvla.dataset import Episode, LeRobotSource
+from phrvla.encoders import FrameEncoder, load_encoder
+from phrvla.errors import PhrvlaError
+from phrvla.store import ARRAYS, StoreLayout, TargetStore, is_store
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PrecomputeConfig:
+    """Everything `phrvla-precompute` needs."""
+
+    dataset: str  # LeRobot repo id (its identity; also the hub id when root is None)
+    out: Path  # target store directory (STORE.zarr)
+    encoder: str = "siglip"  # registered encoder name
+    root: Path | None = None  # local dataset directory; None: lerobot's cache or the hub
+    encoder_path: str | None = None  # hub id or directory; None: the encoder's default checkpoint
+    cameras: tuple[str, ...] | None = None  # camera keys; None: every video feature
+    episodes: str | None = None  # episode spec like "0-9,15"; None: all
+    batch_size: int = 32  # frames per encoder forward
+    device: str = "cpu"  # "cpu" or "cuda" (bf16 autocast)
+    overwrite: bool = False  # replace a store made with another dataset, encoder or camera set
+    layout: StoreLayout = field(default_factory=StoreLayout)
+    piece_frames: int = 64  # frames per decode call
+    num_prefetch: int = 8  # decoded pieces queued ahead of the encoder
+    progress: bool = True  # tqdm progress bar
+
+    def __post_init__(self):
+        if self.batch_size <= 0:
+            raise PhrvlaError(f"--batch-size must be positive, got {self.batch_size}")
+        if self.piece_frames <= 0 or self.num_prefetch <= 0:
+            raise PhrvlaError("piece_frames and num_prefetch must be positive")
+        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise PhrvlaError(f"--device must be cpu or cuda, got '{self.device}'")
+
+
+@dataclass
+class PrecomputeReport:
+    """What a run did."""
+
+    store: Path
+    episodes_total: int  # selected episodes
+    episodes_skipped: int  # already complete before this run
+    episodes_done: int  # completed by this run
+    frames_encoded: int  # frames x cameras through the encoder
+    seconds: float
+    failures: list[str] = field(default_factory=list)
+
+    @property
+    def fps(self) -> float:
+        return self.frames_encoded / max(self.seconds, 1e-9)
+
+
+# -- store identity -------------------------------------------------------------------------------------------------
+def _identity_mismatch(store: TargetStore, dataset: dict, cameras: list[str], layout: StoreLayout) -> str | None:
+    a = store.attrs
+    if a["dataset"]["fingerprint"] != dataset["fingerprint"]:
+        return f"dataset {a['dataset']['repo_id']} ({a['dataset']['fingerprint'][:19]}), this run reads {dataset['repo_id']} ({dataset['fingerprint'][:19]})"
+    if sorted(a["cameras"]) != sorted(cameras):
+        return f"cameras {', '.join(a['cameras'])}, this run asks for {', '.join(cameras)}"
+    if a["dtype"] != layout.dtype:
+        return f"dtype {a['dtype']}, this run asks for {layout.dtype}"
+    return None
+
+
+def _encoder_mismatch(store: TargetStore, info: dict) -> str | None:
+    e = store.attrs["encoder"]
+    for key in ("name", "weights_sha256", "image_size", "num_patches", "dim"):
+        if e[key] != info[key]:
+            return f"encoder {e['name']} from {e['checkpoint']} ({key} {e[key]}), this run has {info['name']} from {info['checkpoint']} ({key} {info[key]})"
+    return None
+
+
+def _refuse(out: Path, why: str) -> PhrvlaError:
+    return PhrvlaError(f"{out} was made with {why}; pass --overwrite to replace it, or choose another --out")
+
+
+def _check_out_path(out: Path) -> None:
+    if out.exists() and not is_store(out):
+        if out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # an empty directory is as good as none
+            return
+        raise PhrvlaError(
+            f"--out {out} exists and is not a phrvla target store; choose another path (phrvla never deletes it, "
+            "even with --overwrite)"
+        )
+
+
+# -- the three stages -----------------------------------------------------------------------------------------------
+@dataclass
+class _Piece:
+    """Decoded frames `start..start+len-1` of one episode and camera, or the error that stopped them."""
+
+    episode: Episode
+    camera: str
+    start: int
+    frames: torch.Tensor | None  # (T, 3, H, W) uint8
+    error: str | None = None
+
+
+_DONE = object()
+
+
+def _decode_worker(
+    src: LeRobotSource, episodes: list[Episode], cameras: list[str], cfg: PrecomputeConfig,
+    out: queue.Queue, stop: threading.Event,
+) -> None:  # fmt: skip
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                out.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    for ep in episodes:
+        for cam in cameras:
+            try:
+                for start in range(0, ep.length, cfg.piece_frames):
+                    frames = src.decode(ep, cam, start, min(start + cfg.piece_frames, ep.length))
+                    if not put(_Piece(ep, cam, start, frames)):
+                        return
+            except Exception as e:  # corrupt or truncated video: report this episode, go on with the rest
+                msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+                err = f"episode {ep.index}, camera {cam}, file {src.video_path(ep, cam)}: {type(e).__name__}: {msg}"
+                if not put(_Piece(ep, cam, 0, None, error=err)):
+                    return
+                break
+    put(_DONE)
+
+
+class _RowBuffer:
+    """Buffers one camera's finished rows and hands whole shards to the write thread."""
+
+    def __init__(self, camera: str, shard_rows: int, submit):
+        self.camera, self.shard_rows, self.submit = camera, shard_rows, submit
+        self.start = 0
+        self.parts: list[dict[str, np.ndarray]] = []
+        self.num_rows = 0
+
+    @property
+    def unflushed_start(self) -> float:
+        """First row not yet handed to the writer (inf when the buffer is empty)."""
+        return self.start if self.parts else float("inf")
+
+    def add(self, start: int, rows: dict[str, np.ndarray]) -> None:
+        if self.parts and start != self.start + self.num_rows:
+            self.flush()  # not contiguous: write what we have
+        if not self.parts:
+            self.start = start
+        self.parts.append(rows)
+        self.num_rows += len(rows["patch"])
+        end = self.start + self.num_rows
+        cut = (end // self.shard_rows) * self.shard_rows
+        if cut > self.start:
+            self._emit(cut - self.start)
+
+    def flush(self) -> None:
+        if self.parts:
+            self._emit(self.num_rows)
+
+    def _emit(self, n: int) -> None:
+        joined = {k: np.concatenate([p[k] for p in self.parts]) for k in ARRAYS}
+        self.submit(self.camera, self.start, {k: v[:n] for k, v in joined.items()})
+        rest = {k: v[n:] for k, v in joined.items()}
+        self.start += n
+        self.num_rows -= n
+        self.parts = [rest] if self.num_rows else []
+
+
+def _segment_rows(latents: torch.Tensor, dtype: str) -> dict[str, np.ndarray]:
+    """Per-frame arrays of one episode and camera from its float32 latents s (T, P, D)."""
+    mean = latents.mean(dim=1)  # (T, D), float32
+    delta = torch.zeros_like(latents)  # (T, P, D); 0 at the episode's last frame
+    delta[:-1] = latents[1:] - latents[:-1]
+    delta_mean = torch.zeros_like(mean)  # (T, D)
+    delta_mean[:-1] = mean[1:] - mean[:-1]
+    rows = {"patch": latents, "mean": mean, "delta_patch": delta, "delta_mean": delta_mean}
+    return {k: v.numpy().astype(dtype) for k, v in rows.items()}
+
+
+class _Pipeline:
+    """One precompute run over the episodes still to do."""
+
+    def __init__(self, src: LeRobotSource, encoder: FrameEncoder, store: TargetStore, cfg: PrecomputeConfig):
+        self.src, self.encoder, self.store, self.cfg = src, encoder, store, cfg
+        self.cameras = store.cameras
+        self.position = {e.index: i for i, e in enumerate(store.episodes())}
+        self.writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="phrvla-write")
+        self.jobs: deque[Future] = deque()
+        self.job_seq = 0
+        self.buffers = {c: _RowBuffer(c, store.layout.shard_rows, self._submit) for c in self.cameras}
+        self.segments: dict[tuple[int, str], list[torch.Tensor]] = {}
+        self.cameras_done: dict[int, int] = {}
+        self.finished: list[Episode] = []  # all cameras encoded, rows maybe still buffered
+        self.awaiting: deque[tuple[int, int]] = deque()  # (job seq that makes it durable, position)
+        self.failed: dict[int, str] = {}
+        self.num_done = 0
+
+    # -- writing ----------------------------------------------------------------------------------------------------
+    def _submit(self, camera: str, start: int, rows: dict[str, np.ndarray]) -> None:
+        while len(self.jobs) >= 2:  # back-pressure: at most two writes in flight
+            self._retire(block=True)
+        self.jobs.append(self.writer.submit(self.store.write_rows, camera, start, rows))
+        self.job_seq += 1
+
+    def _retire(self, block: bool) -> None:
+        """Collects finished writes (in order) and marks the episodes they made durable."""
+        while self.jobs and (block or self.jobs[0].done()):
+            job = self.jobs.popleft()
+            try:
+                job.result()
+            except Exception as e:
+                raise PhrvlaError(
+                    f"writing {self.store.path} failed ({type(e).__name__}: {e}); completed episodes are kept, "
+                    "fix the cause and re-run the same command"
+                ) from e
+            block = False
+        done_seq = self.job_seq - len(self.jobs)
+        ready = []
+        while self.awaiting and self.awaiting[0][0] <= done_seq:
+            ready.append(self.awaiting.popleft()[1])
+        if ready:
+            self.store.mark_complete(ready)
+            self.num_done += len(ready)
+
+    def _promote_finished(self) -> None:
+        """Episodes whose rows have all been handed to the writer wait for that write to finish."""
+        frontier = min(b.unflushed_start for b in self.buffers.values())
+        keep = []
+        for ep in self.finished:
+            if ep.last < frontier:
+                self.awaiting.append((self.job_seq, self.position[ep.index]))
+            else:
+                keep.append(ep)
+        self.finished = keep
+
+    # -- encoding ---------------------------------------------------------------------------------------------------
+    def _take_output(self, key: tuple[Episode, str], latents: torch.Tensor) -> None:
+        ep, cam = key
+        if ep.index in self.failed:
+            return
+        parts = self.segments.setdefault((ep.index, cam), [])
+        parts.append(latents)
+        if sum(len(p) for p in parts) < ep.length:
+            return
+        rows = _segment_rows(torch.cat(self.segments.pop((ep.index, cam))), self.store.layout.dtype)
+        if not all(np.isfinite(v).all() for v in rows.values()):
+            raise PhrvlaError(
+                f"episode {ep.index}, camera {cam}: latents are not finite in {self.store.layout.dtype}; "
+                "re-run with --dtype float32 into a new --out"
+            )
+        self.buffers[cam].add(ep.first, rows)
+        self.cameras_done[ep.index] = self.cameras_done.get(ep.index, 0) + 1
+        if self.cameras_done[ep.index] == len(self.cameras):
+            self.finished.append(ep)
+        self._promote_finished()
+
+    def _run_batch(self, pending: deque, num_rows: int, bar: tqdm) -> None:
+        pixels, owners = [], []
+        while num_rows > 0:
+            key, px = pending[0]
+            take = min(num_rows, len(px))
+            pixels.append(px[:take])
+            owners.append((key, take))
+            if take == len(px):
+                pending.popleft()
+            else:
+                pending[0] = (key, px[take:])
+            num_rows -= take
+        out = self.encoder.encode(torch.cat(pixels))  # (B, P, D) float32
+        offset = 0
+        for key, n in owners:
+            self._take_output(key, out[offset : offset + n])
+            offset += n
+        bar.update(offset)
+        self._retire(block=False)
+        bar.set_postfix(episodes=f"{self.num_done}/{self.num_todo}", refresh=False)
+
+    def run(self, episodes: list[Episode]) -> tuple[int, list[str]]:
+        """Encodes `episodes`; returns (frames encoded, failure messages)."""
+        self.num_todo = len(episodes)
+        q: queue.Queue = queue.Queue(maxsize=self.cfg.num_prefetch)
+        stop = threading.Event()
+        decoder = threading.Thread(
+            target=_decode_worker, args=(self.src, episodes, self.cameras, self.cfg, q, stop), daemon=True
+        )
+        total = sum(e.length for e in episodes) * len(self.cameras)
+        bar = tqdm(total=total, unit="frame", disable=not self.cfg.progress, dynamic_ncols=True, desc="precompute")
+        pending: deque = deque()  # (key, preprocessed pixels)
+        num_pending, encoded = 0, 0
+        decoder.start()
+        try:
+            while (piece := q.get()) is not _DONE:
+                if piece.error is not None:
+                    self._fail(piece.episode, piece.error)
+                    continue
+                if piece.episode.index in self.failed:
+                    continue
+                px = self.encoder.preprocess(piece.frames)
+                pending.append(((piece.episode, piece.camera), px))
+                num_pending += len(px)
+                while num_pending >= self.cfg.batch_size:
+                    self._run_batch(pending, self.cfg.batch_size, bar)
+                    num_pending -= self.cfg.batch_size
+                    encoded += self.cfg.batch_size
+            if num_pending:
+                self._run_batch(pending, num_pending, bar)
+                encoded += num_pending
+            for b in self.buffers.values():
+                b.flush()
+            self._promote_finished()
+            while self.jobs:
+                self._retire(block=True)
+            self._retire(block=False)
+            bar.set_postfix(episodes=f"{self.num_done}/{self.num_todo}")
+        finally:
+            stop.set()
+            bar.close()
+            self.writer.shutdown(wait=True)
+            decoder.join(timeout=5)
+        return encoded, [self.failed[k] for k in sorted(self.failed)]
+
+    def _fail(self, ep: Episode, error: str) -> None:
+        log.error("skipping %s", error)
+        self.failed[ep.index] = error
+        for cam in self.cameras:
+            self.segments.pop((ep.index, cam), None)
+
+
+# -- entry point ----------------------------------------------------------------------------------------------------
+def open_or_create_store(
+    cfg: PrecomputeConfig, src: LeRobotSource, cameras: list[str], encoder: FrameEncoder
+) -> TargetStore:
+    """Opens the store for resuming, or creates it; refuses a store of another dataset, encoder or camera set."""
+    dataset = src.identity()
+    info = encoder.info.to_json()
+    if is_store(cfg.out):
+        store = TargetStore.open(cfg.out, mode="r+")
+        why = _identity_mismatch(store, dataset, cameras, cfg.layout) or _encoder_mismatch(store, info)
+        if why is None:
+            return store
+        if not cfg.overwrite:
+            raise _refuse(cfg.out, why)
+        log.info("--overwrite: replacing %s (%s)", cfg.out, why)
+        shutil.rmtree(cfg.out)
+    attrs = {
+        "dataset": dataset,
+        "encoder": info,
+        "phrvla_version": __version__,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+    return TargetStore.create(
+        cfg.out,
+        attrs=attrs,
+        episodes=src.episodes,
+        num_frames=src.total_frames,
+        cameras=cameras,
+        num_patches=encoder.info.num_patches,
+        dim=encoder.info.dim,
+        layout=cfg.layout,
+    )
+
+
+def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None) -> PrecomputeReport:
+    """Runs stage one; resumes into an existing store of the same dataset, encoder and cameras.
+
+    Args:
+        cfg: the run's configuration.
+        encoder: an already loaded encoder (benchmarks reuse one); None loads `cfg.encoder`.
+    """
+    t0 = time.perf_counter()
+    out = Path(cfg.out)
+    src = LeRobotSource(cfg.dataset, cfg.root)
+    try:
+        cameras = src.select_cameras(list(cfg.cameras) if cfg.cameras else None)
+        episodes = src.select_episodes(cfg.episodes)
+        _check_out_path(out)
+        if is_store(out) and not cfg.overwrite:  # fail before loading a large encoder
+            why = _identity_mismatch(TargetStore.open(out), src.identity(), cameras, cfg.layout)
+            if why:
+                raise _refuse(out, why)
+        encoder = encoder or load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
+        store = open_or_create_store(cfg, src, cameras, encoder)
+        position = {e.index: i for i, e in enumerate(store.episodes())}
+        complete = store.complete()
+        todo = [e for e in episodes if not complete[position[e.index]]]
+        skipped = len(episodes) - len(todo)
+        if skipped:
+            log.info("resuming %s: %d of %d selected episodes are already complete", out, skipped, len(episodes))
+        pipeline = _Pipeline(src, encoder, store, cfg)
+        encoded, failures = pipeline.run(todo)
+    finally:
+        src.close()
+    return PrecomputeReport(
+        store=out,
+        episodes_total=len(episodes),
+        episodes_skipped=skipped,
+        episodes_done=pipeline.num_done,
+        frames_encoded=encoded,
+        seconds=time.perf_counter() - t0,
+        failures=failures,
+    )

@@ -1,0 +1,277 @@
+"""The target store: frozen-encoder latents of every dataset frame in a Zarr v3 hierarchy.
+
+The format is specified in docs/store-format.md. In short, row i of every per-frame array is
+LeRobot global frame `index` i:
+
+    STORE.zarr/                      root attributes: format, version, dataset, encoder, ...
+      meta/episode_index   [E] int64
+      meta/first_index     [E] int64   first global row of the episode
+      meta/last_index      [E] int64   last global row of the episode (inclusive)
+      meta/complete        [E] bool    all cameras' rows of the episode are durable
+      meta/delta_valid     [N] bool    False on the last frame of every episode
+      <camera key>/patch        [N, P, D]   s_t, patch tokens
+      <camera key>/mean         [N, D]      s_t averaged over P (float32 before storing)
+      <camera key>/delta_patch  [N, P, D]   s_{t+1} - s_t inside an episode, 0 at its last frame
+      <camera key>/delta_mean   [N, D]
+
+Rows of episodes not computed yet are unwritten and read as NaN (the fill value).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+from zarr.storage import LocalStore
+
+from phrvla.dataset import Episode
+from phrvla.errors import PhrvlaError
+
+FORMAT = "phrvla-targets"
+FORMAT_VERSION = 1
+PATCH_ARRAYS = ("patch", "delta_patch")
+MEAN_ARRAYS = ("mean", "delta_mean")
+ARRAYS = PATCH_ARRAYS + MEAN_ARRAYS
+META_EPISODE_ARRAYS = ("episode_index", "first_index", "last_index", "complete")
+
+
+@dataclass(frozen=True)
+class StoreLayout:
+    """Chunking, sharding, compression and dtype of the per-frame arrays.
+
+    Defaults were chosen by `python -m phrvla.bench layout` (see docs/performance.md).
+    """
+
+    chunk_rows: int = 8  # frames per chunk of the patch arrays (the unit a reader decompresses)
+    shard_rows: int = 256  # frames per shard file; every per-frame array shards rows identically
+    clevel: int = 1  # Blosc zstd level
+    dtype: str = "float16"  # storage dtype of the latents ("float16" or "float32")
+
+    def __post_init__(self):
+        if self.chunk_rows <= 0 or self.shard_rows <= 0:
+            raise PhrvlaError(f"chunk_rows and shard_rows must be positive, got {self.chunk_rows}, {self.shard_rows}")
+        if self.shard_rows % self.chunk_rows:
+            raise PhrvlaError(f"shard_rows ({self.shard_rows}) must be a multiple of chunk_rows ({self.chunk_rows})")
+        if self.dtype not in ("float16", "float32"):
+            raise PhrvlaError(f"storage dtype must be float16 or float32, got '{self.dtype}'")
+        if not 0 <= self.clevel <= 9:
+            raise PhrvlaError(f"clevel must be in 0..9, got {self.clevel}")
+
+    def compressor(self) -> BloscCodec:
+        return BloscCodec(cname="zstd", clevel=self.clevel, shuffle="shuffle", typesize=np.dtype(self.dtype).itemsize)
+
+
+def is_store(path: str | Path) -> bool:
+    """True when `path` is a directory holding a phrvla target store."""
+    meta = Path(path) / "zarr.json"
+    return meta.is_file() and f'"{FORMAT}"' in meta.read_text(errors="replace")
+
+
+class TargetStore:
+    """A phrvla target store; build one with `TargetStore.create` or `TargetStore.open`."""
+
+    def __init__(self, root: zarr.Group, path: Path, read_only: bool):
+        self.root = root
+        self.path = path
+        self.read_only = read_only
+        self.attrs: dict = dict(root.attrs)
+        self._validate()
+
+    # -- construction ---------------------------------------------------------------------------------------------
+    @classmethod
+    def create(
+        cls,
+        path: str | Path,
+        *,
+        attrs: dict,
+        episodes: list[Episode],
+        num_frames: int,
+        cameras: list[str],
+        num_patches: int,
+        dim: int,
+        layout: StoreLayout,
+    ) -> TargetStore:
+        """Creates an empty store atomically: it is built beside `path` and renamed into place.
+
+        Args:
+            path: store directory; must not exist.
+            attrs: root attributes (dataset, encoder, ...); format, version and layout are added.
+            episodes: every episode of the dataset, in row order.
+            num_frames: N, the dataset's total frame count.
+            cameras: camera keys, one group each.
+            num_patches: P, patch tokens per frame.
+            dim: D, latent width.
+            layout: chunking, compression and dtype.
+        """
+        path = Path(path)
+        if path.exists():
+            raise PhrvlaError(f"{path} already exists")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.parent / f".{path.name}.creating-{uuid.uuid4().hex[:8]}"
+        # a dataset smaller than one shard gets one shard of its own (rounded up to whole chunks)
+        layout = replace(layout, shard_rows=min(layout.shard_rows, _round_up(num_frames, layout.chunk_rows)))
+        row_shard = layout.shard_rows
+        try:
+            root = zarr.create_group(
+                store=LocalStore(tmp),
+                zarr_format=3,
+                attributes={
+                    "format": FORMAT,
+                    "format_version": FORMAT_VERSION,
+                    **attrs,
+                    "cameras": list(cameras),
+                    "num_frames": num_frames,
+                    "num_patches": num_patches,
+                    "dim": dim,
+                    "layout": asdict(layout),
+                    "dtype": layout.dtype,
+                },
+            )
+            meta = root.create_group("meta")
+            delta_valid = np.ones(num_frames, dtype=bool)  # (N,)
+            delta_valid[[e.last for e in episodes]] = False
+            columns = {
+                "episode_index": np.array([e.index for e in episodes], dtype=np.int64),
+                "first_index": np.array([e.first for e in episodes], dtype=np.int64),
+                "last_index": np.array([e.last for e in episodes], dtype=np.int64),
+                "complete": np.zeros(len(episodes), dtype=bool),
+            }
+            for name, data in columns.items():
+                meta.create_array(name, data=data, chunks=(max(len(episodes), 1),), write_data=True)
+            meta.create_array("delta_valid", data=delta_valid, chunks=(min(num_frames, 1 << 20),))
+            for cam in cameras:
+                g = root.create_group(cam)
+                for name in PATCH_ARRAYS:
+                    g.create_array(
+                        name,
+                        shape=(num_frames, num_patches, dim),
+                        dtype=layout.dtype,
+                        chunks=(layout.chunk_rows, num_patches, dim),
+                        shards=(row_shard, num_patches, dim),
+                        compressors=layout.compressor(),
+                        fill_value=np.nan,
+                        dimension_names=("frame", "patch", "dim"),
+                    )
+                for name in MEAN_ARRAYS:
+                    g.create_array(
+                        name,
+                        shape=(num_frames, dim),
+                        dtype=layout.dtype,
+                        chunks=(row_shard, dim),
+                        compressors=layout.compressor(),
+                        fill_value=np.nan,
+                        dimension_names=("frame", "dim"),
+                    )
+            os.rename(tmp, path)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return cls.open(path, mode="r+")
+
+    @classmethod
+    def open(cls, path: str | Path, *, mode: str = "r") -> TargetStore:
+        """Opens and validates a store; `mode` is "r" (read-only) or "r+" (resume writing)."""
+        if mode not in ("r", "r+"):
+            raise ValueError(f"mode must be 'r' or 'r+', got {mode!r}")
+        path = Path(path)
+        if not path.exists():
+            raise PhrvlaError(f"target store {path} does not exist")
+        if not is_store(path):
+            raise PhrvlaError(f"{path} is not a phrvla target store (no zarr.json with format '{FORMAT}')")
+        try:
+            root = zarr.open_group(store=LocalStore(path, read_only=mode == "r"), mode=mode, zarr_format=3)
+        except Exception as e:
+            raise PhrvlaError(f"cannot open target store {path}: {type(e).__name__}: {e}") from e
+        return cls(root, path, read_only=mode == "r")
+
+    def _validate(self) -> None:
+        a = self.attrs
+        where = f"target store {self.path}"
+        if a.get("format") != FORMAT:
+            raise PhrvlaError(f"{where} is not a phrvla target store")
+        version = a.get("format_version")
+        if not isinstance(version, int) or version > FORMAT_VERSION:
+            raise PhrvlaError(
+                f"{where} has format version {version}, newer than this phrvla reads ({FORMAT_VERSION}); upgrade phrvla"
+            )
+        n, p, d = a["num_frames"], a["num_patches"], a["dim"]
+        try:
+            meta = self.root["meta"]
+            lengths = {name: meta[name].shape for name in (*META_EPISODE_ARRAYS, "delta_valid")}
+            shapes = {
+                (cam, name): self.root[cam][name].shape for cam in a["cameras"] for name in ARRAYS
+            }
+        except KeyError as e:
+            raise PhrvlaError(f"{where} is incomplete: missing {e}; recreate it with --overwrite") from e
+        num_eps = lengths["episode_index"][0]
+        if any(lengths[k] != (num_eps,) for k in META_EPISODE_ARRAYS) or lengths["delta_valid"] != (n,):
+            raise PhrvlaError(f"{where} is corrupt: meta arrays have inconsistent lengths {lengths}")
+        for (cam, name), shape in shapes.items():
+            want = (n, p, d) if name in PATCH_ARRAYS else (n, d)
+            if shape != want:
+                raise PhrvlaError(f"{where} is corrupt: {cam}/{name} has shape {shape}, expected {want}")
+        if num_eps and int(meta["last_index"][-1]) + 1 != n:
+            raise PhrvlaError(f"{where} is corrupt: episodes end at row {int(meta['last_index'][-1])}, N is {n}")
+
+    # -- properties -------------------------------------------------------------------------------------------------
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.attrs["cameras"])
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.attrs["num_frames"])
+
+    @property
+    def layout(self) -> StoreLayout:
+        return StoreLayout(**self.attrs["layout"])
+
+    def episodes(self) -> list[Episode]:
+        """The store's episode table (tasks are not stored and come back empty)."""
+        m = self.root["meta"]
+        idx, first, last = m["episode_index"][:], m["first_index"][:], m["last_index"][:]
+        return [Episode(int(i), int(a), int(b), ()) for i, a, b in zip(idx, first, last, strict=True)]
+
+    def complete(self) -> np.ndarray:
+        """Per-episode completion flags, (E,) bool, in the order of `episodes()`."""
+        return self.root["meta"]["complete"][:]
+
+    def filled_rows(self) -> np.ndarray:
+        """(N,) bool: rows whose episode is complete."""
+        done = np.zeros(self.num_frames, dtype=bool)
+        for e, ok in zip(self.episodes(), self.complete(), strict=True):
+            if ok:
+                done[e.first : e.last + 1] = True
+        return done
+
+    def array(self, camera: str, name: str) -> zarr.Array:
+        if camera not in self.cameras:
+            raise PhrvlaError(f"camera '{camera}' is not in target store {self.path}; it has: {', '.join(self.cameras)}")
+        return self.root[camera][name]
+
+    # -- writing ------------------------------------------------------------------------------------------------------
+    def write_rows(self, camera: str, start: int, rows: dict[str, np.ndarray]) -> None:
+        """Writes rows `start..start+T-1` of every array of a camera (each shard file is replaced atomically)."""
+        self._check_writable()
+        for name in ARRAYS:
+            self.root[camera][name][start : start + len(rows[name])] = rows[name]
+
+    def mark_complete(self, positions: list[int]) -> None:
+        """Marks episodes (positions in `episodes()`) complete; call only after their rows are written."""
+        self._check_writable()
+        flags = self.complete()
+        flags[positions] = True
+        self.root["meta"]["complete"][:] = flags
+
+    def _check_writable(self) -> None:
+        if self.read_only:
+            raise PhrvlaError(f"target store {self.path} is open read-only")
+
+
+def _round_up(n: int, k: int) -> int:
+    return max(k, -(-n // k) * k)

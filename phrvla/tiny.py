@@ -1,0 +1,151 @@
+"""Debug-sized models and synthetic datasets, built offline, for tests, benchmarks and the demo.
+
+Every model built here is randomly initialised and says so: its config carries
+`phrvla_random_init = True`, which the encoder loader reports and target stores record.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from phrvla.encoders.base import RANDOM_INIT_FLAG
+
+
+def build_siglip(
+    path: str | Path,
+    *,
+    image_size: int = 32,
+    patch_size: int = 8,
+    hidden_size: int = 32,
+    num_layers: int = 2,
+    num_heads: int = 2,
+    seed: int = 0,
+) -> Path:
+    """Saves a random-weight SigLIP (vision + text, like the hub checkpoints) and its image processor.
+
+    The defaults are tiny; `image_size=224, patch_size=16, hidden_size=768, num_layers=12,
+    num_heads=12` gives the SigLIP-base vision architecture (for timing only).
+    """
+    import torch
+    from transformers import SiglipConfig, SiglipImageProcessor, SiglipModel
+
+    torch.manual_seed(seed)
+    config = SiglipConfig(
+        text_config={"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2},
+        vision_config={
+            "image_size": image_size,
+            "patch_size": patch_size,
+            "hidden_size": hidden_size,
+            "intermediate_size": 4 * hidden_size,
+            "num_hidden_layers": num_layers,
+            "num_attention_heads": num_heads,
+        },
+    )
+    setattr(config, RANDOM_INIT_FLAG, True)
+    path = Path(path)
+    SiglipModel(config).save_pretrained(path)
+    SiglipImageProcessor(size={"height": image_size, "width": image_size}).save_pretrained(path)
+    return path
+
+
+def build_vjepa2(
+    path: str | Path,
+    *,
+    crop_size: int = 32,
+    patch_size: int = 16,
+    hidden_size: int = 32,
+    num_layers: int = 2,
+    num_heads: int = 2,
+    seed: int = 0,
+) -> Path:
+    """Saves a random-weight V-JEPA 2 (tubelet 2) and its video processor."""
+    import torch
+    from transformers import VJEPA2Config, VJEPA2Model, VJEPA2VideoProcessor
+
+    torch.manual_seed(seed)
+    config = VJEPA2Config(
+        crop_size=crop_size,
+        patch_size=patch_size,
+        tubelet_size=2,
+        frames_per_clip=2,
+        hidden_size=hidden_size,
+        num_hidden_layers=num_layers,
+        num_attention_heads=num_heads,
+        mlp_ratio=2.0,
+        pred_hidden_size=16,
+        pred_num_hidden_layers=1,
+        pred_num_attention_heads=2,
+        pred_num_mask_tokens=2,
+    )
+    setattr(config, RANDOM_INIT_FLAG, True)
+    path = Path(path)
+    VJEPA2Model(config).save_pretrained(path)
+    VJEPA2VideoProcessor(crop_size=crop_size).save_pretrained(path)
+    return path
+
+
+@dataclass
+class SyntheticSpec:
+    """A synthetic LeRobot dataset: a bright square moves across each camera's frames."""
+
+    episode_lengths: list[int] = field(default_factory=lambda: [7, 12, 5])
+    cameras: dict[str, tuple[int, int]] = field(
+        default_factory=lambda: {"observation.images.wrist": (64, 64), "observation.images.front": (48, 64)}
+    )  # key -> (height, width)
+    fps: int = 10
+    square: int = 12  # side of the moving square, in pixels
+    seed: int = 0
+
+
+def square_position(spec: SyntheticSpec, camera_index: int, episode: int, t: int, hw: tuple[int, int]) -> tuple[int, int]:
+    """Top-left (row, col) of the moving square; a pure function so tests can locate it."""
+    h, w = hw
+    span_r, span_c = max(h - spec.square, 1), max(w - spec.square, 1)
+    r = (3 * t + 5 * episode + 7 * camera_index) % span_r
+    c = (4 * t + 11 * episode) % span_c
+    return r, c
+
+
+def synthetic_frame(spec: SyntheticSpec, camera_index: int, episode: int, t: int, hw: tuple[int, int]) -> np.ndarray:
+    """The (H, W, 3) uint8 frame of a camera at step t of an episode."""
+    rng = np.random.default_rng([spec.seed, camera_index, episode])
+    h, w = hw
+    frame = np.empty((h, w, 3), np.uint8)
+    frame[:] = rng.integers(30, 120, size=3, dtype=np.uint8)  # per-episode background colour
+    r, c = square_position(spec, camera_index, episode, t, hw)
+    frame[r : r + spec.square, c : c + spec.square] = (250, 240, 60)
+    return frame
+
+
+def make_dataset(root: str | Path, *, repo_id: str = "phrvla/synthetic", spec: SyntheticSpec | None = None):
+    """Records a synthetic LeRobot v3.0 dataset with lerobot's own writer (AV1 videos).
+
+    Returns:
+        The `LeRobotDataset` that was written.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    spec = spec or SyntheticSpec()
+    features = {
+        key: {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+        for key, (h, w) in spec.cameras.items()
+    }
+    features["observation.state"] = {"dtype": "float32", "shape": (4,), "names": None}
+    features["action"] = {"dtype": "float32", "shape": (4,), "names": None}
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=spec.fps, features=features, root=root)
+    for e, length in enumerate(spec.episode_lengths):
+        for t in range(length):
+            frame = {
+                key: synthetic_frame(spec, ci, e, t, hw) for ci, (key, hw) in enumerate(spec.cameras.items())
+            }
+            phase = np.float32(t / max(length - 1, 1))
+            frame["observation.state"] = np.array([phase, e, 0, 1], np.float32)
+            frame["action"] = np.array([1 - phase, phase, 0, 0], np.float32)
+            frame["task"] = f"move the square ({e % 2})"
+            ds.add_frame(frame)
+        ds.save_episode()
+    ds.finalize()
+    return ds
