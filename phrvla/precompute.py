@@ -30,6 +30,7 @@ from phrvla import __version__
 from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
 from phrvla.errors import PhrvlaError
+from phrvla.faults import crash_point
 from phrvla.store import ARRAYS, StoreLayout, TargetStore, is_store
 
 log = logging.getLogger(__name__)
@@ -72,12 +73,14 @@ class PrecomputeReport:
     episodes_skipped: int  # already complete before this run
     episodes_done: int  # completed by this run
     frames_encoded: int  # frames x cameras through the encoder
-    seconds: float
+    seconds: float  # whole run, loading included
+    pipeline_seconds: float  # decode + encode + write
     failures: list[str] = field(default_factory=list)
 
     @property
     def fps(self) -> float:
-        return self.frames_encoded / max(self.seconds, 1e-9)
+        """Frames (x cameras) per second of the pipeline, loading excluded."""
+        return self.frames_encoded / max(self.pipeline_seconds, 1e-9)
 
 
 # -- store identity -------------------------------------------------------------------------------------------------
@@ -148,6 +151,7 @@ def _decode_worker(
             try:
                 for start in range(0, ep.length, cfg.piece_frames):
                     frames = src.decode(ep, cam, start, min(start + cfg.piece_frames, ep.length))
+                    crash_point("decode")
                     if not put(_Piece(ep, cam, start, frames)):
                         return
             except Exception as e:  # corrupt or truncated video: report this episode, go on with the rest
@@ -299,6 +303,7 @@ class _Pipeline:
                 pending[0] = (key, px[take:])
             num_rows -= take
         out = self.encoder.encode(torch.cat(pixels))  # (B, P, D) float32
+        crash_point("encode")
         offset = 0
         for key, n in owners:
             self._take_output(key, out[offset : offset + n])
@@ -419,7 +424,9 @@ def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None
         if skipped:
             log.info("resuming %s: %d of %d selected episodes are already complete", out, skipped, len(episodes))
         pipeline = _Pipeline(src, encoder, store, cfg)
+        t1 = time.perf_counter()
         encoded, failures = pipeline.run(todo)
+        pipeline_seconds = time.perf_counter() - t1
     finally:
         src.close()
     return PrecomputeReport(
@@ -429,5 +436,6 @@ def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None
         episodes_done=pipeline.num_done,
         frames_encoded=encoded,
         seconds=time.perf_counter() - t0,
+        pipeline_seconds=pipeline_seconds,
         failures=failures,
     )

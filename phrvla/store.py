@@ -32,6 +32,7 @@ from zarr.storage import LocalStore
 
 from phrvla.dataset import Episode
 from phrvla.errors import PhrvlaError
+from phrvla.faults import crash_point
 
 FORMAT = "phrvla-targets"
 FORMAT_VERSION = 1
@@ -258,12 +259,15 @@ class TargetStore:
     def write_rows(self, camera: str, start: int, rows: dict[str, np.ndarray]) -> None:
         """Writes rows `start..start+T-1` of every array of a camera (each shard file is replaced atomically)."""
         self._check_writable()
-        for name in ARRAYS:
+        for i, name in enumerate(ARRAYS):
+            if i == 2:
+                crash_point("write")
             self.root[camera][name][start : start + len(rows[name])] = rows[name]
 
     def mark_complete(self, positions: list[int]) -> None:
         """Marks episodes (positions in `episodes()`) complete; call only after their rows are written."""
         self._check_writable()
+        crash_point("mark")
         flags = self.complete()
         flags[positions] = True
         self.root["meta"]["complete"][:] = flags

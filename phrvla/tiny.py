@@ -98,6 +98,7 @@ class SyntheticSpec:
     fps: int = 10
     square: int = 12  # side of the moving square, in pixels
     seed: int = 0
+    video_files_size_in_mb: float | None = None  # small values put each episode in its own video file
 
 
 def square_position(spec: SyntheticSpec, camera_index: int, episode: int, t: int, hw: tuple[int, int]) -> tuple[int, int]:
@@ -136,6 +137,8 @@ def make_dataset(root: str | Path, *, repo_id: str = "phrvla/synthetic", spec: S
     features["observation.state"] = {"dtype": "float32", "shape": (4,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (4,), "names": None}
     ds = LeRobotDataset.create(repo_id=repo_id, fps=spec.fps, features=features, root=root)
+    if spec.video_files_size_in_mb is not None:
+        ds.meta.update_chunk_settings(video_files_size_in_mb=spec.video_files_size_in_mb)
     for e, length in enumerate(spec.episode_lengths):
         for t in range(length):
             frame = {

@@ -1,0 +1,223 @@
+"""Summaries of datasets and target stores, and `check_store`, the store-vs-dataset validator."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from phrvla.dataset import LeRobotSource
+from phrvla.errors import PhrvlaError
+from phrvla.store import ARRAYS, TargetStore
+
+
+def summarize_dataset(src: LeRobotSource) -> dict:
+    """Episodes, frames, fps, cameras and tasks of a dataset."""
+    tasks = Counter(t for e in src.episodes for t in e.tasks)
+    return {
+        "kind": "dataset",
+        "repo_id": src.repo_id,
+        "root": str(src.root),
+        "robot_type": src.meta.robot_type,
+        "episodes": len(src.episodes),
+        "frames": src.total_frames,
+        "fps": src.fps,
+        "episode_length": {
+            "min": min(e.length for e in src.episodes),
+            "max": max(e.length for e in src.episodes),
+            "mean": round(float(np.mean([e.length for e in src.episodes])), 1),
+        },
+        "cameras": {
+            c.key: {"height": c.height, "width": c.width, "stored_as": c.stored_as, "codec": c.codec}
+            for c in src.cameras.values()
+        },
+        "tasks": dict(tasks.most_common()),
+    }
+
+
+def _dir_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def summarize_store(store: TargetStore) -> dict:
+    """Encoder, cameras, shapes, dtype, bytes on disk, compression and coverage of a target store."""
+    a = store.attrs
+    filled = store.filled_rows()
+    complete = store.complete()
+    itemsize = np.dtype(a["dtype"]).itemsize
+    cameras = {}
+    for cam in store.cameras:
+        arrays = {}
+        for name in ARRAYS:
+            arr = store.array(cam, name)
+            row_bytes = int(np.prod(arr.shape[1:])) * itemsize
+            on_disk = _dir_bytes(store.path / cam / name)
+            raw = int(filled.sum()) * row_bytes
+            arrays[name] = {
+                "shape": list(arr.shape),
+                "chunks": list(arr.chunks),
+                "shards": list(arr.shards) if arr.shards else None,
+                "bytes_on_disk": on_disk,
+                "bytes_raw": raw,
+                "compression_ratio": round(raw / on_disk, 3) if on_disk else None,
+            }
+        cameras[cam] = arrays
+    disk = sum(v["bytes_on_disk"] for c in cameras.values() for v in c.values())
+    raw = sum(v["bytes_raw"] for c in cameras.values() for v in c.values())
+    enc = a["encoder"]
+    return {
+        "kind": "store",
+        "path": str(store.path),
+        "format_version": a["format_version"],
+        "phrvla_version": a.get("phrvla_version"),
+        "created": a.get("created"),
+        "dataset": a["dataset"],
+        "encoder": enc,
+        "dtype": a["dtype"],
+        "layout": a["layout"],
+        "num_frames": store.num_frames,
+        "num_patches": a["num_patches"],
+        "dim": a["dim"],
+        "cameras": cameras,
+        "coverage": {
+            "episodes_complete": int(complete.sum()),
+            "episodes_total": int(len(complete)),
+            "frames_filled": int(filled.sum()),
+            "frames_total": store.num_frames,
+        },
+        "bytes_on_disk": _dir_bytes(store.path),
+        "bytes_raw": raw,
+        "compression_ratio": round(raw / disk, 3) if disk else None,
+    }
+
+
+def _tolerance(dtype: np.dtype, *magnitudes: np.ndarray) -> np.ndarray:
+    """Rounding slack of values recomputed from `dtype`-stored operands."""
+    eps = float(np.finfo(dtype).eps)
+    return 2 * eps * sum(np.abs(m) for m in magnitudes) + eps
+
+
+def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = False) -> list[str]:
+    """Validates a store against its dataset; returns the problems found (empty: the store is valid).
+
+    Checks: fingerprint, frame count and episode rows; the delta mask; every complete episode's rows
+    finite, `mean` equal to `patch` averaged over patches, deltas equal to `s[t+1] - s[t]` inside the
+    episode and exactly 0 on its last frame (all within the storage dtype's rounding).
+    """
+    from tqdm import tqdm
+
+    problems: list[str] = []
+    a = store.attrs
+    if a["dataset"]["fingerprint"] != src.fingerprint():
+        problems.append(f"dataset fingerprint differs: store has {a['dataset']['fingerprint']}, dataset {src.fingerprint()}")
+    if store.num_frames != src.total_frames:
+        problems.append(f"frame count differs: store has {store.num_frames} rows, dataset {src.total_frames} frames")
+        return problems
+    store_eps = [(e.index, e.first, e.last) for e in store.episodes()]
+    data_eps = [(e.index, e.first, e.last) for e in src.episodes]
+    if store_eps != data_eps:
+        problems.append("episode rows differ between store meta/ and the dataset's episode table")
+        return problems
+    for cam in store.cameras:
+        if cam not in src.cameras:
+            problems.append(f"camera {cam} of the store is not in the dataset")
+    expected_mask = np.ones(store.num_frames, dtype=bool)
+    expected_mask[[e.last for e in src.episodes]] = False
+    if not np.array_equal(store.root["meta"]["delta_valid"][:], expected_mask):
+        problems.append("meta/delta_valid does not mark exactly the last frame of every episode invalid")
+    dtype = np.dtype(a["dtype"])
+    complete = store.complete()
+    work = [(e, cam) for e, ok in zip(src.episodes, complete, strict=True) if ok for cam in store.cameras]
+    for ep, cam in tqdm(work, desc="check", unit="segment", disable=not progress):
+        rows = slice(ep.first, ep.last + 1)
+        v = {name: store.array(cam, name)[rows].astype(np.float32) for name in ARRAYS}
+        where = f"episode {ep.index}, camera {cam}"
+        bad = [name for name in ARRAYS if not np.isfinite(v[name]).all()]
+        if bad:
+            problems.append(f"{where}: non-finite values in {', '.join(bad)}")
+            continue
+        p, m = v["patch"], v["mean"]  # (T, P, D), (T, D)
+        if not (np.abs(p.mean(axis=1) - m) <= _tolerance(dtype, np.abs(p).mean(axis=1), m)).all():
+            problems.append(f"{where}: mean is not patch averaged over patches")
+        for name, s in (("delta_patch", p), ("delta_mean", m)):
+            d = v[name]
+            if np.any(d[-1] != 0):
+                problems.append(f"{where}: {name} is not 0 on the episode's last frame")
+            inner = s[1:] - s[:-1]
+            if not (np.abs(inner - d[:-1]) <= _tolerance(dtype, s[1:], s[:-1], d[:-1])).all():
+                problems.append(f"{where}: {name} is not s[t+1] - s[t]")
+    return problems
+
+
+def open_any(path: str) -> TargetStore | LeRobotSource:
+    """Opens PATH as a target store, a dataset directory, or a dataset repo id."""
+    from phrvla.store import is_store
+
+    p = Path(path).expanduser()
+    if is_store(p):
+        return TargetStore.open(p, mode="r")
+    if (p / "meta" / "info.json").is_file():
+        return LeRobotSource(p.name, p)
+    if p.exists():
+        raise PhrvlaError(f"{path} is neither a phrvla target store nor a LeRobot dataset directory")
+    if path.count("/") == 1:
+        return LeRobotSource(path)
+    raise PhrvlaError(f"{path} does not exist; pass a target store, a dataset directory or a dataset repo id")
+
+
+def store_dataset(store: TargetStore, repo_id: str | None, root: str | None) -> LeRobotSource:
+    """The dataset a store was computed from (its recorded location, unless overridden)."""
+    d = store.attrs["dataset"]
+    root = root or d["root"]
+    if not Path(root).exists():
+        raise PhrvlaError(f"the store's dataset is not at {root} any more; pass --root with its new location")
+    return LeRobotSource(repo_id or d["repo_id"], root)
+
+
+def format_summary(summary: dict) -> str:
+    """Human-readable text of `summarize_dataset` or `summarize_store` output."""
+    lines = []
+    if summary["kind"] == "dataset":
+        s = summary
+        el = s["episode_length"]
+        lines += [
+            f"dataset {s['repo_id']} at {s['root']}",
+            f"  episodes {s['episodes']}, frames {s['frames']}, fps {s['fps']}, "
+            f"episode length {el['min']}..{el['max']} (mean {el['mean']})",
+            "  cameras:",
+        ]
+        for key, c in s["cameras"].items():
+            lines.append(f"    {key}: {c['width']}x{c['height']} {c['stored_as']} {c['codec'] or ''}".rstrip())
+        lines.append(f"  tasks ({len(s['tasks'])}):")
+        lines += [f"    {n:4d} episodes: {t}" for t, n in s["tasks"].items()]
+        return "\n".join(lines)
+    s = summary
+    e, cov = s["encoder"], s["coverage"]
+    lines += [
+        f"target store {s['path']} (format v{s['format_version']}, phrvla {s['phrvla_version']}, created {s['created']})",
+        f"  dataset {s['dataset']['repo_id']} at {s['dataset']['root']}, {s['num_frames']} frames, "
+        f"fingerprint {s['dataset']['fingerprint'][:23]}",
+        f"  encoder {e['name']} {e['model_class']} from {e['checkpoint']} ({e['source']}), {e['num_parameters']:,} "
+        f"parameters, weights {e['weights_sha256'][:23]}",
+        f"    image {e['image_size'][0]}x{e['image_size'][1]}, patch {e['patch_size']}, grid "
+        f"{e['patch_grid'][0]}x{e['patch_grid'][1]} = {e['num_patches']} patches, dim {e['dim']}",
+    ]
+    if e.get("random_init"):
+        lines.append("    WARNING: randomly initialised encoder (tests/demo): latents carry no pretrained meaning")
+    lines += [
+        f"  dtype {s['dtype']}, chunks of {s['layout']['chunk_rows']} frames, shards of {s['layout']['shard_rows']}",
+        f"  coverage: {cov['episodes_complete']}/{cov['episodes_total']} episodes, "
+        f"{cov['frames_filled']}/{cov['frames_total']} frames",
+        f"  on disk {s['bytes_on_disk'] / 1e6:.2f} MB, raw {s['bytes_raw'] / 1e6:.2f} MB, compression "
+        f"{s['compression_ratio']}x",
+        "  cameras:",
+    ]
+    for cam, arrays in s["cameras"].items():
+        lines.append(f"    {cam}:")
+        for name, v in arrays.items():
+            lines.append(
+                f"      {name:12s} {str(tuple(v['shape'])):18s} {v['bytes_on_disk'] / 1e6:8.2f} MB  "
+                f"compression {v['compression_ratio']}x"
+            )
+    return "\n".join(lines)

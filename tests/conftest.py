@@ -1,0 +1,75 @@
+"""Shared offline fixtures: synthetic LeRobot datasets and tiny random-weight encoders."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")  # no test may reach a hub
+
+from phrvla import tiny  # noqa: E402
+from phrvla.cli import inspect as inspect_cli  # noqa: E402
+from phrvla.cli import precompute as precompute_cli  # noqa: E402
+from phrvla.errors import run_cli  # noqa: E402
+
+REPO_ID = "phrvla/fixture"
+WRIST, FRONT = "observation.images.wrist", "observation.images.front"
+LENGTHS = [7, 12, 5]  # ragged on purpose
+
+
+@pytest.fixture(scope="session")
+def dataset_root(tmp_path_factory) -> Path:
+    """3 episodes (7, 12, 5 frames), two cameras of different sizes, AV1 videos."""
+    root = tmp_path_factory.mktemp("data") / "fixture"
+    tiny.make_dataset(root, repo_id=REPO_ID, spec=tiny.SyntheticSpec(episode_lengths=LENGTHS))
+    return root
+
+
+@pytest.fixture(scope="session")
+def split_dataset_root(tmp_path_factory) -> Path:
+    """6 episodes, one video file per episode (so one file can be corrupted alone), one camera."""
+    root = tmp_path_factory.mktemp("data") / "split"
+    spec = tiny.SyntheticSpec(
+        episode_lengths=[9, 14, 6, 11, 8, 13], cameras={WRIST: (48, 48)}, video_files_size_in_mb=0.001
+    )
+    tiny.make_dataset(root, repo_id="phrvla/split", spec=spec)
+    return root
+
+
+@pytest.fixture(scope="session")
+def siglip_dir(tmp_path_factory) -> Path:
+    return tiny.build_siglip(tmp_path_factory.mktemp("models") / "siglip")
+
+
+@pytest.fixture(scope="session")
+def vjepa2_dir(tmp_path_factory) -> Path:
+    return tiny.build_vjepa2(tmp_path_factory.mktemp("models") / "vjepa2")
+
+
+def copy_tree(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def precompute(*args: str) -> int:
+    """Runs `phrvla-precompute` in-process, exactly as the console script does."""
+    return run_cli("phrvla-precompute", precompute_cli.main, ["--no-progress", *map(str, args)])
+
+
+def inspect(*args: str) -> int:
+    return run_cli("phrvla-inspect", inspect_cli.main, list(map(str, args)))
+
+
+@pytest.fixture(scope="session")
+def siglip_store(tmp_path_factory, dataset_root, siglip_dir) -> Path:
+    """A complete store of the fixture dataset, both cameras, tiny SigLIP, batches crossing episodes."""
+    out = tmp_path_factory.mktemp("stores") / "siglip.zarr"
+    rc = precompute(
+        "--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir,
+        "--out", out, "--batch-size", 5, "--chunk-rows", 4, "--shard-rows", 8,
+    )  # fmt: skip
+    assert rc == 0
+    return out

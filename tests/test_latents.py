@@ -1,0 +1,104 @@
+"""Stored latents equal a direct forward of the encoder on independently decoded frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import zarr
+from conftest import FRONT, LENGTHS, REPO_ID, WRIST, precompute
+
+
+def _frames_via_lerobot_dataset(root, camera: str) -> torch.Tensor:
+    """Every frame of a camera, decoded through LeRobotDataset.__getitem__ (not phrvla's decoder)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(REPO_ID, root=root)
+    frames = [ds[i][camera] for i in range(len(ds))]  # each (3, H, W) float in [0, 1]
+    return (torch.stack(frames) * 255).round().to(torch.uint8)  # (N, 3, H, W)
+
+
+def _siglip_reference(model_dir, frames: torch.Tensor) -> np.ndarray:
+    from transformers import AutoImageProcessor, SiglipVisionModel
+
+    proc = AutoImageProcessor.from_pretrained(model_dir, use_fast=True)
+    model = SiglipVisionModel.from_pretrained(model_dir).eval()
+    with torch.no_grad():
+        px = proc(images=list(frames), return_tensors="pt")["pixel_values"]
+        return model(pixel_values=px).last_hidden_state.numpy()  # (N, P, D), one batch, no phrvla code
+
+
+def _vjepa2_reference(model_dir, frames: torch.Tensor) -> np.ndarray:
+    from transformers import AutoVideoProcessor, VJEPA2Model
+
+    proc = AutoVideoProcessor.from_pretrained(model_dir)
+    model = VJEPA2Model.from_pretrained(model_dir).eval()
+    clips = [torch.stack([f, f]) for f in frames]  # each frame as an explicit 2-frame still clip
+    with torch.no_grad():
+        px = proc(videos=clips, return_tensors="pt")["pixel_values_videos"]
+        return model(pixel_values_videos=px, skip_predictor=True).last_hidden_state.numpy()
+
+
+def _episode_ends() -> list[int]:
+    return list(np.cumsum(LENGTHS) - 1)
+
+
+def test_siglip_store_matches_direct_forward(siglip_store, dataset_root, siglip_dir):
+    g = zarr.open_group(siglip_store, mode="r")
+    for cam in (WRIST, FRONT):
+        ref = _siglip_reference(siglip_dir, _frames_via_lerobot_dataset(dataset_root, cam))
+        patch = g[cam]["patch"][:].astype(np.float32)
+        assert patch.shape == ref.shape == (sum(LENGTHS), 16, 32)
+        np.testing.assert_allclose(patch, ref, rtol=2e-3, atol=2e-3)  # float16 storage
+        np.testing.assert_allclose(g[cam]["mean"][:], ref.mean(axis=1), rtol=2e-3, atol=2e-3)
+        # the frames differ, so a row shift or a repeated frame would fail the comparison above
+        assert np.abs(ref[1:] - ref[:-1]).max() > 0.05
+
+
+def test_deltas_are_next_minus_current_and_zero_at_episode_ends(siglip_store, dataset_root, siglip_dir):
+    g = zarr.open_group(siglip_store, mode="r")
+    ends = _episode_ends()
+    ref = _siglip_reference(siglip_dir, _frames_via_lerobot_dataset(dataset_root, WRIST))  # (N, P, D) float32
+    want = np.zeros_like(ref)
+    want[:-1] = ref[1:] - ref[:-1]
+    want[ends] = 0.0  # never across an episode boundary
+    dp = g[WRIST]["delta_patch"][:].astype(np.float32)
+    np.testing.assert_allclose(dp, want, rtol=2e-3, atol=2e-3)
+    assert np.all(dp[ends] == 0)
+    dm = g[WRIST]["delta_mean"][:].astype(np.float32)
+    want_mean = np.zeros_like(ref.mean(1))
+    want_mean[:-1] = ref.mean(1)[1:] - ref.mean(1)[:-1]
+    want_mean[ends] = 0.0
+    np.testing.assert_allclose(dm, want_mean, rtol=2e-3, atol=2e-3)
+    valid = g["meta"]["delta_valid"][:]
+    assert valid.dtype == bool and list(np.flatnonzero(~valid)) == ends
+
+
+@pytest.mark.slow
+def test_vjepa2_store_matches_direct_forward(tmp_path, dataset_root, vjepa2_dir):
+    out = tmp_path / "vjepa2.zarr"
+    rc = precompute(
+        "--dataset", REPO_ID, "--root", dataset_root, "--encoder", "vjepa2", "--encoder-path", vjepa2_dir,
+        "--cameras", WRIST, "--out", out, "--batch-size", 7,
+    )  # fmt: skip
+    assert rc == 0
+    g = zarr.open_group(out, mode="r")
+    assert g.attrs["cameras"] == [WRIST]
+    ref = _vjepa2_reference(vjepa2_dir, _frames_via_lerobot_dataset(dataset_root, WRIST))
+    assert ref.shape == (sum(LENGTHS), 4, 32)  # (32/16)^2 patches of one tubelet
+    np.testing.assert_allclose(g[WRIST]["patch"][:].astype(np.float32), ref, rtol=2e-3, atol=2e-3)
+    enc = g.attrs["encoder"]
+    assert enc["name"] == "vjepa2" and enc["patch_grid"] == [2, 2] and enc["random_init"] is True
+
+
+def test_batch_size_does_not_change_the_store(tmp_path, dataset_root, siglip_dir, siglip_store):
+    out = tmp_path / "b64.zarr"
+    rc = precompute(
+        "--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir,
+        "--out", out, "--batch-size", 64,
+    )  # fmt: skip
+    assert rc == 0
+    a, b = zarr.open_group(siglip_store, mode="r"), zarr.open_group(out, mode="r")
+    for cam in (WRIST, FRONT):
+        for name in ("patch", "mean", "delta_patch", "delta_mean"):
+            np.testing.assert_allclose(a[cam][name][:], b[cam][name][:], rtol=1e-3, atol=1e-3)

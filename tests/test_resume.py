@@ -1,0 +1,86 @@
+"""A run killed with SIGKILL at any stage resumes to the store an uninterrupted run writes."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import zarr
+
+from phrvla.dataset import LeRobotSource
+from phrvla.inspect import check_store
+from phrvla.store import ARRAYS, TargetStore
+
+CAM = "observation.images.wrist"
+
+
+def _run(root, model, out, crash_at: str | None = None) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "PHRVLA_CRASH_AT"}
+    if crash_at:
+        env["PHRVLA_CRASH_AT"] = crash_at
+    cmd = [
+        sys.executable, "-m", "phrvla.cli.precompute", "--no-progress", "--dataset", "phrvla/split",
+        "--root", str(root), "--encoder", "siglip", "--encoder-path", str(model), "--out", str(out),
+        "--batch-size", "4", "--chunk-rows", "4", "--shard-rows", "8",
+    ]  # fmt: skip
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+
+
+def _assert_same_store(a_path, b_path) -> None:
+    a, b = zarr.open_group(a_path, mode="r"), zarr.open_group(b_path, mode="r")
+    for name in ("episode_index", "first_index", "last_index", "complete", "delta_valid"):
+        np.testing.assert_array_equal(a["meta"][name][:], b["meta"][name][:])
+    for name in ARRAYS:
+        np.testing.assert_allclose(a[CAM][name][:], b[CAM][name][:], rtol=1e-3, atol=1e-3)
+    strip = lambda attrs: {k: v for k, v in attrs.items() if k != "created"}  # noqa: E731
+    assert strip(dict(a.attrs)) == strip(dict(b.attrs))
+
+
+@pytest.fixture(scope="module")
+def reference_store(tmp_path_factory, split_dataset_root, siglip_dir):
+    out = tmp_path_factory.mktemp("ref") / "ref.zarr"
+    r = _run(split_dataset_root, siglip_dir, out)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("crash_at", ["decode:5", "encode:6", "write:3", "mark:2", "mark:4"])
+def test_kill_and_resume_equals_uninterrupted(tmp_path, split_dataset_root, siglip_dir, reference_store, crash_at):
+    out = tmp_path / "killed.zarr"
+    r = _run(split_dataset_root, siglip_dir, out, crash_at)
+    assert r.returncode == -signal.SIGKILL, (r.returncode, r.stderr)
+    # what was marked complete before the kill is intact and correct
+    killed = TargetStore.open(out)
+    done = killed.complete()
+    assert not done.all()
+    ref = zarr.open_group(reference_store, mode="r")
+    for ep, ok in zip(killed.episodes(), done, strict=True):
+        if ok:
+            rows = slice(ep.first, ep.last + 1)
+            for name in ARRAYS:
+                np.testing.assert_allclose(killed.array(CAM, name)[rows], ref[CAM][name][rows], atol=1e-3)
+    num_done_before = int(done.sum())
+
+    r = _run(split_dataset_root, siglip_dir, out)
+    assert r.returncode == 0, r.stderr
+    skipped = int(re.search(r"(\d+) already complete", r.stdout).group(1))
+    written = int(re.search(r"(\d+) episodes written", r.stdout).group(1))
+    assert skipped == num_done_before and written == 6 - num_done_before  # completed ones are not re-encoded
+    _assert_same_store(out, reference_store)
+    src = LeRobotSource("phrvla/split", split_dataset_root)
+    assert check_store(TargetStore.open(out), src) == []
+
+
+def test_crash_before_any_mark_leaves_a_valid_empty_store(tmp_path, split_dataset_root, siglip_dir):
+    out = tmp_path / "early.zarr"
+    r = _run(split_dataset_root, siglip_dir, out, "mark:1")
+    assert r.returncode == -signal.SIGKILL
+    store = TargetStore.open(out)
+    assert not store.complete().any()
+    assert check_store(store, LeRobotSource("phrvla/split", split_dataset_root)) == []

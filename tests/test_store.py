@@ -1,0 +1,114 @@
+"""The store's layout and metadata, read with plain zarr and dask (no phrvla code)."""
+
+from __future__ import annotations
+
+import json
+
+import dask.array as da
+import numpy as np
+import pytest
+import zarr
+from conftest import FRONT, LENGTHS, REPO_ID, WRIST, precompute
+
+from phrvla.dataset import LeRobotSource
+from phrvla.errors import PhrvlaError
+from phrvla.store import StoreLayout, TargetStore
+
+
+def test_store_opens_with_plain_zarr_and_dask(siglip_store):
+    g = zarr.open_group(siglip_store, mode="r")
+    n = sum(LENGTHS)
+    assert g.attrs["format"] == "phrvla-targets" and g.attrs["format_version"] == 1
+    assert sorted(g.attrs["cameras"]) == sorted([WRIST, FRONT])
+    for cam in (WRIST, FRONT):
+        assert g[cam]["patch"].shape == g[cam]["delta_patch"].shape == (n, 16, 32)
+        assert g[cam]["mean"].shape == g[cam]["delta_mean"].shape == (n, 32)
+        assert g[cam]["patch"].dtype == np.float16
+        x = da.from_zarr(str(siglip_store), component=f"{cam}/patch")
+        np.testing.assert_array_equal(x[3:9].compute(), g[cam]["patch"][3:9])
+    np.testing.assert_array_equal(g["meta"]["episode_index"][:], [0, 1, 2])
+    np.testing.assert_array_equal(g["meta"]["first_index"][:], np.cumsum([0] + LENGTHS[:-1]))
+    np.testing.assert_array_equal(g["meta"]["last_index"][:], np.cumsum(LENGTHS) - 1)
+    assert g["meta"]["complete"][:].tolist() == [True, True, True]
+
+
+def test_compression_chunks_and_shards_are_as_configured(siglip_store):
+    meta = json.loads((siglip_store / WRIST / "patch" / "zarr.json").read_text())
+    assert meta["chunk_grid"]["configuration"]["chunk_shape"] == [8, 16, 32]  # the shard
+    sharding = meta["codecs"][0]
+    assert sharding["name"] == "sharding_indexed"
+    assert sharding["configuration"]["chunk_shape"] == [4, 16, 32]
+    blosc = [c for c in sharding["configuration"]["codecs"] if c["name"] == "blosc"][0]["configuration"]
+    assert (blosc["cname"], blosc["shuffle"], blosc["typesize"]) == ("zstd", "shuffle", 2)
+    assert meta["fill_value"] == "NaN"
+
+
+def test_root_attributes_record_dataset_and_encoder(siglip_store, dataset_root, siglip_dir):
+    a = zarr.open_group(siglip_store, mode="r").attrs
+    src = LeRobotSource(REPO_ID, dataset_root)
+    assert a["dataset"]["fingerprint"] == src.fingerprint()
+    assert a["dataset"]["repo_id"] == REPO_ID and a["dataset"]["total_frames"] == sum(LENGTHS)
+    e = a["encoder"]
+    assert e["name"] == "siglip" and e["source"] == "local" and e["resolved_path"] == str(siglip_dir.resolve())
+    assert e["weights_sha256"].startswith("sha256:") and len(e["weights_sha256"]) == 71
+    assert e["random_init"] is True  # the fixture model is untrained and the store says so
+    assert (e["image_size"], e["patch_size"], e["patch_grid"], e["dim"]) == ([32, 32], 8, [4, 4], 32)
+    assert a["dtype"] == "float16" and a["phrvla_version"] and a["created"]
+
+
+def test_weights_hash_changes_with_the_weights(tmp_path, siglip_dir):
+    from phrvla import tiny
+    from phrvla.encoders.base import weights_sha256
+
+    other = tiny.build_siglip(tmp_path / "other", seed=1)
+    assert weights_sha256(other) != weights_sha256(siglip_dir)
+    assert weights_sha256(tiny.build_siglip(tmp_path / "same", seed=0)) == weights_sha256(siglip_dir)
+
+
+def test_episodes_not_computed_are_nan_and_incomplete(tmp_path, dataset_root, siglip_dir):
+    out = tmp_path / "partial.zarr"
+    rc = precompute(
+        "--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir,
+        "--out", out, "--episodes", "0,2", "--chunk-rows", 4, "--shard-rows", 8,
+    )  # fmt: skip
+    assert rc == 0
+    g = zarr.open_group(out, mode="r")
+    assert g["meta"]["complete"][:].tolist() == [True, False, True]
+    p = g[WRIST]["patch"][:]
+    first, last = LENGTHS[0], LENGTHS[0] + LENGTHS[1] - 1
+    assert np.isnan(p[first : last + 1]).all()
+    assert np.isfinite(p[:first]).all() and np.isfinite(p[last + 1 :]).all()
+    store = TargetStore.open(out)
+    assert store.filled_rows().sum() == LENGTHS[0] + LENGTHS[2]
+    # a later run fills in the missing episode only
+    rc = precompute(
+        "--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir,
+        "--out", out, "--chunk-rows", 4, "--shard-rows", 8,
+    )  # fmt: skip
+    assert rc == 0
+    assert zarr.open_group(out, mode="r")["meta"]["complete"][:].tolist() == [True, True, True]
+    np.testing.assert_array_equal(zarr.open_group(out, mode="r")[WRIST]["patch"][:first], p[:first])
+
+
+def test_read_only_store_refuses_writes(siglip_store):
+    store = TargetStore.open(siglip_store, mode="r")
+    with pytest.raises(PhrvlaError, match="read-only"):
+        store.mark_complete([0])
+
+
+def test_newer_format_version_is_refused(tmp_path, siglip_store):
+    import shutil
+
+    copy = tmp_path / "newer.zarr"
+    shutil.copytree(siglip_store, copy)
+    g = zarr.open_group(copy, mode="r+")
+    g.attrs["format_version"] = 99
+    with pytest.raises(PhrvlaError, match="newer than this phrvla reads"):
+        TargetStore.open(copy)
+
+
+def test_layout_rejects_bad_values():
+    with pytest.raises(PhrvlaError, match="multiple of chunk_rows"):
+        StoreLayout(chunk_rows=3, shard_rows=8)
+    with pytest.raises(PhrvlaError, match="float16 or float32"):
+        StoreLayout(dtype="bfloat16")
