@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,7 +58,9 @@ def _load_metadata(repo_id: str, root: Path | None):
         if not root.exists():
             raise PhrvlaError(f"dataset root {root} does not exist; pass --root with a LeRobot v3.0 dataset directory")
         if not (root / "meta" / "info.json").is_file():
-            raise PhrvlaError(f"{root} is not a LeRobot dataset (no meta/info.json); pass --root with a LeRobot v3.0 dataset")
+            raise PhrvlaError(
+                f"{root} is not a LeRobot dataset (no meta/info.json); pass --root with a LeRobot v3.0 dataset"
+            )
     if (local / "meta" / "info.json").is_file():
         info = json.loads((local / "meta" / "info.json").read_text())
         version = info.get("codebase_version")
@@ -89,8 +93,6 @@ class LeRobotSource:
     """
 
     def __init__(self, repo_id: str, root: str | Path | None = None):
-        from lerobot.datasets.video_utils import VideoDecoderCache
-
         self.repo_id = repo_id
         self.meta = _load_metadata(repo_id, Path(root).expanduser() if root is not None else None)
         self.root = Path(self.meta.root).resolve()
@@ -99,8 +101,10 @@ class LeRobotSource:
         self.episodes = self._read_episodes()
         self.cameras = self._read_cameras()
         self._timestamps = self._read_timestamps()
-        self._video_offsets = self._read_video_offsets()
-        self._decoders = VideoDecoderCache()
+        self._video_offsets, self._video_paths = self._read_videos()
+        self._local = threading.local()  # one decoder cache per thread: torchcodec decoders are not shared
+        self._caches: list = []
+        self._caches_lock = threading.Lock()
 
     def _read_episodes(self) -> list[Episode]:
         eps = self.meta.episodes
@@ -118,12 +122,14 @@ class LeRobotSource:
         for e in episodes:
             if e.first != expected or e.length <= 0:
                 raise PhrvlaError(
-                    f"dataset {self.root} is inconsistent: episode {e.index} starts at frame {e.first}, expected {expected}"
+                    f"dataset {self.root} is inconsistent: episode {e.index} starts at frame {e.first}, "
+                    f"expected {expected}"
                 )
             expected = e.last + 1
         if expected != self.total_frames:
             raise PhrvlaError(
-                f"dataset {self.root} is inconsistent: episodes cover {expected} frames, info.json says {self.total_frames}"
+                f"dataset {self.root} is inconsistent: episodes cover {expected} frames, "
+                f"info.json says {self.total_frames}"
             )
         return episodes
 
@@ -139,16 +145,24 @@ class LeRobotSource:
             cams[key] = Camera(key=key, height=h, width=w, stored_as=ft["dtype"], codec=codec)
         return cams
 
-    def _read_video_offsets(self) -> dict[tuple[int, str], float]:
+    def _read_videos(self) -> tuple[dict[tuple[int, str], float], dict[tuple[int, str], Path]]:
+        """Per (episode, camera): the episode's start time in its video file, and that file."""
         keys = [k for k, c in self.cameras.items() if c.stored_as == "video"]
-        cols = self.meta.episodes.select_columns(
-            ["episode_index"] + [f"videos/{k}/from_timestamp" for k in keys]
-        ).to_dict()
-        return {
-            (int(i), k): float(cols[f"videos/{k}/from_timestamp"][row])
-            for row, i in enumerate(cols["episode_index"])
-            for k in keys
-        }
+        columns = ["episode_index"]
+        for k in keys:
+            columns += [f"videos/{k}/from_timestamp", f"videos/{k}/chunk_index", f"videos/{k}/file_index"]
+        cols = self.meta.episodes.select_columns(columns).to_dict()
+        offsets, paths = {}, {}
+        for row, i in enumerate(cols["episode_index"]):
+            for k in keys:
+                offsets[(int(i), k)] = float(cols[f"videos/{k}/from_timestamp"][row])
+                rel = self.meta.video_path.format(  # lerobot's own path template from info.json
+                    video_key=k,
+                    chunk_index=int(cols[f"videos/{k}/chunk_index"][row]),
+                    file_index=int(cols[f"videos/{k}/file_index"][row]),
+                )
+                paths[(int(i), k)] = self.root / rel
+        return offsets, paths
 
     def _read_timestamps(self) -> np.ndarray:
         files = sorted((self.root / "data").rglob("*.parquet"))
@@ -191,9 +205,10 @@ class LeRobotSource:
             if key not in self.cameras:
                 raise PhrvlaError(f"camera '{key}' is not in the dataset; its cameras are: {', '.join(self.cameras)}")
             if self.cameras[key].stored_as != "video":
+                videos = [k for k, c in self.cameras.items() if c.stored_as == "video"]
                 raise PhrvlaError(
                     f"camera '{key}' is stored as images, not video; phrvla reads video cameras only, "
-                    f"pass --cameras with some of: {', '.join(k for k, c in self.cameras.items() if c.stored_as == 'video')}"
+                    f"pass --cameras with some of: {', '.join(videos)}"
                 )
         return keys
 
@@ -221,10 +236,10 @@ class LeRobotSource:
         return [e for e in self.episodes if e.index in wanted]
 
     def video_path(self, episode: Episode, camera: str) -> Path:
-        return self.root / self.meta.get_video_file_path(episode.index, camera)
+        return self._video_paths[(episode.index, camera)]
 
     def decode(self, episode: Episode, camera: str, start: int, stop: int) -> torch.Tensor:
-        """Decodes frames `start..stop-1` of an episode through lerobot's torchcodec path.
+        """Decodes frames `start..stop-1` of an episode through lerobot's torchcodec path (thread-safe).
 
         Returns:
             uint8 frames of shape (T, 3, H, W).
@@ -234,9 +249,34 @@ class LeRobotSource:
         offset = self._video_offsets[(episode.index, camera)]
         ts = (offset + self._timestamps[episode.first + start : episode.first + stop]).tolist()
         frames = decode_video_frames_torchcodec(
-            self.video_path(episode, camera), ts, TOLERANCE_S, decoder_cache=self._decoders
+            self.video_path(episode, camera), ts, TOLERANCE_S, decoder_cache=self._decoder_cache()
         )  # (T, 3, H, W) float in [0, 1]
         return (frames * 255.0).round_().to(torch.uint8)
 
+    def __getstate__(self) -> dict:  # DataLoader workers get their own decoders
+        state = self.__dict__.copy()
+        for key in ("_local", "_caches", "_caches_lock"):
+            del state[key]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._local, self._caches, self._caches_lock = threading.local(), [], threading.Lock()
+
+    def _decoder_cache(self):
+        from lerobot.datasets.video_utils import VideoDecoderCache
+
+        cache = getattr(self._local, "cache", None)
+        if cache is None or self._local.pid != os.getpid():  # a forked worker must not reuse its parent's files
+            cache = self._local.cache = VideoDecoderCache()
+            self._local.pid = os.getpid()
+            with self._caches_lock:
+                self._caches.append(cache)
+        return cache
+
     def close(self) -> None:
-        self._decoders.clear()
+        """Closes every thread's video decoders."""
+        with self._caches_lock:
+            for cache in self._caches:
+                cache.clear()
+            self._caches.clear()

@@ -11,6 +11,18 @@ class PhrvlaError(Exception):
     """An error caused by the user's input; its message says what is wrong and what to do."""
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever `sys.stderr` is at the time of each record (works under pytest capture)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):
+        pass
+
+
 def run_cli(prog: str, main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None) -> int:
     """Runs a CLI main function; a `PhrvlaError` becomes one line on stderr and exit code 2.
 
@@ -22,7 +34,13 @@ def run_cli(prog: str, main: Callable[[Sequence[str] | None], int], argv: Sequen
     Returns:
         The process exit code.
     """
-    logging.basicConfig(level=logging.INFO, format=f"{prog}: %(message)s")
+    logger = logging.getLogger("phrvla")
+    logger.setLevel(logging.INFO)
+    for h in [h for h in logger.handlers if isinstance(h, _StderrHandler)]:
+        logger.removeHandler(h)
+    handler = _StderrHandler()
+    handler.setFormatter(logging.Formatter(f"{prog}: %(message)s"))
+    logger.addHandler(handler)
     try:
         return main(argv)
     except PhrvlaError as e:

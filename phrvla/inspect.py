@@ -110,7 +110,9 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
     problems: list[str] = []
     a = store.attrs
     if a["dataset"]["fingerprint"] != src.fingerprint():
-        problems.append(f"dataset fingerprint differs: store has {a['dataset']['fingerprint']}, dataset {src.fingerprint()}")
+        problems.append(
+            f"dataset fingerprint differs: store has {a['dataset']['fingerprint']}, dataset {src.fingerprint()}"
+        )
     if store.num_frames != src.total_frames:
         problems.append(f"frame count differs: store has {store.num_frames} rows, dataset {src.total_frames} frames")
         return problems
@@ -195,7 +197,8 @@ def format_summary(summary: dict) -> str:
     s = summary
     e, cov = s["encoder"], s["coverage"]
     lines += [
-        f"target store {s['path']} (format v{s['format_version']}, phrvla {s['phrvla_version']}, created {s['created']})",
+        f"target store {s['path']} (format v{s['format_version']}, phrvla {s['phrvla_version']}, "
+        f"created {s['created']})",
         f"  dataset {s['dataset']['repo_id']} at {s['dataset']['root']}, {s['num_frames']} frames, "
         f"fingerprint {s['dataset']['fingerprint'][:23]}",
         f"  encoder {e['name']} {e['model_class']} from {e['checkpoint']} ({e['source']}), {e['num_parameters']:,} "

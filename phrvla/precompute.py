@@ -1,8 +1,8 @@
 """Stage one: run a frozen encoder once over every frame and write the target store.
 
-Three stages run concurrently, joined by bounded queues:
+Three stages run concurrently, joined by bounded queues (a DataLoader's and the writer's):
 
-    decode thread (lerobot/torchcodec)  ->  main loop (preprocess, encode, Δ)  ->  write thread (zarr)
+    decode workers (lerobot/torchcodec, preprocess)  ->  main loop (encode, Δ)  ->  write thread (zarr)
 
 Frames are batched across episode and camera boundaries so the encoder always sees full batches.
 An episode is marked complete only after every camera's rows of it are on disk, so a run killed
@@ -12,9 +12,8 @@ at any moment resumes by recomputing just the incomplete episodes.
 from __future__ import annotations
 
 import logging
-import queue
+import os
 import shutil
-import threading
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -52,14 +51,15 @@ class PrecomputeConfig:
     overwrite: bool = False  # replace a store made with another dataset, encoder or camera set
     layout: StoreLayout = field(default_factory=StoreLayout)
     piece_frames: int = 64  # frames per decode call
-    num_prefetch: int = 8  # decoded pieces queued ahead of the encoder
+    num_prefetch: int = 8  # decoded pieces queued ahead of the encoder, over all workers
+    num_decode_workers: int = field(default_factory=lambda: min(4, os.cpu_count() or 1))  # 0: decode in-process
     progress: bool = True  # tqdm progress bar
 
     def __post_init__(self):
         if self.batch_size <= 0:
             raise PhrvlaError(f"--batch-size must be positive, got {self.batch_size}")
-        if self.piece_frames <= 0 or self.num_prefetch <= 0:
-            raise PhrvlaError("piece_frames and num_prefetch must be positive")
+        if self.piece_frames <= 0 or self.num_prefetch <= 0 or self.num_decode_workers < 0:
+            raise PhrvlaError("piece_frames and num_prefetch must be positive, num_decode_workers at least 0")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             raise PhrvlaError(f"--device must be cpu or cuda, got '{self.device}'")
 
@@ -87,7 +87,11 @@ class PrecomputeReport:
 def _identity_mismatch(store: TargetStore, dataset: dict, cameras: list[str], layout: StoreLayout) -> str | None:
     a = store.attrs
     if a["dataset"]["fingerprint"] != dataset["fingerprint"]:
-        return f"dataset {a['dataset']['repo_id']} ({a['dataset']['fingerprint'][:19]}), this run reads {dataset['repo_id']} ({dataset['fingerprint'][:19]})"
+        old = a["dataset"]
+        return (
+            f"dataset {old['repo_id']} ({old['fingerprint'][:19]}), "
+            f"this run reads {dataset['repo_id']} ({dataset['fingerprint'][:19]})"
+        )
     if sorted(a["cameras"]) != sorted(cameras):
         return f"cameras {', '.join(a['cameras'])}, this run asks for {', '.join(cameras)}"
     if a["dtype"] != layout.dtype:
@@ -99,7 +103,10 @@ def _encoder_mismatch(store: TargetStore, info: dict) -> str | None:
     e = store.attrs["encoder"]
     for key in ("name", "weights_sha256", "image_size", "num_patches", "dim"):
         if e[key] != info[key]:
-            return f"encoder {e['name']} from {e['checkpoint']} ({key} {e[key]}), this run has {info['name']} from {info['checkpoint']} ({key} {info[key]})"
+            return (
+                f"encoder {e['name']} from {e['checkpoint']} ({key} {e[key]}), "
+                f"this run has {info['name']} from {info['checkpoint']} ({key} {info[key]})"
+            )
     return None
 
 
@@ -119,48 +126,34 @@ def _check_out_path(out: Path) -> None:
 
 
 # -- the three stages -----------------------------------------------------------------------------------------------
-@dataclass
-class _Piece:
-    """Decoded frames `start..start+len-1` of one episode and camera, or the error that stopped them."""
+class _Pieces(torch.utils.data.Dataset):
+    """Pieces of `piece_frames` frames of one episode and camera, decoded and preprocessed.
 
-    episode: Episode
-    camera: str
-    start: int
-    frames: torch.Tensor | None  # (T, 3, H, W) uint8
-    error: str | None = None
+    Read through a `DataLoader` in order, so decoding and preprocessing run in worker processes
+    ahead of the encoder (torchcodec holds the GIL, so threads would not overlap with it).
+    """
 
+    def __init__(self, src: LeRobotSource, episodes: list[Episode], cameras: list[str], piece_frames: int, preprocess):
+        self.src, self.preprocess = src, preprocess
+        self.jobs = [
+            (ep, cam, start, min(start + piece_frames, ep.length))
+            for ep in episodes
+            for cam in cameras
+            for start in range(0, ep.length, piece_frames)
+        ]
 
-_DONE = object()
+    def __len__(self) -> int:
+        return len(self.jobs)
 
-
-def _decode_worker(
-    src: LeRobotSource, episodes: list[Episode], cameras: list[str], cfg: PrecomputeConfig,
-    out: queue.Queue, stop: threading.Event,
-) -> None:  # fmt: skip
-    def put(item) -> bool:
-        while not stop.is_set():
-            try:
-                out.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    for ep in episodes:
-        for cam in cameras:
-            try:
-                for start in range(0, ep.length, cfg.piece_frames):
-                    frames = src.decode(ep, cam, start, min(start + cfg.piece_frames, ep.length))
-                    crash_point("decode")
-                    if not put(_Piece(ep, cam, start, frames)):
-                        return
-            except Exception as e:  # corrupt or truncated video: report this episode, go on with the rest
-                msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-                err = f"episode {ep.index}, camera {cam}, file {src.video_path(ep, cam)}: {type(e).__name__}: {msg}"
-                if not put(_Piece(ep, cam, 0, None, error=err)):
-                    return
-                break
-    put(_DONE)
+    def __getitem__(self, i: int) -> dict:
+        ep, cam, start, stop = self.jobs[i]
+        try:
+            frames = self.src.decode(ep, cam, start, stop)  # (T, 3, H, W) uint8
+        except Exception as e:  # corrupt or truncated video: report this episode, go on with the rest
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            err = f"episode {ep.index}, camera {cam}, file {self.src.video_path(ep, cam)}: {type(e).__name__}: {msg}"
+            return {"job": i, "pixels": None, "error": err}
+        return {"job": i, "pixels": self.preprocess(frames), "error": None}
 
 
 class _RowBuffer:
@@ -315,25 +308,31 @@ class _Pipeline:
     def run(self, episodes: list[Episode]) -> tuple[int, list[str]]:
         """Encodes `episodes`; returns (frames encoded, failure messages)."""
         self.num_todo = len(episodes)
-        q: queue.Queue = queue.Queue(maxsize=self.cfg.num_prefetch)
-        stop = threading.Event()
-        decoder = threading.Thread(
-            target=_decode_worker, args=(self.src, episodes, self.cameras, self.cfg, q, stop), daemon=True
-        )
         total = sum(e.length for e in episodes) * len(self.cameras)
         bar = tqdm(total=total, unit="frame", disable=not self.cfg.progress, dynamic_ncols=True, desc="precompute")
         pending: deque = deque()  # (key, preprocessed pixels)
         num_pending, encoded = 0, 0
-        decoder.start()
+        pieces = _Pieces(self.src, episodes, self.cameras, self.cfg.piece_frames, self.encoder.preprocessor())
+        workers = self.cfg.num_decode_workers
+        loader = torch.utils.data.DataLoader(
+            pieces,
+            batch_size=None,
+            num_workers=workers,
+            prefetch_factor=max(1, self.cfg.num_prefetch // workers) if workers else None,
+            pin_memory=self.encoder.device.type == "cuda",
+        )
+        stream = iter(loader)
         try:
-            while (piece := q.get()) is not _DONE:
-                if piece.error is not None:
-                    self._fail(piece.episode, piece.error)
+            for item in stream:
+                crash_point("decode")
+                ep, cam, _, _ = pieces.jobs[item["job"]]
+                if item["error"] is not None:
+                    self._fail(ep, item["error"])
                     continue
-                if piece.episode.index in self.failed:
+                if ep.index in self.failed:
                     continue
-                px = self.encoder.preprocess(piece.frames)
-                pending.append(((piece.episode, piece.camera), px))
+                px = item["pixels"]
+                pending.append(((ep, cam), px))
                 num_pending += len(px)
                 while num_pending >= self.cfg.batch_size:
                     self._run_batch(pending, self.cfg.batch_size, bar)
@@ -350,10 +349,9 @@ class _Pipeline:
             self._retire(block=False)
             bar.set_postfix(episodes=f"{self.num_done}/{self.num_todo}")
         finally:
-            stop.set()
+            del stream  # stops the decode workers
             bar.close()
             self.writer.shutdown(wait=True)
-            decoder.join(timeout=5)
         return encoded, [self.failed[k] for k in sorted(self.failed)]
 
     def _fail(self, ep: Episode, error: str) -> None:

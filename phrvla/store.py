@@ -49,23 +49,46 @@ class StoreLayout:
     Defaults were chosen by `python -m phrvla.bench layout` (see docs/performance.md).
     """
 
-    chunk_rows: int = 8  # frames per chunk of the patch arrays (the unit a reader decompresses)
+    chunk_rows: int | None = None  # frames per chunk of the patch arrays; None: `auto_chunk_rows`
     shard_rows: int = 256  # frames per shard file; every per-frame array shards rows identically
-    clevel: int = 1  # Blosc zstd level
+    clevel: int = 3  # Blosc zstd level
     dtype: str = "float16"  # storage dtype of the latents ("float16" or "float32")
 
     def __post_init__(self):
-        if self.chunk_rows <= 0 or self.shard_rows <= 0:
+        if (self.chunk_rows is not None and self.chunk_rows <= 0) or self.shard_rows <= 0:
             raise PhrvlaError(f"chunk_rows and shard_rows must be positive, got {self.chunk_rows}, {self.shard_rows}")
-        if self.shard_rows % self.chunk_rows:
+        if self.chunk_rows is not None and self.shard_rows % self.chunk_rows:
             raise PhrvlaError(f"shard_rows ({self.shard_rows}) must be a multiple of chunk_rows ({self.chunk_rows})")
         if self.dtype not in ("float16", "float32"):
             raise PhrvlaError(f"storage dtype must be float16 or float32, got '{self.dtype}'")
         if not 0 <= self.clevel <= 9:
             raise PhrvlaError(f"clevel must be in 0..9, got {self.clevel}")
 
+    def resolved(self, *, num_frames: int, row_bytes: int) -> StoreLayout:
+        """The concrete layout for an array of `num_frames` rows of `row_bytes` bytes each."""
+        chunk = self.chunk_rows or auto_chunk_rows(row_bytes, self.shard_rows)
+        shard = min(self.shard_rows, _round_up(num_frames, chunk))  # a small dataset gets one shard
+        return replace(self, chunk_rows=chunk, shard_rows=shard)
+
     def compressor(self) -> BloscCodec:
         return BloscCodec(cname="zstd", clevel=self.clevel, shuffle="shuffle", typesize=np.dtype(self.dtype).itemsize)
+
+
+CHUNK_TARGET_BYTES = 512 * 1024
+
+
+def auto_chunk_rows(row_bytes: int, shard_rows: int) -> int:
+    """Power-of-two rows per chunk making a chunk about `CHUNK_TARGET_BYTES` (at least 2, at most a shard).
+
+    Large rows (SigLIP-base: 196 x 768 float16 = 301 KB) get 2-row chunks, which read random
+    windows fastest; tiny rows get large chunks so per-chunk overhead does not dominate.
+    """
+    rows = 2
+    while rows * row_bytes < CHUNK_TARGET_BYTES and rows * 2 <= shard_rows:
+        rows *= 2
+    while shard_rows % rows:
+        rows //= 2
+    return max(rows, 1)
 
 
 def is_store(path: str | Path) -> bool:
@@ -115,8 +138,7 @@ class TargetStore:
             raise PhrvlaError(f"{path} already exists")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.parent / f".{path.name}.creating-{uuid.uuid4().hex[:8]}"
-        # a dataset smaller than one shard gets one shard of its own (rounded up to whole chunks)
-        layout = replace(layout, shard_rows=min(layout.shard_rows, _round_up(num_frames, layout.chunk_rows)))
+        layout = layout.resolved(num_frames=num_frames, row_bytes=num_patches * dim * np.dtype(layout.dtype).itemsize)
         row_shard = layout.shard_rows
         try:
             root = zarr.create_group(
@@ -204,9 +226,7 @@ class TargetStore:
         try:
             meta = self.root["meta"]
             lengths = {name: meta[name].shape for name in (*META_EPISODE_ARRAYS, "delta_valid")}
-            shapes = {
-                (cam, name): self.root[cam][name].shape for cam in a["cameras"] for name in ARRAYS
-            }
+            shapes = {(cam, name): self.root[cam][name].shape for cam in a["cameras"] for name in ARRAYS}
         except KeyError as e:
             raise PhrvlaError(f"{where} is incomplete: missing {e}; recreate it with --overwrite") from e
         num_eps = lengths["episode_index"][0]
@@ -252,7 +272,9 @@ class TargetStore:
 
     def array(self, camera: str, name: str) -> zarr.Array:
         if camera not in self.cameras:
-            raise PhrvlaError(f"camera '{camera}' is not in target store {self.path}; it has: {', '.join(self.cameras)}")
+            raise PhrvlaError(
+                f"camera '{camera}' is not in target store {self.path}; it has: {', '.join(self.cameras)}"
+            )
         return self.root[camera][name]
 
     # -- writing ------------------------------------------------------------------------------------------------------

@@ -101,7 +101,9 @@ class SyntheticSpec:
     video_files_size_in_mb: float | None = None  # small values put each episode in its own video file
 
 
-def square_position(spec: SyntheticSpec, camera_index: int, episode: int, t: int, hw: tuple[int, int]) -> tuple[int, int]:
+def square_position(
+    spec: SyntheticSpec, camera_index: int, episode: int, t: int, hw: tuple[int, int]
+) -> tuple[int, int]:
     """Top-left (row, col) of the moving square; a pure function so tests can locate it."""
     h, w = hw
     span_r, span_c = max(h - spec.square, 1), max(w - spec.square, 1)
@@ -141,9 +143,7 @@ def make_dataset(root: str | Path, *, repo_id: str = "phrvla/synthetic", spec: S
         ds.meta.update_chunk_settings(video_files_size_in_mb=spec.video_files_size_in_mb)
     for e, length in enumerate(spec.episode_lengths):
         for t in range(length):
-            frame = {
-                key: synthetic_frame(spec, ci, e, t, hw) for ci, (key, hw) in enumerate(spec.cameras.items())
-            }
+            frame = {key: synthetic_frame(spec, ci, e, t, hw) for ci, (key, hw) in enumerate(spec.cameras.items())}
             phase = np.float32(t / max(length - 1, 1))
             frame["observation.state"] = np.array([phase, e, 0, 1], np.float32)
             frame["action"] = np.array([1 - phase, phase, 0, 0], np.float32)

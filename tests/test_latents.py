@@ -102,3 +102,27 @@ def test_batch_size_does_not_change_the_store(tmp_path, dataset_root, siglip_dir
     for cam in (WRIST, FRONT):
         for name in ("patch", "mean", "delta_patch", "delta_mean"):
             np.testing.assert_allclose(a[cam][name][:], b[cam][name][:], rtol=1e-3, atol=1e-3)
+
+
+def test_decode_workers_give_the_same_store_as_in_process_decoding(tmp_path, siglip_dir):
+    """Many episodes in one video file, read by two forked workers: each must use its own decoder."""
+    from phrvla import tiny
+    from phrvla.precompute import PrecomputeConfig, run_precompute
+
+    spec = tiny.SyntheticSpec(episode_lengths=[9] * 12, cameras={WRIST: (48, 48)})
+    tiny.make_dataset(tmp_path / "data", repo_id="phrvla/many", spec=spec)
+    stores = {}
+    for workers in (0, 2):
+        cfg = PrecomputeConfig(
+            dataset="phrvla/many",
+            root=tmp_path / "data",
+            encoder_path=str(siglip_dir),
+            out=tmp_path / f"w{workers}.zarr",
+            num_decode_workers=workers,
+            piece_frames=4,
+            progress=False,
+        )
+        report = run_precompute(cfg)
+        assert report.failures == [] and report.episodes_done == 12
+        stores[workers] = zarr.open_group(cfg.out, mode="r")[WRIST]["patch"][:]
+    np.testing.assert_allclose(stores[2], stores[0], rtol=1e-3, atol=1e-3)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import logging
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -51,15 +52,20 @@ class EncoderInfo:
 class FrameEncoder(ABC):
     """A frozen vision encoder that maps single RGB frames to patch latents.
 
-    `preprocess` runs on the CPU in the pipeline's main loop; `encode` runs on `device`.
+    `preprocessor()` is a picklable function that runs on the CPU in decode workers; `encode`
+    runs on `device` in the main process.
     """
 
     info: EncoderInfo
     device: torch.device
 
     @abstractmethod
+    def preprocessor(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """A picklable function: uint8 frames (T, 3, H, W) -> model input with leading dim T."""
+
     def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
         """uint8 frames (T, 3, H, W) -> model input with leading dim T."""
+        return self.preprocessor()(frames)
 
     @abstractmethod
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
@@ -83,7 +89,9 @@ def resolve_checkpoint(path: str) -> tuple[Path, str, str | None]:
     p = Path(path).expanduser()
     if p.exists():
         if not p.is_dir():
-            raise PhrvlaError(f"encoder path {path} is a file; pass the checkpoint directory (the one with config.json)")
+            raise PhrvlaError(
+                f"encoder path {path} is a file; pass the checkpoint directory (the one with config.json)"
+            )
         return p.resolve(), "local", None
     if path.count("/") != 1 or path.startswith((".", "/", "~")):
         raise PhrvlaError(f"encoder path {path} does not exist; pass a checkpoint directory or a hub id like org/name")
@@ -107,7 +115,9 @@ def weights_sha256(directory: Path) -> str:
     """sha256 over the weight files of a checkpoint (safetensors preferred), in name order."""
     files = sorted(directory.glob("*.safetensors")) or sorted(directory.glob("*.bin"))
     if not files:
-        raise PhrvlaError(f"{directory} holds no weight files (*.safetensors); refusing to run an encoder without weights")
+        raise PhrvlaError(
+            f"{directory} holds no weight files (*.safetensors); refusing to run an encoder without weights"
+        )
     h = hashlib.sha256()
     for f in files:
         h.update(f.name.encode())
@@ -127,12 +137,13 @@ def load_frozen(model_cls, directory: Path, *, accepted_types: tuple[str, ...], 
         kind: human name used in messages, e.g. "SigLIP vision".
 
     Returns:
-        (model in eval mode with requires_grad False, its config, random_init flag).
+        (model in eval mode with requires_grad False, its config, random_init flag, weights sha256).
     """
     from transformers import AutoConfig
 
     if not (directory / "config.json").is_file():
         raise PhrvlaError(f"{directory} is not a Hugging Face model directory (no config.json)")
+    digest = weights_sha256(directory)
     try:
         config = AutoConfig.from_pretrained(directory)
     except Exception as e:
@@ -141,7 +152,10 @@ def load_frozen(model_cls, directory: Path, *, accepted_types: tuple[str, ...], 
         raise PhrvlaError(
             f"{directory} holds a '{config.model_type}' model, not a {kind} model ({' or '.join(accepted_types)})"
         )
-    model, loading = model_cls.from_pretrained(directory, output_loading_info=True)
+    try:
+        model, loading = model_cls.from_pretrained(directory, output_loading_info=True)
+    except Exception as e:
+        raise PhrvlaError(f"cannot load {kind} weights from {directory}: {type(e).__name__}: {e}") from e
     if loading["missing_keys"]:
         raise PhrvlaError(
             f"checkpoint {directory} lacks weights for {len(loading['missing_keys'])} parameters "
@@ -155,4 +169,15 @@ def load_frozen(model_cls, directory: Path, *, accepted_types: tuple[str, ...], 
             "its latents carry no pretrained meaning",
             directory,
         )
-    return model, config, random_init
+    return model, config, random_init, digest
+
+
+def load_processor(loader, directory: Path, **kwargs):
+    """Loads the checkpoint's own processor (`AutoImageProcessor` / `AutoVideoProcessor`)."""
+    try:
+        return loader.from_pretrained(directory, **kwargs)
+    except Exception as e:
+        raise PhrvlaError(
+            f"cannot load the preprocessing config of {directory} ({type(e).__name__}); the checkpoint must ship "
+            "its processor (preprocessor_config.json or video_preprocessor_config.json)"
+        ) from e

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
-from phrvla.encoders.base import EncoderInfo, FrameEncoder, load_frozen, resolve_checkpoint, weights_sha256
+from phrvla.encoders.base import EncoderInfo, FrameEncoder, load_frozen, load_processor, resolve_checkpoint
 from phrvla.encoders.registry import register_encoder
+
+
+def _preprocess(processor, frames: torch.Tensor) -> torch.Tensor:
+    # frames: (T, 3, H, W) uint8 -> (T, 3, S, S) float
+    return processor(images=list(frames), return_tensors="pt")["pixel_values"]
 
 
 @register_encoder("siglip", default_checkpoint="google/siglip-base-patch16-224")
@@ -16,10 +23,10 @@ class SiglipEncoder(FrameEncoder):
         from transformers import AutoImageProcessor, SiglipVisionModel
 
         directory, source, revision = resolve_checkpoint(checkpoint)
-        model, config, random_init = load_frozen(
+        model, config, random_init, digest = load_frozen(
             SiglipVisionModel, directory, accepted_types=("siglip", "siglip_vision_model"), kind="SigLIP vision"
         )
-        self.processor = AutoImageProcessor.from_pretrained(directory, use_fast=True)
+        self.processor = load_processor(AutoImageProcessor, directory, use_fast=True)
         self.model = model.to(device)
         self.device = device
         vc = self.model.config  # SiglipVisionConfig
@@ -30,7 +37,7 @@ class SiglipEncoder(FrameEncoder):
             source=source,
             resolved_path=str(directory),
             revision=revision,
-            weights_sha256=weights_sha256(directory),
+            weights_sha256=digest,
             random_init=random_init,
             model_class=type(self.model).__name__,
             preprocessing=type(self.processor).__name__,
@@ -42,9 +49,8 @@ class SiglipEncoder(FrameEncoder):
             frame_latent="last_hidden_state of the frame alone, patch tokens in row-major grid order",
         )
 
-    def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
-        # frames: (T, 3, H, W) uint8 -> (T, 3, S, S) float
-        return self.processor(images=list(frames), return_tensors="pt")["pixel_values"]
+    def preprocessor(self):
+        return functools.partial(_preprocess, self.processor)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         return self.model(pixel_values=pixels).last_hidden_state  # (B, P, D)

@@ -8,10 +8,17 @@ tubelet (images included). A frame's latent thus depends on that frame only, lik
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
-from phrvla.encoders.base import EncoderInfo, FrameEncoder, load_frozen, resolve_checkpoint, weights_sha256
+from phrvla.encoders.base import EncoderInfo, FrameEncoder, load_frozen, load_processor, resolve_checkpoint
 from phrvla.encoders.registry import register_encoder
+
+
+def _preprocess(processor, frames: torch.Tensor) -> torch.Tensor:
+    # frames: (T, 3, H, W) uint8 -> (T, 1, 3, S, S): each frame a one-frame video
+    return processor(videos=[f[None] for f in frames], return_tensors="pt")["pixel_values_videos"]
 
 
 @register_encoder("vjepa2", default_checkpoint="facebook/vjepa2-vitl-fpc64-256")
@@ -22,8 +29,10 @@ class VJEPA2Encoder(FrameEncoder):
         from transformers import AutoVideoProcessor, VJEPA2Model
 
         directory, source, revision = resolve_checkpoint(checkpoint)
-        model, config, random_init = load_frozen(VJEPA2Model, directory, accepted_types=("vjepa2",), kind="V-JEPA 2")
-        self.processor = AutoVideoProcessor.from_pretrained(directory)
+        model, config, random_init, digest = load_frozen(
+            VJEPA2Model, directory, accepted_types=("vjepa2",), kind="V-JEPA 2"
+        )
+        self.processor = load_processor(AutoVideoProcessor, directory)
         self.model = model.to(device)
         self.device = device
         crop = config.crop_size
@@ -34,7 +43,7 @@ class VJEPA2Encoder(FrameEncoder):
             source=source,
             resolved_path=str(directory),
             revision=revision,
-            weights_sha256=weights_sha256(directory),
+            weights_sha256=digest,
             random_init=random_init,
             model_class=type(self.model).__name__,
             preprocessing=type(self.processor).__name__,
@@ -44,14 +53,14 @@ class VJEPA2Encoder(FrameEncoder):
             patch_grid=(grid, grid),
             dim=config.hidden_size,
             frame_latent=(
-                f"encoder last_hidden_state of the frame as a still clip (repeated over the {config.tubelet_size}-frame "
+                "encoder last_hidden_state of the frame as a still clip "
+                f"(repeated over the {config.tubelet_size}-frame "
                 "tubelet), predictor skipped, patch tokens in row-major grid order"
             ),
         )
 
-    def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
-        # frames: (T, 3, H, W) uint8 -> (T, 1, 3, S, S): each frame a one-frame video
-        return self.processor(videos=[f[None] for f in frames], return_tensors="pt")["pixel_values_videos"]
+    def preprocessor(self):
+        return functools.partial(_preprocess, self.processor)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         return self.model(pixel_values_videos=pixels, skip_predictor=True).last_hidden_state  # (B, P, D)

@@ -1,0 +1,21 @@
+"""`python -m phrvla.bench {precompute,layout} [options]`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m phrvla.bench")
+    sub = p.add_subparsers(dest="which", required=True)
+    from phrvla.bench import layout, precompute
+
+    precompute.add_arguments(sub.add_parser("precompute", help="stage-one throughput vs. bare encoder and decoder"))
+    layout.add_arguments(sub.add_parser("layout", help="chunk/shard/compression choices of the target store"))
+    args = p.parse_args(argv)
+    return {"precompute": precompute.run, "layout": layout.run}[args.which](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,178 @@
+"""Every bad input gets one line naming the problem, a non-zero exit, and leaves completed work intact."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+import zarr
+from conftest import REPO_ID, WRIST, copy_tree, precompute
+
+from phrvla import tiny
+
+
+def _tree_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(path)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if line.startswith("phrvla-precompute: error:")]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def _base(root, model, out, encoder="siglip"):
+    return ["--dataset", REPO_ID, "--root", root, "--encoder", encoder, "--encoder-path", model, "--out", out]
+
+
+def test_unknown_encoder(tmp_path, dataset_root, siglip_dir, capsys):
+    assert precompute(*_base(dataset_root, siglip_dir, tmp_path / "s.zarr", encoder="clip")) == 2
+    assert "unknown encoder 'clip'; choose one of: siglip, vjepa2" in _error_line(capsys)
+    assert not (tmp_path / "s.zarr").exists()
+
+
+@pytest.mark.parametrize("path", ["/nonexistent/siglip", "nobody/no-such-model"])
+def test_encoder_path_missing(tmp_path, dataset_root, path, capsys):
+    assert precompute(*_base(dataset_root, path, tmp_path / "s.zarr")) == 2
+    line = _error_line(capsys)
+    assert path in line and ("does not exist" in line or "neither a local directory nor reachable" in line)
+
+
+def test_encoder_path_not_a_vision_model(tmp_path, dataset_root, capsys):
+    from transformers import BertConfig, BertModel
+
+    cfg = BertConfig(hidden_size=16, num_hidden_layers=1, num_attention_heads=2, intermediate_size=32)
+    BertModel(cfg).save_pretrained(tmp_path / "bert")
+    assert precompute(*_base(dataset_root, tmp_path / "bert", tmp_path / "s.zarr")) == 2
+    assert "holds a 'bert' model, not a SigLIP vision model" in _error_line(capsys)
+
+
+def test_encoder_checkpoint_without_weights(tmp_path, dataset_root, siglip_dir, capsys):
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for f in siglip_dir.glob("*.json"):
+        shutil.copy(f, bare)
+    assert precompute(*_base(dataset_root, bare, tmp_path / "s.zarr")) == 2
+    assert "holds no weight files" in _error_line(capsys)
+
+
+def test_encoder_checkpoint_missing_some_weights_is_not_run_randomly(tmp_path, dataset_root, siglip_dir, capsys):
+    from safetensors.torch import load_file, save_file
+
+    partial = copy_tree(siglip_dir, tmp_path / "partial")
+    weights = load_file(partial / "model.safetensors")
+    dropped = sorted(k for k in weights if k.startswith("vision_model.encoder.layers.1."))
+    save_file({k: v for k, v in weights.items() if k not in dropped}, partial / "model.safetensors")
+    assert precompute(*_base(dataset_root, partial, tmp_path / "s.zarr")) == 2
+    assert "refusing to run with randomly initialised weights" in _error_line(capsys)
+
+
+def test_camera_not_in_dataset(tmp_path, dataset_root, siglip_dir, capsys):
+    args = _base(dataset_root, siglip_dir, tmp_path / "s.zarr") + ["--cameras", "observation.images.top"]
+    assert precompute(*args) == 2
+    line = _error_line(capsys)
+    assert "camera 'observation.images.top' is not in the dataset" in line and WRIST in line
+
+
+def test_dataset_root_missing(tmp_path, siglip_dir, capsys):
+    assert precompute(*_base(tmp_path / "nope", siglip_dir, tmp_path / "s.zarr")) == 2
+    assert "does not exist" in _error_line(capsys)
+
+
+def test_dataset_root_not_lerobot(tmp_path, siglip_dir, capsys):
+    (tmp_path / "plain").mkdir()
+    (tmp_path / "plain" / "x.txt").write_text("hi")
+    assert precompute(*_base(tmp_path / "plain", siglip_dir, tmp_path / "s.zarr")) == 2
+    assert "is not a LeRobot dataset (no meta/info.json)" in _error_line(capsys)
+
+
+def test_dataset_of_older_lerobot_version(tmp_path, dataset_root, siglip_dir, capsys):
+    old = copy_tree(dataset_root, tmp_path / "old")
+    info = json.loads((old / "meta" / "info.json").read_text())
+    info["codebase_version"] = "v2.1"
+    (old / "meta" / "info.json").write_text(json.dumps(info))
+    assert precompute(*_base(old, siglip_dir, tmp_path / "s.zarr")) == 2
+    assert "is a LeRobot v2.1 dataset, phrvla reads v3.0" in _error_line(capsys)
+
+
+def test_truncated_video_fails_only_its_episode(tmp_path, split_dataset_root, siglip_dir, capsys):
+    root = copy_tree(split_dataset_root, tmp_path / "split")
+    video = root / "videos" / WRIST / "chunk-000" / "file-002.mp4"  # episode 2 alone
+    good = video.read_bytes()
+    video.write_bytes(good[: len(good) // 3])
+    out = tmp_path / "s.zarr"
+    args = ["--dataset", "phrvla/split", "--root", root, "--encoder", "siglip", "--encoder-path", siglip_dir]
+    assert precompute(*args, "--out", out) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert f"failed: episode 2, camera {WRIST}, file {video}" in err
+    assert "1 episodes failed" in err
+    assert zarr.open_group(out, mode="r")["meta"]["complete"][:].tolist() == [True, True, False, True, True, True]
+    video.write_bytes(good)  # repaired: the re-run computes episode 2 only
+    assert precompute(*args, "--out", out) == 0
+    assert "1 episodes written, 5 already complete" in capsys.readouterr().out
+    assert zarr.open_group(out, mode="r")["meta"]["complete"][:].all()
+
+
+def test_output_is_an_existing_non_store_directory(tmp_path, dataset_root, siglip_dir, capsys):
+    out = tmp_path / "results"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    for extra in ([], ["--overwrite"]):
+        assert precompute(*_base(dataset_root, siglip_dir, out), *extra) == 2
+        assert "exists and is not a phrvla target store" in _error_line(capsys)
+    assert (out / "notes.txt").read_text() == "keep me" and len(list(out.iterdir())) == 1
+
+
+def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
+    tmp_path, dataset_root, split_dataset_root, siglip_store, siglip_dir, vjepa2_dir, capsys
+):
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    before = _tree_digest(store)
+    other_siglip = tiny.build_siglip(tmp_path / "other_siglip", seed=7)
+    cases = [
+        (_base(dataset_root, vjepa2_dir, store, encoder="vjepa2"), "encoder siglip"),
+        (_base(dataset_root, other_siglip, store), "weights_sha256"),
+        (_base(dataset_root, siglip_dir, store) + ["--cameras", WRIST], "cameras"),
+        (["--dataset", "phrvla/split", "--root", split_dataset_root, "--encoder", "siglip",
+          "--encoder-path", siglip_dir, "--out", store], "dataset"),
+    ]  # fmt: skip
+    for args, what in cases:
+        assert precompute(*args) == 2
+        line = _error_line(capsys)
+        assert "was made with" in line and what in line and "--overwrite" in line
+        assert _tree_digest(store) == before
+    assert precompute(*_base(dataset_root, siglip_dir, store), "--cameras", WRIST, "--overwrite") == 0
+    assert zarr.open_group(store, mode="r").attrs["cameras"] == [WRIST]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--batch-size", "0"], "--batch-size must be positive"),
+        (["--episodes", "1-x"], "is not a list like"),
+        (["--episodes", "0,7"], "names episodes [7] that the dataset lacks"),
+        (["--dtype", "int8"], "float16 or float32"),
+        (["--shard-rows", "10", "--chunk-rows", "4"], "multiple of chunk_rows"),
+    ],
+)
+def test_bad_options(tmp_path, dataset_root, siglip_dir, extra, message, capsys):
+    assert precompute(*_base(dataset_root, siglip_dir, tmp_path / "s.zarr"), *extra) == 2
+    assert message in _error_line(capsys)
+    assert not (tmp_path / "s.zarr").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message shown when no GPU is present")
+def test_cuda_requested_without_gpu(tmp_path, dataset_root, siglip_dir, capsys):
+    assert precompute(*_base(dataset_root, siglip_dir, tmp_path / "s.zarr"), "--device", "cuda") == 2
+    assert "no CUDA device is available" in _error_line(capsys)
