@@ -50,7 +50,7 @@ class PrecomputeConfig:
     device: str = "cpu"  # "cpu" or "cuda" (bf16 autocast)
     overwrite: bool = False  # replace a store made with another dataset, encoder or camera set
     layout: StoreLayout = field(default_factory=StoreLayout)
-    piece_frames: int = 64  # frames per decode call
+    piece_frames: int = 32  # frames per decode call (a small first piece starts the encoder sooner)
     num_prefetch: int = 8  # decoded pieces queued ahead of the encoder, over all workers
     num_decode_workers: int = field(default_factory=lambda: min(4, os.cpu_count() or 1))  # 0: decode in-process
     progress: bool = True  # tqdm progress bar

@@ -126,3 +126,19 @@ def test_decode_workers_give_the_same_store_as_in_process_decoding(tmp_path, sig
         assert report.failures == [] and report.episodes_done == 12
         stores[workers] = zarr.open_group(cfg.out, mode="r")[WRIST]["patch"][:]
     np.testing.assert_allclose(stores[2], stores[0], rtol=1e-3, atol=1e-3)
+
+
+def test_forked_workers_do_not_share_the_parents_open_videos(tmp_path):
+    """The parent has decoded (its decoders are open) before the DataLoader forks its workers."""
+    from phrvla import tiny
+    from phrvla.dataset import LeRobotSource
+    from phrvla.precompute import _Pieces
+
+    spec = tiny.SyntheticSpec(episode_lengths=[20] * 40, cameras={WRIST: (128, 128)})
+    tiny.make_dataset(tmp_path / "data", repo_id="phrvla/many", spec=spec)
+    src = LeRobotSource("phrvla/many", tmp_path / "data")
+    pieces = _Pieces(src, src.episodes, [WRIST], 10, preprocess=lambda frames: frames)
+    expected = [pieces[i]["pixels"] for i in range(len(pieces))]  # opens the decoders in the parent
+    loader = torch.utils.data.DataLoader(pieces, batch_size=None, num_workers=2)
+    got = [item["pixels"] for item in loader]
+    assert all(g is not None and torch.equal(g, e) for g, e in zip(got, expected, strict=True))

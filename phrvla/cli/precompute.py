@@ -29,7 +29,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=32, help="frames per encoder forward (default: 32)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (bf16 autocast on cuda)")
     p.add_argument("--dtype", default=d.dtype, help=f"storage dtype, float16 or float32 (default: {d.dtype})")
-    p.add_argument("--chunk-rows", type=int, default=d.chunk_rows, help="frames per chunk (default: about 512 KiB per chunk, at least 2 frames)")
+    p.add_argument(
+        "--chunk-rows",
+        type=int,
+        default=d.chunk_rows,
+        help="frames per chunk (default: about 512 KiB per chunk, at least 2 frames)",
+    )
     p.add_argument("--shard-rows", type=int, default=d.shard_rows, help=f"frames per shard (default: {d.shard_rows})")
     p.add_argument("--overwrite", action="store_true", help="replace a store made with another dataset/encoder/cameras")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

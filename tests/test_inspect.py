@@ -1,0 +1,112 @@
+"""`phrvla-inspect`: summaries of datasets and stores, and `--check` catching what is wrong."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import zarr
+from conftest import FRONT, LENGTHS, REPO_ID, WRIST, copy_tree, inspect
+
+
+def _json(capsys, *args) -> tuple[int, dict]:
+    rc = inspect(*args, "--json")
+    return rc, json.loads(capsys.readouterr().out)
+
+
+def test_dataset_summary(dataset_root, capsys):
+    rc, s = _json(capsys, dataset_root)
+    assert rc == 0 and s["kind"] == "dataset"
+    assert (s["episodes"], s["frames"], s["fps"]) == (3, sum(LENGTHS), 10)
+    assert s["episode_length"] == {"min": 5, "max": 12, "mean": round(sum(LENGTHS) / 3, 1)}
+    assert s["cameras"][WRIST] == {"height": 64, "width": 64, "stored_as": "video", "codec": "av1"}
+    assert s["cameras"][FRONT]["height"] == 48 and s["cameras"][FRONT]["width"] == 64
+    assert s["tasks"] == {"move the square (0)": 2, "move the square (1)": 1}
+    assert inspect(dataset_root) == 0
+    text = capsys.readouterr().out
+    assert "episodes 3, frames 24, fps 10" in text and "64x48 video av1" in text
+
+
+def test_store_summary(siglip_store, capsys):
+    rc, s = _json(capsys, siglip_store)
+    assert rc == 0 and s["kind"] == "store"
+    assert s["coverage"] == {"episodes_complete": 3, "episodes_total": 3, "frames_filled": 24, "frames_total": 24}
+    patch = s["cameras"][WRIST]["patch"]
+    assert patch["shape"] == [24, 16, 32] and patch["chunks"] == [4, 16, 32] and patch["shards"] == [8, 16, 32]
+    assert patch["bytes_raw"] == 24 * 16 * 32 * 2
+    on_disk = sum(f.stat().st_size for f in (siglip_store / WRIST / "patch").rglob("*") if f.is_file())
+    assert patch["bytes_on_disk"] == on_disk
+    assert patch["compression_ratio"] == round(patch["bytes_raw"] / on_disk, 3)
+    assert s["encoder"]["random_init"] is True and s["dtype"] == "float16"
+    assert inspect(siglip_store) == 0
+    assert "WARNING: randomly initialised encoder" in capsys.readouterr().out
+
+
+def test_check_accepts_a_good_store(siglip_store, capsys):
+    rc, s = _json(capsys, siglip_store, "--check")
+    assert rc == 0 and s["check"] == {"ok": True, "problems": []}
+
+
+def _tampered(tmp_path, siglip_store, edit) -> str:
+    store = copy_tree(siglip_store, tmp_path / "bad.zarr")
+    edit(zarr.open_group(store, mode="r+"))
+    return store
+
+
+def test_check_finds_a_wrong_delta(tmp_path, siglip_store, capsys):
+    def edit(g):
+        d = g[WRIST]["delta_patch"][:]
+        d[9, 3, 5] += 0.5
+        g[WRIST]["delta_patch"][:] = d
+
+    rc, s = _json(capsys, _tampered(tmp_path, siglip_store, edit), "--check")
+    assert rc == 1 and s["check"]["problems"] == [f"episode 1, camera {WRIST}: delta_patch is not s[t+1] - s[t]"]
+
+
+def test_check_finds_a_nonzero_delta_at_an_episode_end(tmp_path, siglip_store, capsys):
+    def edit(g):
+        d = g[FRONT]["delta_mean"][:]
+        d[LENGTHS[0] - 1, 0] = 1e-3
+        g[FRONT]["delta_mean"][:] = d
+
+    rc, s = _json(capsys, _tampered(tmp_path, siglip_store, edit), "--check")
+    assert rc == 1
+    assert f"episode 0, camera {FRONT}: delta_mean is not 0 on the episode's last frame" in s["check"]["problems"]
+
+
+def test_check_finds_nan_in_a_complete_episode_and_a_wrong_mean(tmp_path, siglip_store, capsys):
+    def edit(g):
+        p = g[WRIST]["patch"][:]
+        p[20, 0, 0] = np.nan
+        g[WRIST]["patch"][:] = p
+        m = g[FRONT]["mean"][:]
+        m[2] += 0.25
+        g[FRONT]["mean"][:] = m
+
+    rc, s = _json(capsys, _tampered(tmp_path, siglip_store, edit), "--check")
+    assert rc == 1
+    assert f"episode 2, camera {WRIST}: non-finite values in patch" in s["check"]["problems"]
+    assert f"episode 0, camera {FRONT}: mean is not patch averaged over patches" in s["check"]["problems"]
+
+
+def test_check_finds_a_wrong_mask_and_a_changed_dataset(tmp_path, siglip_store, dataset_root, capsys):
+    def edit(g):
+        g["meta"]["delta_valid"][LENGTHS[0] - 1] = True
+
+    store = _tampered(tmp_path, siglip_store, edit)
+    changed = copy_tree(dataset_root, tmp_path / "changed")
+    info = json.loads((changed / "meta" / "info.json").read_text())
+    info["robot_type"] = "another robot"
+    (changed / "meta" / "info.json").write_text(json.dumps(info))
+    rc, s = _json(capsys, store, "--check", "--root", changed, "--dataset", REPO_ID)
+    assert rc == 1
+    problems = s["check"]["problems"]
+    assert any(p.startswith("dataset fingerprint differs") for p in problems)
+    assert "meta/delta_valid does not mark exactly the last frame of every episode invalid" in problems
+
+
+def test_check_on_a_dataset_and_a_missing_path_are_errors(dataset_root, tmp_path, capsys):
+    assert inspect(dataset_root, "--check") == 2
+    assert "--check validates a target store" in capsys.readouterr().err
+    assert inspect(tmp_path / "nothing") == 2
+    assert "does not exist" in capsys.readouterr().err
