@@ -195,15 +195,22 @@ class _RowBuffer:
         self.parts = [rest] if self.num_rows else []
 
 
-def _segment_rows(latents: torch.Tensor, dtype: str) -> dict[str, np.ndarray]:
-    """Per-frame arrays of one episode and camera from its float32 latents s (T, P, D)."""
+def _segment_rows(latents: torch.Tensor, dtype: str) -> dict[str, np.ndarray] | None:
+    """Per-frame arrays of one episode and camera from its float32 latents s (T, P, D).
+
+    Returns None when a value does not fit the storage dtype (it would be stored as inf).
+    """
     mean = latents.mean(dim=1)  # (T, D), float32
     delta = torch.zeros_like(latents)  # (T, P, D); 0 at the episode's last frame
-    delta[:-1] = latents[1:] - latents[:-1]
+    torch.sub(latents[1:], latents[:-1], out=delta[:-1])
     delta_mean = torch.zeros_like(mean)  # (T, D)
-    delta_mean[:-1] = mean[1:] - mean[:-1]
+    torch.sub(mean[1:], mean[:-1], out=delta_mean[:-1])
+    store_dtype = getattr(torch, dtype)
     rows = {"patch": latents, "mean": mean, "delta_patch": delta, "delta_mean": delta_mean}
-    return {k: v.numpy().astype(dtype) for k, v in rows.items()}
+    rows = {k: v.to(store_dtype) for k, v in rows.items()}
+    if not all(bool(torch.isfinite(v).all()) for v in rows.values()):
+        return None
+    return {k: v.numpy() for k, v in rows.items()}
 
 
 class _Pipeline:
@@ -272,7 +279,7 @@ class _Pipeline:
         if sum(len(p) for p in parts) < ep.length:
             return
         rows = _segment_rows(torch.cat(self.segments.pop((ep.index, cam))), self.store.layout.dtype)
-        if not all(np.isfinite(v).all() for v in rows.values()):
+        if rows is None:
             raise PhrvlaError(
                 f"episode {ep.index}, camera {cam}: latents are not finite in {self.store.layout.dtype}; "
                 "re-run with --dtype float32 into a new --out"

@@ -23,9 +23,7 @@ LENGTHS = [7, 12, 5]  # ragged on purpose
 @pytest.fixture(scope="session")
 def dataset_root(tmp_path_factory) -> Path:
     """3 episodes (7, 12, 5 frames), two cameras of different sizes, AV1 videos."""
-    root = tmp_path_factory.mktemp("data") / "fixture"
-    tiny.make_dataset(root, repo_id=REPO_ID, spec=tiny.SyntheticSpec(episode_lengths=LENGTHS))
-    return root
+    return make_fixture_dataset(tmp_path_factory.mktemp("data") / "fixture")
 
 
 @pytest.fixture(scope="session")
@@ -63,13 +61,21 @@ def inspect(*args: str) -> int:
     return run_cli("phrvla-inspect", inspect_cli.main, list(map(str, args)))
 
 
-@pytest.fixture(scope="session")
-def siglip_store(tmp_path_factory, dataset_root, siglip_dir) -> Path:
-    """A complete store of the fixture dataset, both cameras, tiny SigLIP, batches crossing episodes."""
-    out = tmp_path_factory.mktemp("stores") / "siglip.zarr"
+def make_fixture_dataset(root: Path) -> Path:
+    tiny.make_dataset(root, repo_id=REPO_ID, spec=tiny.SyntheticSpec(episode_lengths=LENGTHS))
+    return root
+
+
+def make_fixture_store(out: Path, dataset_root: Path, siglip_dir: Path) -> Path:
+    """The fixture store (also the golden store): both cameras, tiny SigLIP, batches crossing episodes."""
     rc = precompute(
         "--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir,
         "--out", out, "--batch-size", 5, "--chunk-rows", 4, "--shard-rows", 8,
     )  # fmt: skip
     assert rc == 0
     return out
+
+
+@pytest.fixture(scope="session")
+def siglip_store(tmp_path_factory, dataset_root, siglip_dir) -> Path:
+    return make_fixture_store(tmp_path_factory.mktemp("stores") / "siglip.zarr", dataset_root, siglip_dir)

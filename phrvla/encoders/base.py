@@ -127,20 +127,39 @@ def weights_sha256(directory: Path) -> str:
     return "sha256:" + h.hexdigest()
 
 
-def load_frozen(model_cls, directory: Path, *, accepted_types: tuple[str, ...], kind: str):
+@dataclass
+class Frozen:
+    """A loaded frozen model and where its weights came from."""
+
+    model: torch.nn.Module  # eval mode, requires_grad False
+    config: object  # the checkpoint's transformers config
+    directory: Path
+    provenance: dict  # EncoderInfo's checkpoint, source, resolved_path, revision, weights_sha256, random_init
+
+    def describe(self, *, name: str, processor, **geometry) -> EncoderInfo:
+        """The EncoderInfo of this model; `geometry` gives image_size, patch_size, patch_grid, dim, frame_latent."""
+        return EncoderInfo(
+            name=name,
+            **self.provenance,
+            model_class=type(self.model).__name__,
+            preprocessing=type(processor).__name__,
+            num_parameters=sum(p.numel() for p in self.model.parameters()),
+            **geometry,
+        )
+
+
+def load_frozen(model_cls, checkpoint: str, *, accepted_types: tuple[str, ...], kind: str) -> Frozen:
     """Loads a transformers model and refuses checkpoints that are the wrong kind or lack weights.
 
     Args:
         model_cls: transformers model class, e.g. `SiglipVisionModel`.
-        directory: checkpoint directory.
+        checkpoint: hub id or checkpoint directory (`--encoder-path`).
         accepted_types: `config.model_type` values that hold this encoder.
         kind: human name used in messages, e.g. "SigLIP vision".
-
-    Returns:
-        (model in eval mode with requires_grad False, its config, random_init flag, weights sha256).
     """
     from transformers import AutoConfig
 
+    directory, source, revision = resolve_checkpoint(checkpoint)
     if not (directory / "config.json").is_file():
         raise PhrvlaError(f"{directory} is not a Hugging Face model directory (no config.json)")
     digest = weights_sha256(directory)
@@ -169,7 +188,15 @@ def load_frozen(model_cls, directory: Path, *, accepted_types: tuple[str, ...], 
             "its latents carry no pretrained meaning",
             directory,
         )
-    return model, config, random_init, digest
+    provenance = {
+        "checkpoint": checkpoint,
+        "source": source,
+        "resolved_path": str(directory),
+        "revision": revision,
+        "weights_sha256": digest,
+        "random_init": random_init,
+    }
+    return Frozen(model=model, config=config, directory=directory, provenance=provenance)
 
 
 def load_processor(loader, directory: Path, **kwargs):

@@ -6,7 +6,7 @@ import functools
 
 import torch
 
-from phrvla.encoders.base import EncoderInfo, FrameEncoder, load_frozen, load_processor, resolve_checkpoint
+from phrvla.encoders.base import FrameEncoder, load_frozen, load_processor
 from phrvla.encoders.registry import register_encoder
 
 
@@ -22,26 +22,17 @@ class SiglipEncoder(FrameEncoder):
     def __init__(self, checkpoint: str, device: torch.device):
         from transformers import AutoImageProcessor, SiglipVisionModel
 
-        directory, source, revision = resolve_checkpoint(checkpoint)
-        model, config, random_init, digest = load_frozen(
-            SiglipVisionModel, directory, accepted_types=("siglip", "siglip_vision_model"), kind="SigLIP vision"
+        frozen = load_frozen(
+            SiglipVisionModel, checkpoint, accepted_types=("siglip", "siglip_vision_model"), kind="SigLIP vision"
         )
-        self.processor = load_processor(AutoImageProcessor, directory, use_fast=True)
-        self.model = model.to(device)
+        self.processor = load_processor(AutoImageProcessor, frozen.directory, use_fast=True)
+        self.model = frozen.model.to(device)
         self.device = device
         vc = self.model.config  # SiglipVisionConfig
         grid = vc.image_size // vc.patch_size
-        self.info = EncoderInfo(
+        self.info = frozen.describe(
             name="siglip",
-            checkpoint=checkpoint,
-            source=source,
-            resolved_path=str(directory),
-            revision=revision,
-            weights_sha256=digest,
-            random_init=random_init,
-            model_class=type(self.model).__name__,
-            preprocessing=type(self.processor).__name__,
-            num_parameters=sum(p.numel() for p in self.model.parameters()),
+            processor=self.processor,
             image_size=(vc.image_size, vc.image_size),
             patch_size=vc.patch_size,
             patch_grid=(grid, grid),

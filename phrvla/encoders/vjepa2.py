@@ -12,7 +12,7 @@ import functools
 
 import torch
 
-from phrvla.encoders.base import EncoderInfo, FrameEncoder, load_frozen, load_processor, resolve_checkpoint
+from phrvla.encoders.base import FrameEncoder, load_frozen, load_processor
 from phrvla.encoders.registry import register_encoder
 
 
@@ -28,26 +28,16 @@ class VJEPA2Encoder(FrameEncoder):
     def __init__(self, checkpoint: str, device: torch.device):
         from transformers import AutoVideoProcessor, VJEPA2Model
 
-        directory, source, revision = resolve_checkpoint(checkpoint)
-        model, config, random_init, digest = load_frozen(
-            VJEPA2Model, directory, accepted_types=("vjepa2",), kind="V-JEPA 2"
-        )
-        self.processor = load_processor(AutoVideoProcessor, directory)
-        self.model = model.to(device)
+        frozen = load_frozen(VJEPA2Model, checkpoint, accepted_types=("vjepa2",), kind="V-JEPA 2")
+        self.processor = load_processor(AutoVideoProcessor, frozen.directory)
+        self.model = frozen.model.to(device)
         self.device = device
+        config = frozen.config
         crop = config.crop_size
         grid = crop // config.patch_size
-        self.info = EncoderInfo(
+        self.info = frozen.describe(
             name="vjepa2",
-            checkpoint=checkpoint,
-            source=source,
-            resolved_path=str(directory),
-            revision=revision,
-            weights_sha256=digest,
-            random_init=random_init,
-            model_class=type(self.model).__name__,
-            preprocessing=type(self.processor).__name__,
-            num_parameters=sum(p.numel() for p in self.model.parameters()),
+            processor=self.processor,
             image_size=(crop, crop),
             patch_size=config.patch_size,
             patch_grid=(grid, grid),
