@@ -53,6 +53,7 @@ class PrecomputeConfig:
     piece_frames: int = 32  # frames per decode call (a small first piece starts the encoder sooner)
     num_prefetch: int = 8  # decoded pieces queued ahead of the encoder, over all workers
     num_decode_workers: int = field(default_factory=lambda: min(4, os.cpu_count() or 1))  # 0: decode in-process
+    num_threads: int | None = None  # torch intra-op threads of the encoder on CPU; None: torch's default
     progress: bool = True  # tqdm progress bar
 
     def __post_init__(self):
@@ -60,6 +61,8 @@ class PrecomputeConfig:
             raise PhrvlaError(f"--batch-size must be positive, got {self.batch_size}")
         if self.piece_frames <= 0 or self.num_prefetch <= 0 or self.num_decode_workers < 0:
             raise PhrvlaError("piece_frames and num_prefetch must be positive, num_decode_workers at least 0")
+        if self.num_threads is not None and self.num_threads <= 0:
+            raise PhrvlaError(f"--threads must be positive, got {self.num_threads}")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             raise PhrvlaError(f"--device must be cpu or cuda, got '{self.device}'")
 
@@ -429,8 +432,14 @@ def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None
         if skipped:
             log.info("resuming %s: %d of %d selected episodes are already complete", out, skipped, len(episodes))
         pipeline = _Pipeline(src, encoder, store, cfg)
+        threads = torch.get_num_threads()
+        if cfg.num_threads is not None:
+            torch.set_num_threads(cfg.num_threads)
         t1 = time.perf_counter()
-        encoded, failures = pipeline.run(todo)
+        try:
+            encoded, failures = pipeline.run(todo)
+        finally:
+            torch.set_num_threads(threads)
         pipeline_seconds = time.perf_counter() - t1
     finally:
         src.close()

@@ -33,6 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resolution", type=int, default=128, help="camera frames are RES x RES (default 128)")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--threads", type=int, help="torch threads for the encoder in both measurements (default: torch's)")
     p.add_argument("--rounds", type=int, default=3, help="interleaved repetitions (medians are reported)")
     p.add_argument("--work", type=Path, help="scratch directory (default: a temporary one)")
 
@@ -43,6 +44,8 @@ def run(args: argparse.Namespace) -> int:
     from phrvla.precompute import PrecomputeConfig, run_precompute
 
     num_frames = args.frames or DEFAULT_FRAMES[args.size]
+    if args.threads:
+        torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory(dir=args.work) as tmp:
         tmp = Path(tmp)
         length = 50
@@ -107,12 +110,13 @@ def run(args: argparse.Namespace) -> int:
         "ratio": round(pipeline_fps / (num_frames / encode_s), 3),
         "vs_decode": round(pipeline_fps / (num_frames / decode_s), 3),
         "rounds": args.rounds,
+        "threads": torch.get_num_threads(),
         "bytes_per_frame": round(store_bytes / num_frames),
     }
     print(
         f"{args.size} SigLIP ({encoder.info.num_parameters:,} params, random weights) on {args.device}, "
         f"{num_frames} frames {args.resolution}x{args.resolution}, batch {args.batch_size}, "
-        f"median of {args.rounds} interleaved rounds\n"
+        f"{torch.get_num_threads()} torch threads, median of {args.rounds} interleaved rounds\n"
         f"  decode   {result['decode_fps']:10.1f} frames/s\n"
         f"  encoder  {result['encoder_fps']:10.2f} frames/s\n"
         f"  pipeline {result['pipeline_fps']:10.2f} frames/s   ratio {result['ratio']}   vs decode "

@@ -28,6 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="target store directory, e.g. stores/NAME.zarr")
     p.add_argument("--batch-size", type=int, default=32, help="frames per encoder forward (default: 32)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (bf16 autocast on cuda)")
+    p.add_argument("--workers", type=int, help="decode worker processes (default: min(4, cores); 0: in-process)")
+    p.add_argument("--threads", type=int, help="torch threads of the encoder on CPU (default: torch's; tiny: 1)")
     p.add_argument("--dtype", default=d.dtype, help=f"storage dtype, float16 or float32 (default: {d.dtype})")
     p.add_argument(
         "--chunk-rows",
@@ -59,6 +61,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         overwrite=args.overwrite,
         layout=StoreLayout(chunk_rows=args.chunk_rows, shard_rows=args.shard_rows, dtype=args.dtype),
         progress=not args.no_progress,
+        num_threads=args.threads,
+        **({"num_decode_workers": args.workers} if args.workers is not None else {}),
     )
     report = run_precompute(cfg)
     print(
