@@ -38,7 +38,8 @@ format: $(STAMP)
 
 bench: sysdeps $(STAMP)
 	$(PY) -m phrvla.bench precompute --size tiny
-	$(PY) -m phrvla.bench precompute --size base
+	$(PY) -m phrvla.bench precompute --size base --rounds 2
+	$(PY) -m phrvla.bench layout
 
 clean-demo:
 	rm -rf outputs/demo stores/demo-*.zarr

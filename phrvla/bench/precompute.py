@@ -24,12 +24,16 @@ SIZES = {  # SigLIP architectures; weights are random (timing only)
     "tiny": {"image_size": 32, "patch_size": 8, "hidden_size": 32, "num_layers": 2, "num_heads": 2},
     "base": {"image_size": 224, "patch_size": 16, "hidden_size": 768, "num_layers": 12, "num_heads": 12},
 }
-DEFAULT_FRAMES = {"tiny": 4000, "base": 256}
+DEFAULT_FRAMES = {"tiny": 4000, "base": 512}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", choices=sorted(SIZES), default="tiny", help="encoder architecture (random weights)")
-    p.add_argument("--frames", type=int, help="frames in the synthetic dataset (default: 4000 tiny, 256 base)")
+    p.add_argument(
+        "--frames",
+        type=int,
+        help="frames in the synthetic dataset (default: 4000 tiny; 512 base, two shards so writes overlap encoding)",
+    )
     p.add_argument("--resolution", type=int, default=128, help="camera frames are RES x RES (default 128)")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
