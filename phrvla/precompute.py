@@ -159,6 +159,23 @@ class _Pieces(torch.utils.data.Dataset):
         return {"job": i, "pixels": self.preprocess(frames), "error": None}
 
 
+def _guarded(stream):
+    """Turns the death of a decode worker (killed, out of memory, crashed decoder) into a clear error."""
+    while True:
+        try:
+            item = next(stream)
+        except StopIteration:
+            return
+        except RuntimeError as e:
+            if "DataLoader worker" not in str(e):
+                raise
+            raise PhrvlaError(
+                f"a decode worker died ({str(e).splitlines()[0]}); completed episodes are kept: re-run the same "
+                "command to resume (--workers 0 decodes in-process, with less memory)"
+            ) from e
+        yield item
+
+
 class _RowBuffer:
     """Buffers one camera's finished rows and hands whole shards to the write thread."""
 
@@ -331,7 +348,7 @@ class _Pipeline:
             prefetch_factor=max(1, self.cfg.num_prefetch // workers) if workers else None,
             pin_memory=self.encoder.device.type == "cuda",
         )
-        stream = iter(loader)
+        stream = _guarded(iter(loader))
         try:
             for item in stream:
                 crash_point("decode")
@@ -359,6 +376,7 @@ class _Pipeline:
             self._retire(block=False)
             bar.set_postfix(episodes=f"{self.num_done}/{self.num_todo}")
         finally:
+            stream.close()
             del stream  # stops the decode workers
             bar.close()
             self.writer.shutdown(wait=True)

@@ -136,8 +136,12 @@ class TargetStore:
         path = Path(path)
         if path.exists():
             raise PhrvlaError(f"{path} already exists")
-        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.parent / f".{path.name}.creating-{uuid.uuid4().hex[:8]}"
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.mkdir()
+        except OSError as e:
+            raise PhrvlaError(f"cannot create the store at {path} ({e.strerror}); choose a writable --out") from e
         layout = layout.resolved(num_frames=num_frames, row_bytes=num_patches * dim * np.dtype(layout.dtype).itemsize)
         row_shard = layout.shard_rows
         try:

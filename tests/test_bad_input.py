@@ -176,3 +176,31 @@ def test_bad_options(tmp_path, dataset_root, siglip_dir, extra, message, capsys)
 def test_cuda_requested_without_gpu(tmp_path, dataset_root, siglip_dir, capsys):
     assert precompute(*_base(dataset_root, siglip_dir, tmp_path / "s.zarr"), "--device", "cuda") == 2
     assert "no CUDA device is available" in _error_line(capsys)
+
+
+def test_output_location_not_writable(dataset_root, siglip_dir, capsys):
+    assert precompute(*_base(dataset_root, siglip_dir, "/proc/phrvla-test/s.zarr")) == 2
+    assert "cannot create the store at /proc/phrvla-test/s.zarr" in _error_line(capsys)
+
+
+def test_a_decode_worker_that_dies_gives_a_clear_error(tmp_path, dataset_root, siglip_dir, monkeypatch, capsys):
+    import os
+    import signal
+
+    from phrvla import precompute as pc
+
+    real = pc._Pieces.__getitem__
+
+    def dying(self, i):
+        if i == 2:
+            os.kill(os.getpid(), signal.SIGKILL)  # runs in the worker process: the worker dies
+        return real(self, i)
+
+    monkeypatch.setattr(pc._Pieces, "__getitem__", dying)
+    out = tmp_path / "s.zarr"
+    args = _base(dataset_root, siglip_dir, out) + ["--workers", "1"]
+    assert precompute(*args) == 2
+    assert "a decode worker died" in _error_line(capsys)
+    monkeypatch.undo()
+    assert precompute(*_base(dataset_root, siglip_dir, out)) == 0  # and the run resumes
+    assert zarr.open_group(out, mode="r")["meta"]["complete"][:].all()
