@@ -152,3 +152,129 @@ def make_dataset(root: str | Path, *, repo_id: str = "phrvla/synthetic", spec: S
         ds.save_episode()
     ds.finalize()
     return ds
+
+
+SMOLVLM_SPECIAL_TOKENS = {
+    "fake_image_token": "<fake_token_around_image>",
+    "image_token": "<image>",
+    "global_image_token": "<global-img>",
+    "end_of_utterance_token": "<end_of_utterance>",
+}
+
+
+def build_smolvlm(
+    path: str | Path,
+    *,
+    hidden_size: int = 64,
+    num_layers: int = 4,
+    num_heads: int = 4,
+    num_kv_heads: int = 2,
+    vision_hidden_size: int = 32,
+    image_size: int = 64,
+    patch_size: int = 16,
+    scale_factor: int = 2,
+    seed: int = 0,
+) -> Path:
+    """Saves a random-weight SmolVLM (llama text model, SigLIP-like vision) with tokenizer and processor.
+
+    The tokenizer is a word-level one over a small vocabulary plus SmolVLM's image special tokens,
+    which SmolVLA's processor needs. `SmolVLAConfig(vlm_model_name=path, load_vlm_weights=False)`
+    builds a SmolVLA around it offline.
+    """
+    import torch
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import (
+        PreTrainedTokenizerFast,
+        SmolVLMConfig,
+        SmolVLMForConditionalGeneration,
+        SmolVLMImageProcessor,
+        SmolVLMProcessor,
+        SmolVLMVideoProcessor,
+    )
+
+    torch.manual_seed(seed)
+    path = Path(path)
+    words = "a the move pick place put open close push pull square cube red blue green to of on in and".split()
+    specials = ["<pad>", "<unk>", "<|im_start|>", "<row_1_col_1>", *SMOLVLM_SPECIAL_TOKENS.values()]
+    vocab = {tok: i for i, tok in enumerate(specials + words + [str(i) for i in range(10)] + list("(),.:"))}
+    backend = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
+    backend.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Whitespace(), pre_tokenizers.Digits(True)])
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=backend,
+        pad_token="<pad>",
+        unk_token="<unk>",
+        bos_token="<|im_start|>",
+        eos_token="<end_of_utterance>",
+        extra_special_tokens=SMOLVLM_SPECIAL_TOKENS,
+    )
+    image_seq_len = (image_size // patch_size) ** 2 // scale_factor**2
+    config = SmolVLMConfig(
+        text_config={
+            "model_type": "llama",
+            "hidden_size": hidden_size,
+            "intermediate_size": 2 * hidden_size,
+            "num_hidden_layers": num_layers,
+            "num_attention_heads": num_heads,
+            "num_key_value_heads": num_kv_heads,
+            "head_dim": hidden_size // num_heads,
+            "vocab_size": len(vocab),
+            "max_position_embeddings": 512,
+        },
+        vision_config={
+            "hidden_size": vision_hidden_size,
+            "intermediate_size": 2 * vision_hidden_size,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 2,
+            "image_size": image_size,
+            "patch_size": patch_size,
+        },
+        scale_factor=scale_factor,
+        image_token_id=vocab["<image>"],
+        vocab_size=len(vocab),
+        pad_token_id=vocab["<pad>"],
+    )
+    setattr(config, RANDOM_INIT_FLAG, True)
+    SmolVLMForConditionalGeneration(config).save_pretrained(path)
+    image_processor = SmolVLMImageProcessor(
+        do_resize=True,
+        size={"longest_edge": image_size},
+        do_image_splitting=False,
+        max_image_size={"longest_edge": image_size},
+    )
+    processor = SmolVLMProcessor(
+        image_processor=image_processor,
+        tokenizer=tokenizer,
+        video_processor=SmolVLMVideoProcessor(),
+        image_seq_len=image_seq_len,
+    )
+    processor.save_pretrained(path)
+    return path
+
+
+def smolvla_kwargs(
+    vlm_path: str | Path,
+    *,
+    image_size: int = 64,
+    chunk_size: int = 10,
+    state_dim: int = 4,
+    action_dim: int = 4,
+    cameras: tuple[str, ...] = ("observation.images.wrist",),
+) -> dict:
+    """Keyword arguments of a debug-sized SmolVLA config (features included) around `build_smolvlm`'s VLM."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    inputs = {cam: PolicyFeature(type=FeatureType.VISUAL, shape=(3, image_size, image_size)) for cam in cameras}
+    inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))
+    return {
+        "vlm_model_name": str(vlm_path),
+        "load_vlm_weights": False,
+        "num_vlm_layers": 2,
+        "chunk_size": chunk_size,
+        "n_action_steps": chunk_size,
+        "resize_imgs_with_padding": (image_size, image_size),
+        "max_state_dim": 8,
+        "max_action_dim": 8,
+        "device": "cpu",
+        "input_features": inputs,
+        "output_features": {"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))},
+    }

@@ -1,0 +1,64 @@
+"""`PHRVLAConfig`: SmolVLA's config plus the fields of the PHR future-latent supervision."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+
+GRANULARITIES = ("patch", "mean")
+TARGET_TYPES = ("dynamics", "absolute")
+
+
+@PreTrainedConfig.register_subclass("phrvla")
+@dataclass
+class PHRVLAConfig(SmolVLAConfig):
+    """SmolVLA trained with L = L_VLA + lambda_align * MSE(g(z_t), y) (the paper's reference by default).
+
+    The target y has shape (H, N, D): H = `target_horizon` supervised future steps, N tokens per step
+    (P patches per camera for "patch", 1 per camera for "mean", cameras concatenated for multicam),
+    D = the encoder's latent width.
+    """
+
+    target_cameras: tuple[str, ...] = ("observation.images.wrist",)  # store cameras; several = multicam
+    target_granularity: str = "patch"  # "patch" (P tokens per camera) or "mean" (1 token per camera)
+    target_type: str = "dynamics"  # "dynamics": s[t+k*S] - s[t+(k-1)*S]; "absolute": s[t+k*S]
+    lambda_align: float = 0.02  # weight of the alignment MSE; 0 trains plain SmolVLA
+    target_horizon: int = 5  # H: supervised future steps, k = 1..H
+    target_stride: int = 1  # S: frames between supervised steps; H * S <= chunk_size
+    target_num_patches: int = 196  # P of the target store's encoder (1 is used for "mean")
+    target_dim: int = 768  # D of the target store's encoder
+    head_width: int = 128  # width of the future head's query tokens and attention
+    head_num_heads: int = 4  # attention heads of the future head
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.target_granularity not in GRANULARITIES:
+            raise ValueError(f"target_granularity must be one of {GRANULARITIES}, got {self.target_granularity!r}")
+        if self.target_type not in TARGET_TYPES:
+            raise ValueError(f"target_type must be one of {TARGET_TYPES}, got {self.target_type!r}")
+        if not self.target_cameras:
+            raise ValueError("target_cameras must name at least one camera of the target store")
+        if self.lambda_align < 0:
+            raise ValueError(f"lambda_align must be >= 0, got {self.lambda_align}")
+        if self.target_horizon <= 0 or self.target_stride <= 0:
+            raise ValueError("target_horizon and target_stride must be positive")
+        if self.target_horizon * self.target_stride > self.chunk_size:
+            raise ValueError(
+                f"horizon x stride = {self.target_horizon * self.target_stride} frames is longer than the action "
+                f"chunk ({self.chunk_size}); lower --horizon or --stride"
+            )
+        if self.head_width % self.head_num_heads:
+            raise ValueError(f"head_width ({self.head_width}) must be a multiple of head_num_heads")
+
+    @property
+    def target_tokens(self) -> int:
+        """N: target tokens per supervised step."""
+        per_camera = self.target_num_patches if self.target_granularity == "patch" else 1
+        return per_camera * len(self.target_cameras)
+
+    @property
+    def target_offsets(self) -> list[int]:
+        """Frame offsets of the supervised steps: S, 2S, ..., HS."""
+        return [k * self.target_stride for k in range(1, self.target_horizon + 1)]

@@ -1,0 +1,28 @@
+"""Export: a trained PHR-VLA policy becomes a plain SmolVLA checkpoint (no head, config type smolvla)."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from pathlib import Path
+
+from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+from phrvla.policy.modeling_phrvla import PHRVLAPolicy
+
+
+def to_smolvla(policy: PHRVLAPolicy) -> SmolVLAPolicy:
+    """The same network without the future head, as lerobot's own `SmolVLAPolicy`."""
+    cfg = policy.config
+    smol_cfg = SmolVLAConfig(**{f.name: getattr(cfg, f.name) for f in fields(SmolVLAConfig) if f.init})
+    plain = SmolVLAPolicy(smol_cfg)
+    state = {k: v for k, v in policy.state_dict().items() if not k.startswith("future_head.")}
+    plain.load_state_dict(state, strict=True)
+    return plain.to(next(policy.parameters()).device)
+
+
+def export_smolvla(policy: PHRVLAPolicy, out_dir: str | Path) -> Path:
+    """Writes `out_dir` as lerobot writes a SmolVLA checkpoint (config.json + model.safetensors)."""
+    out_dir = Path(out_dir)
+    to_smolvla(policy).save_pretrained(out_dir)
+    return out_dir

@@ -1,0 +1,76 @@
+"""`PHRVLAPolicy`: SmolVLA whose action-token latents also feed a training-only future head.
+
+z_t is the input of SmolVLA's `action_out_proj` in the training forward pass, (B, chunk, E),
+captured with a forward pre-hook (no copy of lerobot's modeling code). The loss is
+L = L_VLA + lambda_align * masked MSE(g(z_t), y); with lambda_align = 0 there is no head and the
+policy is plain SmolVLA.
+"""
+
+from __future__ import annotations
+
+import torch
+from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+from phrvla.policy.configuration_phrvla import PHRVLAConfig
+from phrvla.policy.future_head import FutureHead, masked_mse
+
+TARGET = "phr.target"  # (B, H, N, D) float: the targets of the supervised future steps
+TARGET_MASK = "phr.target_mask"  # (B, H) bool: the step lies inside the sample's episode
+
+
+class PHRVLAPolicy(SmolVLAPolicy):
+    """SmolVLA plus the PHR future head (training only; `export.py` writes a plain SmolVLA)."""
+
+    config_class = PHRVLAConfig
+    name = "phrvla"
+
+    def __init__(self, config: PHRVLAConfig, **kwargs):
+        super().__init__(config, **kwargs)  # builds SmolVLA exactly as lerobot does (same RNG use)
+        self.future_head = None
+        if config.lambda_align > 0:
+            self.future_head = FutureHead(
+                in_dim=self.model.vlm_with_expert.expert_hidden_size,
+                horizon=config.target_horizon,
+                num_tokens=config.target_tokens,
+                out_dim=config.target_dim,
+                width=config.head_width,
+                num_heads=config.head_num_heads,
+            )
+
+    def forward(
+        self, batch: dict[str, torch.Tensor], noise=None, time=None, reduction: str = "mean"
+    ) -> tuple[torch.Tensor, dict]:
+        """Training loss; keeps lerobot's contract: returns (loss, loss_dict of floats).
+
+        `noise` and `time` are passed to SmolVLA's flow matching, so tests can fix them.
+        """
+        if self.future_head is None:
+            loss, info = super().forward(batch, noise=noise, time=time, reduction=reduction)
+            info.update(loss_vla=info["loss"], loss_align=0.0)
+            return loss, info
+        if reduction != "mean":
+            raise ValueError("the PHR loss supports reduction='mean' only")
+        captured: list[torch.Tensor] = []
+        hook = self.model.action_out_proj.register_forward_pre_hook(lambda _m, args: captured.append(args[0]))
+        try:
+            loss_vla, info = super().forward(batch, noise=noise, time=time)
+        finally:
+            hook.remove()
+        z = captured[-1]  # (B, chunk, E), float32
+        pred = self.future_head(z)  # (B, H, N, D)
+        loss_align = masked_mse(pred, batch[TARGET], batch[TARGET_MASK])
+        loss = loss_vla + self.config.lambda_align * loss_align
+        info.update(loss=loss.item(), loss_vla=loss_vla.item(), loss_align=loss_align.item())
+        return loss, info
+
+    def predict_future(self, batch: dict[str, torch.Tensor], noise=None, time=None) -> torch.Tensor:
+        """The head's prediction (B, H, N, D) for a batch, as in training (for held-out checks)."""
+        if self.future_head is None:
+            raise ValueError("this policy has no future head (lambda_align = 0)")
+        captured: list[torch.Tensor] = []
+        hook = self.model.action_out_proj.register_forward_pre_hook(lambda _m, args: captured.append(args[0]))
+        try:
+            super().forward(batch, noise=noise, time=time)
+        finally:
+            hook.remove()
+        return self.future_head(captured[-1])
