@@ -1,0 +1,150 @@
+"""Stage two's reader: the PHR targets of a frame, read from a target store next to LeRobot samples.
+
+`TargetReader` turns a global frame index into (target (H, N, D), mask (H,)); `PHRDataset` wraps a
+`LeRobotDataset` and adds them to every sample under `phr.target` / `phr.target_mask`. The store is
+opened lazily in each DataLoader worker, and a sample reads one contiguous row window per camera
+(H rows for stride-1 dynamics), which is the access the store's small chunks are laid out for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from phrvla.errors import PhrvlaError
+from phrvla.policy.configuration_phrvla import GRANULARITIES, TARGET_TYPES
+from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
+from phrvla.store import TargetStore
+
+
+@dataclass(frozen=True)
+class TargetSpec:
+    """Which targets to supervise; mirrors the target fields of `PHRVLAConfig`."""
+
+    cameras: tuple[str, ...]  # store camera keys, concatenated along tokens when several
+    granularity: str = "patch"  # "patch" or "mean"
+    target_type: str = "dynamics"  # "dynamics" or "absolute"
+    horizon: int = 5  # H
+    stride: int = 1  # S
+
+    def __post_init__(self):
+        if self.granularity not in GRANULARITIES:
+            raise PhrvlaError(f"--granularity must be one of {', '.join(GRANULARITIES)}, got '{self.granularity}'")
+        if self.target_type not in TARGET_TYPES:
+            raise PhrvlaError(f"--target must be one of {', '.join(TARGET_TYPES)}, got '{self.target_type}'")
+        if self.horizon <= 0 or self.stride <= 0:
+            raise PhrvlaError("--horizon and --stride must be positive")
+
+    @classmethod
+    def from_config(cls, config) -> TargetSpec:
+        return cls(
+            cameras=tuple(config.target_cameras),
+            granularity=config.target_granularity,
+            target_type=config.target_type,
+            horizon=config.target_horizon,
+            stride=config.target_stride,
+        )
+
+
+class TargetReader:
+    """Reads targets of single frames from a store; safe to pickle into DataLoader workers.
+
+    Args:
+        store_path: the target store.
+        spec: what to read.
+    """
+
+    def __init__(self, store_path: str | Path, spec: TargetSpec):
+        self.store_path, self.spec = Path(store_path), spec
+        store = TargetStore.open(self.store_path)  # validate now, in the parent, with clear errors
+        missing = [c for c in spec.cameras if c not in store.cameras]
+        if missing:
+            raise PhrvlaError(
+                f"camera '{missing[0]}' is not in target store {store_path}; it has: {', '.join(store.cameras)}"
+            )
+        self.num_tokens_per_camera = store.attrs["num_patches"] if spec.granularity == "patch" else 1
+        self.dim = int(store.attrs["dim"])
+        self.last_of_row = np.empty(store.num_frames, dtype=np.int64)  # (N,): last row of each row's episode
+        for e in store.episodes():
+            self.last_of_row[e.first : e.last + 1] = e.last
+        self._store: TargetStore | None = None
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_store": None}  # each worker opens its own
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(H, N, D) of one sample's target."""
+        return self.spec.horizon, self.num_tokens_per_camera * len(self.spec.cameras), self.dim
+
+    def bytes_per_sample(self, itemsize: int = 2) -> int:
+        """Bytes read from the store for one sample (stride-1 dynamics read H rows per camera)."""
+        h, n, d = self.shape
+        rows = h if (self.spec.target_type == "dynamics" and self.spec.stride == 1) else h + 1
+        return rows * n * d * itemsize
+
+    def __call__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Targets of global frame `index`: ((H, N, D) float32, (H,) bool mask of steps inside the episode)."""
+        if self._store is None:
+            self._store = TargetStore.open(self.store_path)
+        h, s = self.spec.horizon, self.spec.stride
+        last = int(self.last_of_row[index])
+        offsets = np.arange(1, h + 1) * s  # (H,): frame offsets of the supervised steps
+        mask = index + offsets <= last  # (H,)
+        parts = [self._camera(cam, index, last, offsets, mask) for cam in self.spec.cameras]
+        target = np.concatenate(parts, axis=1)  # (H, N, D)
+        return torch.from_numpy(target), torch.from_numpy(mask)
+
+    def _camera(self, cam: str, t: int, last: int, offsets: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        patch = self.spec.granularity == "patch"
+        h = len(offsets)
+        out = np.zeros((h, self.num_tokens_per_camera, self.dim), dtype=np.float32)  # (H, n, D); 0 where invalid
+        n_valid = int(mask.sum())
+        if n_valid == 0:
+            return out
+        if self.spec.target_type == "dynamics" and self.spec.stride == 1:
+            # y_k = s[t+k] - s[t+k-1] = delta[t+k-1]: rows t .. t+n_valid-1 of the stored deltas
+            arr = self._store.array(cam, "delta_patch" if patch else "delta_mean")
+            rows = arr[t : t + n_valid].astype(np.float32)
+        else:
+            # s at t, t+S, ..., t+HS (only those inside the episode), read as one window and subsampled
+            arr = self._store.array(cam, "patch" if patch else "mean")
+            stop = t + int(offsets[n_valid - 1]) + 1
+            window = arr[t:stop].astype(np.float32)[:: self.spec.stride]  # (n_valid + 1, ...)
+            rows = window[1:] - window[:-1] if self.spec.target_type == "dynamics" else window[1:]
+        out[:n_valid] = rows.reshape(n_valid, self.num_tokens_per_camera, self.dim)
+        return out
+
+
+class PHRDataset(torch.utils.data.Dataset):
+    """A `LeRobotDataset` whose samples also carry their PHR targets, joined by global frame index.
+
+    Args:
+        lerobot_dataset: samples (images, state, action chunk, task); its episodes must be complete
+            in the store.
+        reader: the target reader.
+    """
+
+    def __init__(self, lerobot_dataset, reader: TargetReader):
+        self.dataset, self.reader = lerobot_dataset, reader
+        store = TargetStore.open(reader.store_path)
+        complete = {e.index: ok for e, ok in zip(store.episodes(), store.complete(), strict=True)}
+        episodes = lerobot_dataset.episodes or list(complete)
+        missing = [e for e in episodes if not complete.get(e, False)]
+        if missing:
+            raise PhrvlaError(
+                f"episodes {missing[:5]} are not complete in target store {reader.store_path}; "
+                "finish phrvla-precompute first, or leave them out"
+            )
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int) -> dict:
+        item = self.dataset[i]
+        target, mask = self.reader(int(item["index"]))
+        item[TARGET], item[TARGET_MASK] = target, mask
+        return item

@@ -1,0 +1,94 @@
+"""Targets read for a frame equal the store's rows for that frame's horizon, masked at episode ends."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import zarr
+from conftest import FRONT, REPO_ID, WRIST, precompute
+
+from phrvla.errors import PhrvlaError
+from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
+from phrvla.targets import PHRDataset, TargetReader, TargetSpec
+
+# fixture episodes: rows 0-6, 7-18, 19-23
+
+
+def _rows(store, cam, name):
+    return zarr.open_group(store, mode="r")[cam][name][:].astype(np.float32)
+
+
+def test_dynamics_stride_one_is_the_stored_deltas_and_stops_at_the_episode_end(siglip_store):
+    reader = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=3))
+    target, mask = reader(5)  # episode 0 ends at row 6: only step 1 (6 - 5) is inside
+    assert target.shape == (3, 16, 32) and mask.tolist() == [True, False, False]
+    patch = _rows(siglip_store, WRIST, "patch")
+    np.testing.assert_array_equal(target[0].numpy(), _rows(siglip_store, WRIST, "delta_patch")[5])
+    np.testing.assert_allclose(target[0].numpy(), patch[6] - patch[5], atol=2e-3)  # s[t+1] - s[t]
+    assert torch.all(target[1:] == 0)  # never the next episode's rows
+    target, mask = reader(8)
+    assert mask.all()
+    np.testing.assert_allclose(target.numpy(), patch[9:12] - patch[8:11], atol=2e-3)
+
+
+def test_dynamics_with_a_stride_differences_horizon_frames(siglip_store):
+    reader = TargetReader(siglip_store, TargetSpec(cameras=(FRONT,), horizon=3, stride=2))
+    target, mask = reader(13)  # offsets 2, 4, 6 -> rows 15, 17, 19; episode 1 ends at 18
+    patch = _rows(siglip_store, FRONT, "patch")
+    assert mask.tolist() == [True, True, False]
+    np.testing.assert_array_equal(target[0].numpy(), patch[15] - patch[13])
+    np.testing.assert_array_equal(target[1].numpy(), patch[17] - patch[15])
+    assert torch.all(target[2] == 0)
+
+
+def test_absolute_mean_multicam_concatenates_cameras(siglip_store):
+    reader = TargetReader(
+        siglip_store, TargetSpec(cameras=(WRIST, FRONT), granularity="mean", target_type="absolute", horizon=3)
+    )
+    assert reader.shape == (3, 2, 32)
+    target, mask = reader(20)  # rows 21, 22, 23; episode 2 ends at 23
+    assert mask.all()
+    np.testing.assert_array_equal(target[:, 0].numpy(), _rows(siglip_store, WRIST, "mean")[21:24])
+    np.testing.assert_array_equal(target[:, 1].numpy(), _rows(siglip_store, FRONT, "mean")[21:24])
+    _, mask = reader(23)  # the last frame of the dataset: nothing ahead
+    assert not mask.any()
+
+
+def test_bytes_per_sample(siglip_store):
+    dyn = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=5))
+    assert dyn.bytes_per_sample() == 5 * 16 * 32 * 2  # five stored delta rows of float16
+    both = TargetReader(siglip_store, TargetSpec(cameras=(WRIST, FRONT), target_type="absolute", horizon=5))
+    assert both.bytes_per_sample() == 6 * 32 * 32 * 2  # rows t..t+5 of two cameras' patches
+
+
+def test_dataset_join_adds_the_targets_of_each_sample(siglip_store, dataset_root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    reader = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=2))
+    ds = PHRDataset(LeRobotDataset(REPO_ID, root=dataset_root, delta_timestamps={"action": [0.0, 0.1, 0.2]}), reader)
+    loader = torch.utils.data.DataLoader(
+        ds, batch_size=4, num_workers=2, shuffle=True, generator=torch.Generator().manual_seed(0)
+    )
+    batch = next(iter(loader))
+    assert batch[TARGET].shape == (4, 2, 16, 32) and batch[TARGET_MASK].shape == (4, 2)
+    for b, index in enumerate(batch["index"].tolist()):
+        want, want_mask = reader(index)
+        assert torch.equal(batch[TARGET][b], want) and torch.equal(batch[TARGET_MASK][b], want_mask)
+    assert batch["action"].shape == (4, 3, 4)
+
+
+def test_reader_and_dataset_refuse_what_the_store_lacks(tmp_path, siglip_store, dataset_root, siglip_dir):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    with pytest.raises(PhrvlaError, match="camera 'observation.images.top' is not in target store"):
+        TargetReader(siglip_store, TargetSpec(cameras=("observation.images.top",)))
+    with pytest.raises(PhrvlaError, match="--granularity must be one of"):
+        TargetSpec(cameras=(WRIST,), granularity="pixel")
+    partial = tmp_path / "partial.zarr"
+    args = ["--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir]
+    assert precompute(*args, "--out", partial, "--episodes", "0") == 0
+    reader = TargetReader(partial, TargetSpec(cameras=(WRIST,)))
+    with pytest.raises(PhrvlaError, match=r"episodes \[1, 2\] are not complete"):
+        PHRDataset(LeRobotDataset(REPO_ID, root=dataset_root), reader)
+    PHRDataset(LeRobotDataset(REPO_ID, root=dataset_root, episodes=[0]), reader)  # the complete one is fine
