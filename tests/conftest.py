@@ -38,6 +38,20 @@ def split_dataset_root(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def vlm_dir(tmp_path_factory) -> Path:
+    """A tiny random-weight SmolVLM with tokenizer and processor, saved like a hub checkpoint."""
+    return tiny.build_smolvlm(tmp_path_factory.mktemp("models") / "smolvlm")
+
+
+# debug-sized SmolVLA around `vlm_dir` (chunk of 10 actions, 64 px images, a small future head)
+TINY_POLICY = (
+    ("num_vlm_layers", 2), ("chunk_size", 10), ("n_action_steps", 10), ("resize_imgs_with_padding", (64, 64)),
+    ("max_state_dim", 8), ("max_action_dim", 8), ("head_width", 16), ("head_num_heads", 2),
+    ("scheduler_warmup_steps", 2),
+)  # fmt: skip
+
+
+@pytest.fixture(scope="session")
 def siglip_dir(tmp_path_factory) -> Path:
     return tiny.build_siglip(tmp_path_factory.mktemp("models") / "siglip")
 

@@ -19,11 +19,6 @@ from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
 B, CHUNK, H, P, D = 3, 10, 4, 6, 8
 
 
-@pytest.fixture(scope="module")
-def vlm_dir(tmp_path_factory):
-    return tiny.build_smolvlm(tmp_path_factory.mktemp("vlm") / "smolvlm")
-
-
 def _phr(vlm_dir, **overrides) -> PHRVLAConfig:
     kw = tiny.smolvla_kwargs(vlm_dir, chunk_size=CHUNK)
     kw.update(target_horizon=H, target_num_patches=P, target_dim=D, head_width=16, head_num_heads=2)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import fields
 from pathlib import Path
 
+import torch
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
@@ -15,7 +16,8 @@ def to_smolvla(policy: PHRVLAPolicy) -> SmolVLAPolicy:
     """The same network without the future head, as lerobot's own `SmolVLAPolicy`."""
     cfg = policy.config
     smol_cfg = SmolVLAConfig(**{f.name: getattr(cfg, f.name) for f in fields(SmolVLAConfig) if f.init})
-    plain = SmolVLAPolicy(smol_cfg)
+    with torch.random.fork_rng():  # building the shell draws random init: keep the training RNG untouched
+        plain = SmolVLAPolicy(smol_cfg)
     state = {k: v for k, v in policy.state_dict().items() if not k.startswith("future_head.")}
     plain.load_state_dict(state, strict=True)
     return plain.to(next(policy.parameters()).device)

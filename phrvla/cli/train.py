@@ -1,0 +1,89 @@
+"""`phrvla-train`: fine-tune SmolVLA with the PHR future head on a target store (no encoder needed)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from phrvla.errors import run_cli
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="phrvla-train",
+        description="Train SmolVLA with L = L_VLA + lambda * MSE(future head, store targets); export plain SmolVLA.",
+    )
+    p.add_argument("--targets", type=Path, required=True, help="target store written by phrvla-precompute")
+    p.add_argument("--dataset", help="dataset repo id (default: recorded in the store)")
+    p.add_argument("--root", type=Path, help="dataset directory (default: recorded in the store)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--policy-path", help="pretrained SmolVLA to start from (hub id or directory)")
+    src.add_argument("--vlm-path", help="SmolVLM to build SmolVLA around (hub id or directory)")
+    p.add_argument("--camera", default=None, help="target camera key, or 'multicam' (all store cameras)")
+    p.add_argument("--granularity", default="patch", help="patch or mean (default: patch)")
+    p.add_argument("--target", default="dynamics", help="dynamics or absolute (default: dynamics)")
+    p.add_argument("--lambda", dest="lambda_align", type=float, default=0.02, help="alignment weight (default 0.02)")
+    p.add_argument("--horizon", type=int, default=5, help="supervised future steps H (default 5)")
+    p.add_argument("--stride", type=int, default=1, help="frames between supervised steps (default 1)")
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--num-workers", type=int, default=2)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--output-dir", type=Path, default=Path("outputs/train"))
+    p.add_argument("--save-every", type=int, default=0, help="checkpoint every N steps (default: at the end)")
+    p.add_argument("--resume", action="store_true", help="continue from OUTPUT_DIR/checkpoints/last")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from phrvla.store import TargetStore
+    from phrvla.train import TrainConfig, train
+
+    cameras = None
+    if args.camera == "multicam":
+        cameras = tuple(TargetStore.open(args.targets).cameras)
+    elif args.camera:
+        cameras = (args.camera,)
+    cfg = TrainConfig(
+        targets=args.targets,
+        output_dir=args.output_dir,
+        vlm_path=args.vlm_path,
+        policy_path=args.policy_path,
+        dataset=args.dataset,
+        root=args.root,
+        cameras=cameras,
+        granularity=args.granularity,
+        target_type=args.target,
+        lambda_align=args.lambda_align,
+        horizon=args.horizon,
+        stride=args.stride,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        num_workers=args.num_workers,
+        device=args.device,
+        seed=args.seed,
+        save_every=args.save_every,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
+    history = train(cfg)
+    if history:
+        last = history[-1]
+        print(
+            f"phrvla-train: step {last['step']}: loss {last['loss']:.4f} (vla {last['loss_vla']:.4f}, align "
+            f"{last['loss_align']:.4f}); checkpoint {args.output_dir / 'checkpoints' / 'last'}"
+        )
+    return 0
+
+
+def entry() -> None:
+    sys.exit(run_cli("phrvla-train", main, None))
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,288 @@
+"""Stage two: fine-tune SmolVLA with the PHR future head on targets read from a store.
+
+The trainer never imports or loads the frozen encoder: targets come from the store only.
+
+    prepare(cfg)      store + dataset checks, policy, lerobot processors, loader, optimizer, scheduler
+    train_step(...)   one optimisation step (forward, backward, clip, step), lerobot's update_policy
+    save(run, step)   lerobot's checkpoint layout; pretrained_model/ is a plain SmolVLA
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from phrvla.errors import PhrvlaError
+from phrvla.policy.configuration_phrvla import PHRVLAConfig
+from phrvla.policy.export import to_smolvla
+from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy
+from phrvla.store import TargetStore
+from phrvla.targets import PHRDataset, TargetReader, TargetSpec
+
+log = logging.getLogger(__name__)
+PHR_STATE_DIR = "phrvla_policy"  # inside training_state/: the full policy, head included, for --resume
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything `phrvla-train` needs."""
+
+    targets: Path  # the target store
+    output_dir: Path  # checkpoints/ and metrics.jsonl go here
+    vlm_path: str | None = None  # SmolVLM hub id or directory to build SmolVLA around, as lerobot does
+    policy_path: str | None = None  # or: a pretrained SmolVLA (hub id or directory) to start from
+    dataset: str | None = None  # repo id; None: the one recorded in the store
+    root: Path | None = None  # dataset directory; None: the one recorded in the store
+    cameras: tuple[str, ...] | None = None  # target cameras; None: the store's first camera
+    granularity: str = "patch"
+    target_type: str = "dynamics"
+    lambda_align: float = 0.02
+    horizon: int = 5
+    stride: int = 1
+    steps: int = 100
+    batch_size: int = 8
+    num_workers: int = 2
+    device: str = "cpu"
+    seed: int = 0
+    save_every: int = 0  # checkpoint every N steps (0: only at the end)
+    log_every: int = 1
+    resume: bool = False
+    policy_overrides: tuple[tuple[str, object], ...] = ()  # extra PHRVLAConfig fields (debug sizes in tests)
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.steps <= 0 or self.batch_size <= 0 or self.num_workers < 0:
+            raise PhrvlaError("--steps and --batch-size must be positive, --num-workers at least 0")
+        if self.lambda_align < 0:
+            raise PhrvlaError(f"--lambda must be >= 0, got {self.lambda_align}")
+        if (self.vlm_path is None) == (self.policy_path is None):
+            raise PhrvlaError("pass exactly one of --policy-path (a pretrained SmolVLA) and --vlm-path (a SmolVLM)")
+
+
+@dataclass
+class Run:
+    cfg: TrainConfig
+    policy: PHRVLAPolicy
+    preprocessor: object
+    postprocessor: object
+    loader: torch.utils.data.DataLoader
+    optimizer: torch.optim.Optimizer
+    scheduler: object
+    start_step: int
+
+
+class StepBatches(torch.utils.data.Sampler):
+    """Batches of indices that depend only on (seed, step), so a resumed run sees the same batches."""
+
+    def __init__(self, num_samples: int, batch_size: int, seed: int, start_step: int, num_steps: int):
+        self.n, self.bs, self.seed, self.start, self.stop = num_samples, batch_size, seed, start_step, num_steps
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+    def __iter__(self):
+        per_epoch = max(self.n // self.bs, 1)
+        for step in range(self.start, self.stop):
+            epoch, k = divmod(step, per_epoch)
+            perm = torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed * 100_003 + epoch))
+            yield perm[k * self.bs : (k + 1) * self.bs].tolist() if self.n >= self.bs else perm.tolist()
+
+
+def _check_store_matches_dataset(store: TargetStore, src) -> None:
+    d = store.attrs["dataset"]
+    if d["fingerprint"] != src.fingerprint() or store.num_frames != src.total_frames:
+        raise PhrvlaError(
+            f"target store {store.path} was computed from another dataset ({d['repo_id']}, {store.num_frames} frames, "
+            f"{d['fingerprint'][:19]}) than {src.root} ({src.total_frames} frames, {src.fingerprint()[:19]}); "
+            "precompute a store for this dataset"
+        )
+
+
+def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str, ...]) -> PHRVLAConfig:
+    from lerobot.configs.types import FeatureType
+    from lerobot.datasets.utils import dataset_to_policy_features
+
+    features = dataset_to_policy_features(meta.features)
+    inputs = {k: f for k, f in features.items() if f.type is not FeatureType.ACTION}
+    outputs = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
+    kwargs = {}
+    if cfg.policy_path is not None:  # start from a pretrained SmolVLA: its own settings, checked against the data
+        base = _pretrained_config(cfg.policy_path)
+        theirs = {k: tuple(f.shape) for k, f in {**base.input_features, **base.output_features}.items()}
+        ours = {k: tuple(f.shape) for k, f in {**inputs, **outputs}.items()}
+        if theirs != ours:
+            raise PhrvlaError(
+                f"pretrained policy {cfg.policy_path} expects features {theirs}, the dataset has {ours}; "
+                "use --vlm-path to train from the VLM, or a policy trained on data like this"
+            )
+        kwargs = {f.name: getattr(base, f.name) for f in fields(base) if f.init}
+    kwargs.update(
+        vlm_model_name=kwargs.get("vlm_model_name", cfg.vlm_path),
+        load_vlm_weights=False,
+        device=cfg.device,
+        input_features=inputs,
+        output_features=outputs,
+        target_cameras=cameras,
+        target_granularity=cfg.granularity,
+        target_type=cfg.target_type,
+        lambda_align=cfg.lambda_align,
+        target_horizon=cfg.horizon,
+        target_stride=cfg.stride,
+        target_num_patches=int(store.attrs["num_patches"]),
+        target_dim=int(store.attrs["dim"]),
+    )
+    kwargs.update(dict(cfg.policy_overrides))
+    try:
+        return PHRVLAConfig(**kwargs)
+    except ValueError as e:
+        raise PhrvlaError(str(e)) from e
+
+
+def _pretrained_config(path: str):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    try:
+        config = PreTrainedConfig.from_pretrained(path)
+    except Exception as e:
+        raise PhrvlaError(f"cannot load a pretrained policy config from {path} ({type(e).__name__})") from e
+    if config.type not in ("smolvla", "phrvla"):
+        raise PhrvlaError(f"{path} holds a '{config.type}' policy; --policy-path needs a SmolVLA")
+    return config
+
+
+def last_checkpoint(output_dir: Path) -> Path | None:
+    link = Path(output_dir) / "checkpoints" / "last"
+    return link.resolve() if link.exists() else None
+
+
+def prepare(cfg: TrainConfig) -> Run:
+    """Checks the store against the dataset and builds everything a run needs (or resumes one)."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+
+    from phrvla.dataset import LeRobotSource
+
+    store = TargetStore.open(cfg.targets)
+    recorded = store.attrs["dataset"]
+    src = LeRobotSource(cfg.dataset or recorded["repo_id"], cfg.root or recorded["root"])
+    _check_store_matches_dataset(store, src)
+    cameras = cfg.cameras or (store.cameras[0],)
+    reader = TargetReader(store.path, TargetSpec(cameras, cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride))
+    checkpoint = last_checkpoint(cfg.output_dir) if cfg.resume else None
+    if cfg.resume and checkpoint is None:
+        raise PhrvlaError(f"--resume: no checkpoint in {cfg.output_dir}/checkpoints; start without --resume")
+    torch.manual_seed(cfg.seed)
+    if checkpoint is not None:
+        policy = PHRVLAPolicy.from_pretrained(checkpoint / "training_state" / PHR_STATE_DIR)
+    else:
+        policy = PHRVLAPolicy(_policy_config(cfg, store, src.meta, cameras))
+        if cfg.policy_path is not None:
+            from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+            base = SmolVLAPolicy.from_pretrained(cfg.policy_path)
+            missing, unexpected = policy.load_state_dict(base.state_dict(), strict=False)
+            if unexpected or any(not k.startswith("future_head.") for k in missing):
+                raise PhrvlaError(f"weights of {cfg.policy_path} do not fit SmolVLA ({(unexpected or missing)[0]})")
+    policy.to(cfg.device)
+    episodes = [e.index for e, ok in zip(store.episodes(), store.complete(), strict=True) if ok]
+    dataset = LeRobotDataset(
+        src.repo_id,
+        root=src.root,
+        episodes=episodes,
+        delta_timestamps=resolve_delta_timestamps(policy.config, src.meta),
+    )
+    src.close()
+    pre, post = make_smolvla_pre_post_processors(policy.config, dataset_stats=src.meta.stats)
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    scheduler = policy.config.get_scheduler_preset().build(optimizer, cfg.steps)
+    start = 0
+    if checkpoint is not None:
+        from lerobot.utils.train_utils import load_training_state
+
+        start, optimizer, scheduler = load_training_state(checkpoint, optimizer, scheduler)
+    loader = torch.utils.data.DataLoader(
+        PHRDataset(dataset, reader),
+        batch_sampler=StepBatches(len(dataset), cfg.batch_size, cfg.seed, start, cfg.steps),
+        num_workers=cfg.num_workers,
+        generator=torch.Generator().manual_seed(cfg.seed),  # the global RNG stays the model's alone
+        pin_memory=cfg.device.startswith("cuda"),
+    )
+    log.info(
+        "targets %s of %s, %s, horizon %d x stride %d: %.2f MB per sample",
+        "+".join(cameras), cfg.target_type, cfg.granularity, cfg.horizon, cfg.stride, reader.bytes_per_sample() / 1e6,
+    )  # fmt: skip
+    return Run(cfg, policy, pre, post, loader, optimizer, scheduler, start)
+
+
+def train_step(run: Run, batch: dict) -> dict:
+    """One optimisation step on a raw batch; returns the step's metrics."""
+    policy, cfg = run.policy, run.cfg
+    targets = {k: batch.pop(k) for k in (TARGET, TARGET_MASK)}  # lerobot's processors drop unknown keys
+    batch = run.preprocessor(batch)
+    batch.update({k: v.to(cfg.device, non_blocking=True) for k, v in targets.items()})
+    policy.train()
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cfg.device.startswith("cuda")):
+        loss, info = policy.forward(batch)
+    run.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), policy.config.optimizer_grad_clip_norm)
+    run.optimizer.step()
+    if run.scheduler is not None:
+        run.scheduler.step()
+    return {
+        "loss": info["loss"],
+        "loss_vla": info["loss_vla"],
+        "loss_align": info["loss_align"],
+        "grad_norm": float(grad_norm),
+        "lr": run.optimizer.param_groups[0]["lr"],
+    }
+
+
+def save(run: Run, step: int) -> Path:
+    """Writes checkpoints/STEP in lerobot's layout and points checkpoints/last at it."""
+    from lerobot.utils.train_utils import get_step_checkpoint_dir, save_training_state, update_last_checkpoint
+
+    ckpt = get_step_checkpoint_dir(run.cfg.output_dir, run.cfg.steps, step)
+    pretrained = ckpt / "pretrained_model"
+    to_smolvla(run.policy).save_pretrained(pretrained)  # plain SmolVLA: what lerobot-eval loads
+    run.preprocessor.save_pretrained(pretrained)
+    run.postprocessor.save_pretrained(pretrained)
+    save_training_state(ckpt, step, run.optimizer, run.scheduler)
+    run.policy.save_pretrained(ckpt / "training_state" / PHR_STATE_DIR)
+    update_last_checkpoint(ckpt)
+    return ckpt
+
+
+def train(cfg: TrainConfig) -> list[dict]:
+    """Runs (or resumes) training; returns the metrics of the steps run."""
+    run = prepare(cfg)
+    cfg.output_dir.mkdir(parents=True, exist_ok=True)
+    metrics_path = cfg.output_dir / "metrics.jsonl"
+    history = []
+    bar = tqdm(total=cfg.steps, initial=run.start_step, disable=not cfg.progress, desc="train", unit="step")
+    t_data = time.perf_counter()
+    with metrics_path.open("a") as metrics_file:
+        for step, batch in enumerate(run.loader, start=run.start_step + 1):
+            data_wait = time.perf_counter() - t_data
+            t0 = time.perf_counter()
+            m = {"step": step, **train_step(run, batch)}
+            m["samples_per_s"] = cfg.batch_size / max(time.perf_counter() - t0 + data_wait, 1e-9)
+            m["data_wait_s"] = data_wait
+            history.append(m)
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                metrics_file.write(json.dumps(m) + "\n")
+                metrics_file.flush()
+            bar.update(1)
+            bar.set_postfix(loss=f"{m['loss']:.4f}", align=f"{m['loss_align']:.4f}", refresh=False)
+            if (cfg.save_every and step % cfg.save_every == 0) or step == cfg.steps:
+                save(run, step)
+            t_data = time.perf_counter()
+    bar.close()
+    return history

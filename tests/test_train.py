@@ -1,0 +1,150 @@
+"""`phrvla-train` end to end on CPU: checkpoints, metrics, export, resume, no encoder, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+from conftest import REPO_ID, TINY_POLICY, WRIST, copy_tree, precompute
+from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+from phrvla.cli import train as train_cli
+from phrvla.errors import PhrvlaError, run_cli
+from phrvla.policy.modeling_phrvla import PHRVLAPolicy
+from phrvla.train import TrainConfig, train
+
+
+def _cfg(store, out, vlm_dir, **kw) -> TrainConfig:
+    base = dict(targets=store, output_dir=out, vlm_path=str(vlm_dir), steps=4, batch_size=4, num_workers=0,
+                horizon=3, policy_overrides=TINY_POLICY, progress=False)  # fmt: skip
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_training_writes_lerobot_checkpoints_metrics_and_a_plain_smolvla(tmp_path, siglip_store, vlm_dir):
+    out = tmp_path / "run"
+    history = train(_cfg(siglip_store, out, vlm_dir, save_every=2, num_workers=2))
+    assert [m["step"] for m in history] == [1, 2, 3, 4]
+    ckpts = out / "checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir()) == ["000002", "000004", "last"]
+    assert (ckpts / "last").resolve() == (ckpts / "000004").resolve()
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    want = {"step", "loss", "loss_vla", "loss_align", "grad_norm", "lr", "samples_per_s", "data_wait_s"}
+    assert len(lines) == 4 and all(want <= set(m) for m in lines)
+    assert all(m["loss"] == pytest.approx(m["loss_vla"] + 0.02 * m["loss_align"], rel=1e-5) for m in lines)
+    assert all(m["loss_align"] > 0 for m in lines)
+    pretrained = ckpts / "last" / "pretrained_model"
+    assert json.loads((pretrained / "config.json").read_text())["type"] == "smolvla"
+    assert (pretrained / "policy_preprocessor.json").is_file() and (pretrained / "policy_postprocessor.json").is_file()
+    plain = SmolVLAPolicy.from_pretrained(pretrained)
+    phr = PHRVLAPolicy.from_pretrained(ckpts / "last" / "training_state" / "phrvla_policy")
+    assert phr.future_head is not None
+    obs = {
+        "observation.images.wrist": torch.rand(2, 3, 64, 64),
+        "observation.images.front": torch.rand(2, 3, 48, 64),
+        "observation.state": torch.rand(2, 4),
+        "observation.language.tokens": torch.randint(0, 20, (2, 5)),
+        "observation.language.attention_mask": torch.ones(2, 5, dtype=torch.bool),
+    }
+    noise = torch.randn(2, 10, 8)
+    assert torch.equal(
+        plain.predict_action_chunk(dict(obs), noise=noise), phr.predict_action_chunk(dict(obs), noise=noise)
+    )
+
+
+def test_resume_reproduces_the_uninterrupted_losses(tmp_path, siglip_store, vlm_dir, monkeypatch):
+    full = train(_cfg(siglip_store, tmp_path / "full", vlm_dir))
+
+    import phrvla.train as tr
+
+    real, calls = tr.train_step, []
+
+    def interrupted(run, batch):
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the run dies after step 2's checkpoint
+        calls.append(1)
+        return real(run, batch)
+
+    monkeypatch.setattr(tr, "train_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(siglip_store, tmp_path / "cut", vlm_dir, save_every=2))
+    monkeypatch.undo()
+    resumed = train(_cfg(siglip_store, tmp_path / "cut", vlm_dir, resume=True))
+    assert [m["step"] for m in resumed] == [3, 4]
+    for a, b in zip(full[2:], resumed, strict=True):
+        assert (a["loss"], a["loss_vla"], a["loss_align"]) == pytest.approx(
+            (b["loss"], b["loss_vla"], b["loss_align"]), rel=1e-6
+        )
+
+
+def test_training_needs_no_encoder(tmp_path, dataset_root, siglip_dir, vlm_dir):
+    encoder = copy_tree(siglip_dir, tmp_path / "encoder")
+    store = tmp_path / "s.zarr"
+    assert (
+        precompute(
+            "--dataset",
+            REPO_ID,
+            "--root",
+            dataset_root,
+            "--encoder",
+            "siglip",
+            "--encoder-path",
+            encoder,
+            "--out",
+            store,
+        )
+        == 0
+    )
+    shutil.rmtree(encoder)  # the encoder's weights are gone
+    assert len(train(_cfg(store, tmp_path / "run", vlm_dir, steps=2))) == 2
+    code = "import sys, phrvla.train; print(sorted(m for m in sys.modules if m.startswith('phrvla.encoders')))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"  # the trainer does not even import an encoder
+
+
+def _cli(capsys, *args) -> tuple[int, str]:
+    rc = run_cli("phrvla-train", train_cli.main, ["--no-progress", *map(str, args)])
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return rc, err
+
+
+def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
+    base = ["--targets", siglip_store, "--vlm-path", vlm_dir, "--output-dir", tmp_path / "o", "--steps", 1]
+    rc, err = _cli(capsys, *base, "--root", split_dataset_root, "--dataset", "phrvla/split")
+    assert rc == 2 and "was computed from another dataset" in err
+    rc, err = _cli(capsys, *base, "--camera", "observation.images.top")
+    assert rc == 2 and "camera 'observation.images.top' is not in target store" in err
+    rc, err = _cli(capsys, *base, "--horizon", 60)
+    assert rc == 2 and "longer than the action chunk" in err
+    rc, err = _cli(capsys, *base, "--target", "velocity")
+    assert rc == 2 and "--target must be one of dynamics, absolute" in err
+    rc, err = _cli(capsys, *base, "--resume")
+    assert rc == 2 and "--resume: no checkpoint" in err
+
+
+def test_pretrained_policy_with_other_features_is_refused(tmp_path, siglip_store, vlm_dir, capsys):
+    from phrvla import tiny
+
+    kw = tiny.smolvla_kwargs(vlm_dir, state_dim=6, cameras=(WRIST,))
+    SmolVLAPolicy(
+        __import__("lerobot.policies.smolvla.configuration_smolvla", fromlist=["x"]).SmolVLAConfig(**kw)
+    ).save_pretrained(tmp_path / "other")
+    rc, err = _cli(
+        capsys,
+        "--targets",
+        siglip_store,
+        "--policy-path",
+        tmp_path / "other",
+        "--output-dir",
+        tmp_path / "o",
+        "--steps",
+        1,
+    )
+    assert rc == 2 and "expects features" in err
+    with pytest.raises(PhrvlaError, match="exactly one of --policy-path"):
+        TrainConfig(targets=siglip_store, output_dir=tmp_path, vlm_path="a", policy_path="b")
