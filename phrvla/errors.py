@@ -41,6 +41,7 @@ def run_cli(prog: str, main: Callable[[Sequence[str] | None], int], argv: Sequen
     handler = _StderrHandler()
     handler.setFormatter(logging.Formatter(f"{prog}: %(message)s"))
     logger.addHandler(handler)
+    logger.propagate = False  # lerobot configures the root logger too: print each line once
     try:
         return main(argv)
     except PhrvlaError as e:

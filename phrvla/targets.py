@@ -126,10 +126,17 @@ class PHRDataset(torch.utils.data.Dataset):
         lerobot_dataset: samples (images, state, action chunk, task); its episodes must be complete
             in the store.
         reader: the target reader.
+        shuffle_seed: when given, sample i gets the targets of another sample (a fixed random
+            permutation): the `--shuffle-targets` control, which must not beat a trivial predictor.
     """
 
-    def __init__(self, lerobot_dataset, reader: TargetReader):
+    def __init__(self, lerobot_dataset, reader: TargetReader, shuffle_seed: int | None = None):
         self.dataset, self.reader = lerobot_dataset, reader
+        self.target_rows = None  # (len,) global row whose targets sample i gets, when shuffled
+        if shuffle_seed is not None:
+            rows = torch.as_tensor(np.asarray(lerobot_dataset.hf_dataset["index"]), dtype=torch.int64).flatten()
+            perm = torch.randperm(len(rows), generator=torch.Generator().manual_seed(shuffle_seed))
+            self.target_rows = rows[perm]
         store = TargetStore.open(reader.store_path)
         complete = {e.index: ok for e, ok in zip(store.episodes(), store.complete(), strict=True)}
         episodes = lerobot_dataset.episodes or list(complete)
@@ -145,6 +152,7 @@ class PHRDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict:
         item = self.dataset[i]
-        target, mask = self.reader(int(item["index"]))
+        row = int(item["index"]) if self.target_rows is None else int(self.target_rows[i])
+        target, mask = self.reader(row)
         item[TARGET], item[TARGET_MASK] = target, mask
         return item

@@ -53,6 +53,9 @@ class TrainConfig:
     save_every: int = 0  # checkpoint every N steps (0: only at the end)
     log_every: int = 1
     resume: bool = False
+    holdout_episodes: int = 1  # last complete episodes kept out of training for the head's R² check
+    eval_every: int = 0  # held-out R² every N steps (0: at the end only)
+    shuffle_targets: bool = False  # control: train on other samples' targets
     policy_overrides: tuple[tuple[str, object], ...] = ()  # extra PHRVLAConfig fields (debug sizes in tests)
     progress: bool = True
 
@@ -75,6 +78,8 @@ class Run:
     optimizer: torch.optim.Optimizer
     scheduler: object
     start_step: int
+    heldout: torch.utils.data.DataLoader | None  # held-out episodes, for the head's R²
+    target_mean: torch.Tensor  # (N, D) mean training target: the trivial predictor of the R²
 
 
 class StepBatches(torch.utils.data.Sampler):
@@ -192,12 +197,14 @@ def prepare(cfg: TrainConfig) -> Run:
                 raise PhrvlaError(f"weights of {cfg.policy_path} do not fit SmolVLA ({(unexpected or missing)[0]})")
     policy.to(cfg.device)
     episodes = [e.index for e, ok in zip(store.episodes(), store.complete(), strict=True) if ok]
-    dataset = LeRobotDataset(
-        src.repo_id,
-        root=src.root,
-        episodes=episodes,
-        delta_timestamps=resolve_delta_timestamps(policy.config, src.meta),
-    )
+    num_held = cfg.holdout_episodes if len(episodes) > cfg.holdout_episodes else 0
+    train_eps, held_eps = episodes[: len(episodes) - num_held], episodes[len(episodes) - num_held :]
+    delta_timestamps = resolve_delta_timestamps(policy.config, src.meta)
+    dataset = LeRobotDataset(src.repo_id, root=src.root, episodes=train_eps, delta_timestamps=delta_timestamps)
+    heldout = None
+    if held_eps:
+        held = LeRobotDataset(src.repo_id, root=src.root, episodes=held_eps, delta_timestamps=delta_timestamps)
+        heldout = torch.utils.data.DataLoader(PHRDataset(held, reader), batch_size=cfg.batch_size, num_workers=0)
     src.close()
     pre, post = make_smolvla_pre_post_processors(policy.config, dataset_stats=src.meta.stats)
     optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
@@ -208,25 +215,81 @@ def prepare(cfg: TrainConfig) -> Run:
 
         start, optimizer, scheduler = load_training_state(checkpoint, optimizer, scheduler)
     loader = torch.utils.data.DataLoader(
-        PHRDataset(dataset, reader),
+        PHRDataset(dataset, reader, shuffle_seed=cfg.seed + 1 if cfg.shuffle_targets else None),
         batch_sampler=StepBatches(len(dataset), cfg.batch_size, cfg.seed, start, cfg.steps),
         num_workers=cfg.num_workers,
         generator=torch.Generator().manual_seed(cfg.seed),  # the global RNG stays the model's alone
         pin_memory=cfg.device.startswith("cuda"),
     )
     log.info(
-        "targets %s of %s, %s, horizon %d x stride %d: %.2f MB per sample",
-        "+".join(cameras), cfg.target_type, cfg.granularity, cfg.horizon, cfg.stride, reader.bytes_per_sample() / 1e6,
+        "targets %s of %s, %s, horizon %d x stride %d: %.1f kB per sample read from the store",
+        "+".join(cameras), cfg.target_type, cfg.granularity, cfg.horizon, cfg.stride, reader.bytes_per_sample() / 1e3,
     )  # fmt: skip
-    return Run(cfg, policy, pre, post, loader, optimizer, scheduler, start)
+    return Run(cfg, policy, pre, post, loader, optimizer, scheduler, start, heldout, _mean_target(dataset, reader))
+
+
+def _mean_target(dataset, reader: TargetReader, max_samples: int = 512) -> torch.Tensor:
+    """(N, D) mean of the valid training targets (over at most `max_samples` evenly spaced samples)."""
+    import numpy as np
+
+    rows = np.asarray(dataset.hf_dataset["index"]).flatten()
+    rows = rows[np.linspace(0, len(rows) - 1, min(max_samples, len(rows))).astype(int)]
+    total, count = torch.zeros(reader.shape[1:]), 0
+    for row in rows:
+        target, mask = reader(int(row))
+        total += target[mask].sum(dim=0)
+        count += int(mask.sum())
+    return total / max(count, 1)
+
+
+def _split_targets(run: Run, batch: dict) -> tuple[dict, dict]:
+    targets = {k: batch.pop(k) for k in (TARGET, TARGET_MASK)}  # lerobot's processors drop unknown keys
+    batch = run.preprocessor(batch)
+    return batch, {k: v.to(run.cfg.device, non_blocking=True) for k, v in targets.items()}
+
+
+@torch.no_grad()
+def heldout_r2(run: Run) -> dict:
+    """R² of the future head on the held-out episodes, against trivial predictors.
+
+    `heldout_r2` uses the issue's trivial predictor: zero for dynamics (no change), the mean
+    training target for absolute latents. `heldout_r2_vs_zero` and `heldout_r2_vs_mean` give both.
+    Flow-matching noise and time are fixed (seeded noise, t = 0.5), so the number is reproducible.
+    """
+    policy, cfg = run.policy, run.cfg
+    if run.heldout is None or policy.future_head is None:
+        return {}
+    policy.eval()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    mean = run.target_mean.to(cfg.device)
+    sse = sse_mean = sse_zero = 0.0
+    for raw in run.heldout:
+        batch, t = _split_targets(run, raw)
+        b = t[TARGET].shape[0]
+        noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=gen).to(cfg.device)
+        pred = policy.predict_future(batch, noise=noise, time=torch.full((b,), 0.5, device=cfg.device))
+        sse, sse_mean, sse_zero = (
+            acc + part
+            for acc, part in zip(
+                (sse, sse_mean, sse_zero), squared_errors(pred, t[TARGET], t[TARGET_MASK], mean), strict=True
+            )
+        )
+    vs_zero, vs_mean = 1 - sse / max(sse_zero, 1e-12), 1 - sse / max(sse_mean, 1e-12)
+    main = vs_zero if policy.config.target_type == "dynamics" else vs_mean
+    return {"heldout_r2": main, "heldout_r2_vs_zero": vs_zero, "heldout_r2_vs_mean": vs_mean}
+
+
+def squared_errors(pred, target, mask, mean) -> tuple[float, float, float]:
+    """Sums over valid steps of (pred - y)^2, (mean - y)^2 and y^2; pred/target (B, H, N, D), mask (B, H)."""
+    y = target[mask]  # (V, N, D)
+    return float((pred[mask] - y).pow(2).sum()), float((y - mean).pow(2).sum()), float(y.pow(2).sum())
 
 
 def train_step(run: Run, batch: dict) -> dict:
     """One optimisation step on a raw batch; returns the step's metrics."""
     policy, cfg = run.policy, run.cfg
-    targets = {k: batch.pop(k) for k in (TARGET, TARGET_MASK)}  # lerobot's processors drop unknown keys
-    batch = run.preprocessor(batch)
-    batch.update({k: v.to(cfg.device, non_blocking=True) for k, v in targets.items()})
+    batch, targets = _split_targets(run, batch)
+    batch.update(targets)
     policy.train()
     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cfg.device.startswith("cuda")):
         loss, info = policy.forward(batch)
@@ -275,6 +338,9 @@ def train(cfg: TrainConfig) -> list[dict]:
             m = {"step": step, **train_step(run, batch)}
             m["samples_per_s"] = cfg.batch_size / max(time.perf_counter() - t0 + data_wait, 1e-9)
             m["data_wait_s"] = data_wait
+            if (cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps:
+                with torch.random.fork_rng():  # evaluation must not change the training run
+                    m.update(heldout_r2(run))
             history.append(m)
             if step % cfg.log_every == 0 or step == cfg.steps:
                 metrics_file.write(json.dumps(m) + "\n")

@@ -148,3 +148,40 @@ def test_pretrained_policy_with_other_features_is_refused(tmp_path, siglip_store
     assert rc == 2 and "expects features" in err
     with pytest.raises(PhrvlaError, match="exactly one of --policy-path"):
         TrainConfig(targets=siglip_store, output_dir=tmp_path, vlm_path="a", policy_path="b")
+
+
+def test_heldout_r2_against_its_trivial_predictors(tmp_path, siglip_store, vlm_dir, monkeypatch):
+    from phrvla.policy.modeling_phrvla import TARGET as T
+    from phrvla.train import heldout_r2, prepare
+
+    run = prepare(_cfg(siglip_store, tmp_path / "r2", vlm_dir))  # episode 2 (rows 19-23) is held out
+    assert run.heldout is not None and len(run.heldout.dataset) == 5
+    batches = [b[T] for b in run.heldout]  # the held-out targets, in loader order
+    answers = iter([])
+
+    def fake(batch, noise=None, time=None):
+        return next(answers)
+
+    monkeypatch.setattr(run.policy, "predict_future", fake)
+    answers = iter(batches)  # a perfect head
+    assert heldout_r2(run)["heldout_r2"] == pytest.approx(1.0)
+    answers = iter([torch.zeros_like(b) for b in batches])  # predicting no change = the trivial predictor
+    r = heldout_r2(run)
+    assert r["heldout_r2"] == pytest.approx(0.0, abs=1e-9) and r["heldout_r2_vs_zero"] == r["heldout_r2"]
+    answers = iter([2 * b for b in batches])  # double the motion: SSE equals the zero predictor's
+    assert heldout_r2(run)["heldout_r2"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_shuffle_targets_pairs_samples_with_other_samples_targets(siglip_store, dataset_root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from phrvla.policy.modeling_phrvla import TARGET as T
+    from phrvla.targets import PHRDataset, TargetReader, TargetSpec
+
+    reader = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=2))
+    lr = LeRobotDataset(REPO_ID, root=dataset_root, episodes=[0, 1])
+    shuffled = PHRDataset(lr, reader, shuffle_seed=1)
+    rows = shuffled.target_rows.tolist()
+    assert sorted(rows) == list(range(19)) and rows != list(range(19))  # a permutation of the same samples
+    for i in (0, 5, 18):
+        assert torch.equal(shuffled[i][T], reader(rows[i])[0])

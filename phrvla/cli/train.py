@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-every", type=int, default=0, help="checkpoint every N steps (default: at the end)")
     p.add_argument("--resume", action="store_true", help="continue from OUTPUT_DIR/checkpoints/last")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--holdout-episodes", type=int, default=1, help="last episodes kept out for the head's R²")
+    p.add_argument("--eval-every", type=int, default=0, help="held-out R² every N steps (default: at the end)")
+    p.add_argument("--shuffle-targets", action="store_true", help="control: train on other samples' targets")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -69,6 +72,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         seed=args.seed,
         save_every=args.save_every,
         resume=args.resume,
+        holdout_episodes=args.holdout_episodes,
+        eval_every=args.eval_every,
+        shuffle_targets=args.shuffle_targets,
         progress=not args.no_progress,
     )
     history = train(cfg)
@@ -78,6 +84,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"phrvla-train: step {last['step']}: loss {last['loss']:.4f} (vla {last['loss_vla']:.4f}, align "
             f"{last['loss_align']:.4f}); checkpoint {args.output_dir / 'checkpoints' / 'last'}"
         )
+        if "heldout_r2" in last:
+            print(
+                f"phrvla-train: held-out R² of the future head {last['heldout_r2']:.4f} "
+                f"(vs zero {last['heldout_r2_vs_zero']:.4f}, vs mean target {last['heldout_r2_vs_mean']:.4f})"
+            )
     return 0
 
 
