@@ -243,7 +243,7 @@ def _mean_target(dataset, reader: TargetReader, max_samples: int = 512) -> torch
 
 
 def _split_targets(run: Run, batch: dict) -> tuple[dict, dict]:
-    targets = {k: batch.pop(k) for k in (TARGET, TARGET_MASK)}  # lerobot's processors drop unknown keys
+    targets = {k: batch.pop(k) for k in (TARGET, TARGET_MASK) if k in batch}  # lerobot's processors drop them
     batch = run.preprocessor(batch)
     return batch, {k: v.to(run.cfg.device, non_blocking=True) for k, v in targets.items()}
 

@@ -9,12 +9,13 @@ import sys
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m phrvla.bench")
     sub = p.add_subparsers(dest="which", required=True)
-    from phrvla.bench import layout, precompute
+    from phrvla.bench import layout, precompute, train
 
     precompute.add_arguments(sub.add_parser("precompute", help="stage-one throughput vs. bare encoder and decoder"))
     layout.add_arguments(sub.add_parser("layout", help="chunk/shard/compression choices of the target store"))
+    train.add_arguments(sub.add_parser("train", help="stage-two step and loader costs of the PHR targets"))
     args = p.parse_args(argv)
-    return {"precompute": precompute.run, "layout": layout.run}[args.which](args)
+    return {"precompute": precompute.run, "layout": layout.run, "train": train.run}[args.which](args)
 
 
 if __name__ == "__main__":

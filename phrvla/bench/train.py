@@ -1,0 +1,204 @@
+"""Stage-two costs, side by side in one run (interleaved rounds, medians of per-step times).
+
+    aux_overhead            full step (data, forward, backward, optimizer) with the PHR head and store
+                            targets / the same step with lambda = 0, no head, plain lerobot loader
+    online_overhead         the naive alternative (decode the supervised future frames through lerobot's
+                            delta_timestamps and run the SigLIP-base architecture on them in the step) / plain
+    loader_cost             samples/s of the plain lerobot DataLoader / samples/s of the one with targets
+    target_read_efficiency  target bytes/s delivered by a targets-only DataLoader (same workers) / a
+                            sequential read of the store's files with a warm page cache
+
+The store has SigLIP-base-shaped latents (196 x 768, float16) filled with synthetic values (no encoder
+needed for timing); the policy is the tiny debug SmolVLA (`--size tiny`), random weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from phrvla import tiny
+from phrvla.bench.common import emit, machine
+
+CAM = "observation.images.wrist"
+TINY_POLICY = {
+    "num_vlm_layers": 2,
+    "chunk_size": 10,
+    "n_action_steps": 10,
+    "resize_imgs_with_padding": (64, 64),
+    "max_state_dim": 8,
+    "max_action_dim": 8,
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--steps", type=int, default=10, help="timed steps per variant and round")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--horizon", type=int, default=5)
+    p.add_argument("--work", type=Path, help="scratch directory (default: a temporary one)")
+
+
+def _store(path: Path, src, num_patches: int = 196, dim: int = 768) -> None:
+    """A complete target store of synthetic SigLIP-base-shaped latents (timing only)."""
+    from phrvla.store import StoreLayout, TargetStore
+
+    attrs = {"dataset": src.identity(), "encoder": {"name": "synthetic", "random_init": True}}
+    store = TargetStore.create(
+        path, attrs=attrs, episodes=src.episodes, num_frames=src.total_frames, cameras=[CAM],
+        num_patches=num_patches, dim=dim, layout=StoreLayout(),
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    for ep in src.episodes:
+        s = rng.normal(size=(ep.length, num_patches, dim)).astype(np.float32)
+        d = np.zeros_like(s)
+        d[:-1] = s[1:] - s[:-1]
+        rows = {"patch": s, "delta_patch": d, "mean": s.mean(1), "delta_mean": d.mean(1)}
+        store.write_rows(CAM, ep.first, {k: v.astype(np.float16) for k, v in rows.items()})
+    store.mark_complete(list(range(len(src.episodes))))
+
+
+def _timed_steps(run, it, num_steps: int, step_fn) -> list[float]:
+    times = []
+    for _ in range(num_steps):
+        t = time.perf_counter()
+        step_fn(run, next(it))
+        times.append(time.perf_counter() - t)
+    return times
+
+
+def run(args: argparse.Namespace) -> int:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from phrvla.dataset import LeRobotSource
+    from phrvla.encoders import load_encoder
+    from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
+    from phrvla.targets import TargetReader, TargetSpec
+    from phrvla.train import TrainConfig, prepare, train_step
+
+    with tempfile.TemporaryDirectory(dir=args.work) as tmp:
+        tmp = Path(tmp)
+        spec = tiny.SyntheticSpec(
+            episode_lengths=[40] * 8, cameras={CAM: (96, 96), "observation.images.front": (96, 96)}
+        )
+        tiny.make_dataset(tmp / "data", repo_id="bench/train", spec=spec)
+        src = LeRobotSource("bench/train", tmp / "data")
+        _store(tmp / "store.zarr", src)
+        vlm = tiny.build_smolvlm(tmp / "vlm")
+        total_steps = args.rounds * (args.steps + 2) + 4
+
+        def make(lam: float):
+            cfg = TrainConfig(
+                targets=tmp / "store.zarr", output_dir=tmp / f"out{lam}", vlm_path=str(vlm), lambda_align=lam,
+                horizon=args.horizon, steps=total_steps, batch_size=args.batch_size, num_workers=args.workers,
+                holdout_episodes=0, policy_overrides=tuple(TINY_POLICY.items()), progress=False,
+            )  # fmt: skip
+            return prepare(cfg)
+
+        plain, phr = make(0.0), make(0.02)
+        plain.loader = torch.utils.data.DataLoader(  # lerobot's samples only, the same batches
+            plain.loader.dataset.dataset, batch_sampler=plain.loader.batch_sampler, num_workers=args.workers
+        )
+        siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **_SIGLIP_BASE)), "cpu")
+        offsets = [k / src.fps for k in range(args.horizon + 1)]
+        online_ds = LeRobotDataset(
+            "bench/train",
+            root=tmp / "data",
+            delta_timestamps={**plain.loader.dataset.delta_timestamps, CAM: offsets},
+        )
+        online = make(0.02)
+        online.loader = torch.utils.data.DataLoader(
+            online_ds, batch_size=args.batch_size, num_workers=args.workers, shuffle=True, drop_last=True
+        )
+        preprocess = siglip.preprocessor()
+
+        def online_step(run, batch):  # encode the H+1 future frames now, then train on their dynamics
+            frames = batch[CAM]  # (B, H+1, 3, h, w) float in [0, 1]
+            b = frames.shape[0]
+            flat = (frames.flatten(0, 1) * 255).round().to(torch.uint8)
+            s = siglip.encode(preprocess(flat)).reshape(b, args.horizon + 1, -1, siglip.info.dim)  # (B, H+1, P, D)
+            batch[CAM] = frames[:, 0]
+            batch[TARGET] = s[:, 1:] - s[:, :-1]
+            batch[TARGET_MASK] = ~batch[f"{CAM}_is_pad"][:, 1:]
+            return train_step(run, batch)
+
+        variants = {"plain": (plain, train_step), "phr": (phr, train_step), "online": (online, online_step)}
+        iters = {name: iter(r.loader) for name, (r, _) in variants.items()}
+        times = {name: [] for name in variants}
+        for _ in range(args.rounds):
+            for name, (r, fn) in variants.items():
+                _timed_steps(r, iters[name], 1, fn)  # warm-up (workers, caches)
+                times[name] += _timed_steps(r, iters[name], args.steps, fn)
+        step = {k: statistics.median(v) for k, v in times.items()}
+
+        # loaders alone: lerobot samples vs samples + targets, and targets alone vs the disk
+        reader = TargetReader(tmp / "store.zarr", TargetSpec(cameras=(CAM,), horizon=args.horizon))
+        n_batches = 12
+
+        def loader_rate(dataset) -> float:
+            loader = torch.utils.data.DataLoader(
+                dataset, batch_size=args.batch_size, num_workers=args.workers, shuffle=True
+            )
+            it = iter(loader)
+            next(it)
+            t = time.perf_counter()
+            for _ in range(n_batches):
+                next(it)
+            return n_batches * args.batch_size / (time.perf_counter() - t)
+
+        plain_rate = loader_rate(plain.loader.dataset)
+        phr_rate = loader_rate(phr.loader.dataset)
+        targets_rate = loader_rate(_TargetsOnly(reader, src.total_frames - args.horizon))
+        files = [f for f in (tmp / "store.zarr" / CAM / "delta_patch").rglob("*") if f.is_file()]
+        for f in files:
+            f.read_bytes()
+        t = time.perf_counter()
+        disk = sum(len(f.read_bytes()) for f in files)
+        seq_bps = disk / (time.perf_counter() - t)
+        target_bps = targets_rate * reader.bytes_per_sample()
+
+    result = {
+        "bench": "train",
+        "size": "tiny policy, SigLIP-base-shaped targets",
+        "machine": machine(),
+        "batch_size": args.batch_size,
+        "horizon": args.horizon,
+        "workers": args.workers,
+        "step_s": {k: round(v, 4) for k, v in step.items()},
+        "aux_overhead": round(step["phr"] / step["plain"], 3),
+        "online_overhead": round(step["online"] / step["plain"], 3),
+        "loader_cost": round(plain_rate / phr_rate, 3),
+        "target_read_efficiency": round(target_bps / seq_bps, 3),
+        "target_MBps": round(target_bps / 1e6, 1),
+        "sequential_MBps": round(seq_bps / 1e6, 1),
+    }
+    print(
+        f"train step (median of {args.rounds} x {args.steps}): plain {step['plain']:.3f} s, PHR {step['phr']:.3f} s, "
+        f"online SigLIP-base {step['online']:.3f} s\n"
+        f"  aux_overhead {result['aux_overhead']}  online_overhead {result['online_overhead']}  "
+        f"loader_cost {result['loader_cost']}  target_read_efficiency {result['target_read_efficiency']} "
+        f"({result['target_MBps']} of {result['sequential_MBps']} MB/s)"
+    )
+    emit(result)
+    return 0
+
+
+_SIGLIP_BASE = {"image_size": 224, "patch_size": 16, "hidden_size": 768, "num_layers": 12, "num_heads": 12}
+
+
+class _TargetsOnly(torch.utils.data.Dataset):
+    def __init__(self, reader, n: int):
+        self.reader, self.n = reader, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int):
+        return self.reader(i)
