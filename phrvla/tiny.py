@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from phrvla.encoders.base import RANDOM_INIT_FLAG
+from phrvla import RANDOM_INIT_FLAG
 
 
 def build_siglip(

@@ -129,7 +129,9 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
         kwargs = {f.name: getattr(base, f.name) for f in fields(base) if f.init}
     kwargs.update(
         vlm_model_name=kwargs.get("vlm_model_name", cfg.vlm_path),
-        load_vlm_weights=False,
+        # around a VLM: load its pretrained weights (never a silently random backbone); from a
+        # pretrained SmolVLA: its checkpoint holds every weight
+        load_vlm_weights=cfg.policy_path is None,
         device=cfg.device,
         input_features=inputs,
         output_features=outputs,
@@ -195,6 +197,8 @@ def prepare(cfg: TrainConfig) -> Run:
             missing, unexpected = policy.load_state_dict(base.state_dict(), strict=False)
             if unexpected or any(not k.startswith("future_head.") for k in missing):
                 raise PhrvlaError(f"weights of {cfg.policy_path} do not fit SmolVLA ({(unexpected or missing)[0]})")
+    _check_resumed_settings(cfg, policy.config, cameras) if checkpoint is not None else None
+    _warn_if_untrained(store, policy.config.vlm_model_name)
     policy.to(cfg.device)
     episodes = [e.index for e, ok in zip(store.episodes(), store.complete(), strict=True) if ok]
     num_held = cfg.holdout_episodes if len(episodes) > cfg.holdout_episodes else 0
@@ -225,7 +229,33 @@ def prepare(cfg: TrainConfig) -> Run:
         "targets %s of %s, %s, horizon %d x stride %d: %.1f kB per sample read from the store",
         "+".join(cameras), cfg.target_type, cfg.granularity, cfg.horizon, cfg.stride, reader.bytes_per_sample() / 1e3,
     )  # fmt: skip
-    return Run(cfg, policy, pre, post, loader, optimizer, scheduler, start, heldout, _mean_target(dataset, reader))
+    target_mean = torch.zeros(reader.shape[1:])
+    if heldout is not None and policy.future_head is not None:
+        target_mean = _mean_target(dataset, reader)
+    return Run(cfg, policy, pre, post, loader, optimizer, scheduler, start, heldout, target_mean)
+
+
+def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, cameras: tuple[str, ...]) -> None:
+    ours = (cameras, cfg.granularity, cfg.target_type, cfg.lambda_align, cfg.horizon, cfg.stride)
+    theirs = (
+        tuple(config.target_cameras), config.target_granularity, config.target_type,
+        config.lambda_align, config.target_horizon, config.target_stride,
+    )  # fmt: skip
+    if ours != theirs:
+        raise PhrvlaError(
+            f"--resume: the checkpoint was trained with cameras/granularity/target/lambda/horizon/stride {theirs}, "
+            f"this command asks for {ours}; use the same settings or a new --output-dir"
+        )
+
+
+def _warn_if_untrained(store: TargetStore, vlm: str) -> None:
+    from phrvla import RANDOM_INIT_FLAG
+
+    if store.attrs["encoder"].get("random_init"):
+        log.warning("WARNING: the store's targets come from a randomly initialised encoder (tests/demo)")
+    config = Path(vlm) / "config.json"
+    if config.is_file() and json.loads(config.read_text()).get(RANDOM_INIT_FLAG):
+        log.warning("WARNING: the VLM at %s is randomly initialised (built by phrvla.tiny for tests and demos)", vlm)
 
 
 def _mean_target(dataset, reader: TargetReader, max_samples: int = 512) -> torch.Tensor:

@@ -50,7 +50,9 @@ def reference_store(tmp_path_factory, split_dataset_root, siglip_dir):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("crash_at", ["decode:5", "encode:6", "write:3", "mark:2", "mark:4"])
+# each point is hit a deterministic number of times; how many episodes one mark call covers depends
+# on the writer thread's timing, so only the first mark is a fixed moment
+@pytest.mark.parametrize("crash_at", ["decode:5", "encode:6", "write:3", "write:7", "mark:1"])
 def test_kill_and_resume_equals_uninterrupted(tmp_path, split_dataset_root, siglip_dir, reference_store, crash_at):
     out = tmp_path / "killed.zarr"
     r = _run(split_dataset_root, siglip_dir, out, crash_at)
@@ -59,6 +61,8 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path, split_dataset_root, sigl
     killed = TargetStore.open(out)
     done = killed.complete()
     assert not done.all()
+    if crash_at == "mark:1":
+        assert not done.any()  # killed while marking the first episodes: none is marked
     ref = zarr.open_group(reference_store, mode="r")
     for ep, ok in zip(killed.episodes(), done, strict=True):
         if ok:
@@ -75,12 +79,3 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path, split_dataset_root, sigl
     _assert_same_store(out, reference_store)
     src = LeRobotSource("phrvla/split", split_dataset_root)
     assert check_store(TargetStore.open(out), src) == []
-
-
-def test_crash_before_any_mark_leaves_a_valid_empty_store(tmp_path, split_dataset_root, siglip_dir):
-    out = tmp_path / "early.zarr"
-    r = _run(split_dataset_root, siglip_dir, out, "mark:1")
-    assert r.returncode == -signal.SIGKILL
-    store = TargetStore.open(out)
-    assert not store.complete().any()
-    assert check_store(store, LeRobotSource("phrvla/split", split_dataset_root)) == []

@@ -185,3 +185,16 @@ def test_shuffle_targets_pairs_samples_with_other_samples_targets(siglip_store, 
     assert sorted(rows) == list(range(19)) and rows != list(range(19))  # a permutation of the same samples
     for i in (0, 5, 18):
         assert torch.equal(shuffled[i][T], reader(rows[i])[0])
+
+
+def test_vlm_path_loads_the_vlms_weights_not_random_ones(tmp_path, siglip_store, vlm_dir):
+    from safetensors.torch import load_file
+
+    from phrvla.train import prepare
+
+    run = prepare(_cfg(siglip_store, tmp_path / "w", vlm_dir, seed=5))  # a seed unlike the VLM builder's
+    saved = load_file(vlm_dir / "model.safetensors")
+    key = next(k for k in saved if k.endswith("text_model.embed_tokens.weight"))
+    ours = next(p for n, p in run.policy.named_parameters() if n.endswith("text_model.embed_tokens.weight"))
+    assert torch.equal(ours.float(), saved[key].to(ours.dtype).float())  # lerobot loads the VLM in bf16
+    assert not torch.equal(ours.float(), torch.zeros_like(ours.float()))

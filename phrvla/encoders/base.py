@@ -11,11 +11,10 @@ from pathlib import Path
 
 import torch
 
+from phrvla import RANDOM_INIT_FLAG
 from phrvla.errors import PhrvlaError
 
 log = logging.getLogger(__name__)
-
-RANDOM_INIT_FLAG = "phrvla_random_init"  # config attribute set by phrvla.tiny on untrained models
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import torch
@@ -16,9 +16,13 @@ def to_smolvla(policy: PHRVLAPolicy) -> SmolVLAPolicy:
     """The same network without the future head, as lerobot's own `SmolVLAPolicy`."""
     cfg = policy.config
     smol_cfg = SmolVLAConfig(**{f.name: getattr(cfg, f.name) for f in fields(SmolVLAConfig) if f.init})
-    with torch.random.fork_rng():  # building the shell draws random init: keep the training RNG untouched
-        plain = SmolVLAPolicy(smol_cfg)
     state = {k: v for k, v in policy.state_dict().items() if not k.startswith("future_head.")}
+    with torch.random.fork_rng():  # building the shell draws random init: keep the training RNG untouched
+        plain = SmolVLAPolicy(replace(smol_cfg, load_vlm_weights=False))  # a shell: the weights come next
+    plain.config.load_vlm_weights = cfg.load_vlm_weights  # lerobot then rebuilds it exactly as trained
+    for name, t in [*plain.named_parameters(), *plain.named_buffers()]:
+        if name in state:
+            t.data = t.data.to(state[name].dtype)  # e.g. a bf16 VLM loaded by lerobot stays bf16
     plain.load_state_dict(state, strict=True)
     return plain.to(next(policy.parameters()).device)
 
