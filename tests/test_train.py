@@ -198,3 +198,9 @@ def test_vlm_path_loads_the_vlms_weights_not_random_ones(tmp_path, siglip_store,
     ours = next(p for n, p in run.policy.named_parameters() if n.endswith("text_model.embed_tokens.weight"))
     assert torch.equal(ours.float(), saved[key].to(ours.dtype).float())  # lerobot loads the VLM in bf16
     assert not torch.equal(ours.float(), torch.zeros_like(ours.float()))
+
+
+def test_resume_with_other_target_settings_is_refused(tmp_path, siglip_store, vlm_dir):
+    train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1))
+    with pytest.raises(PhrvlaError, match="--resume: the checkpoint was trained with"):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, lambda_align=0.05))
