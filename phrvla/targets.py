@@ -38,16 +38,6 @@ class TargetSpec:
         if self.horizon <= 0 or self.stride <= 0:
             raise PhrvlaError("--horizon and --stride must be positive")
 
-    @classmethod
-    def from_config(cls, config) -> TargetSpec:
-        return cls(
-            cameras=tuple(config.target_cameras),
-            granularity=config.target_granularity,
-            target_type=config.target_type,
-            horizon=config.target_horizon,
-            stride=config.target_stride,
-        )
-
 
 class TargetReader:
     """Reads targets of single frames from a store; safe to pickle into DataLoader workers.

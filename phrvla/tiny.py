@@ -251,6 +251,16 @@ def build_smolvlm(
     return path
 
 
+SMOLVLA_DEBUG = {  # a debug-sized SmolVLA: 2 VLM layers, chunks of 10 actions, 64 px images
+    "num_vlm_layers": 2,
+    "chunk_size": 10,
+    "n_action_steps": 10,
+    "resize_imgs_with_padding": (64, 64),
+    "max_state_dim": 8,
+    "max_action_dim": 8,
+}
+
+
 def smolvla_kwargs(
     vlm_path: str | Path,
     *,
@@ -266,14 +276,12 @@ def smolvla_kwargs(
     inputs = {cam: PolicyFeature(type=FeatureType.VISUAL, shape=(3, image_size, image_size)) for cam in cameras}
     inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))
     return {
+        **SMOLVLA_DEBUG,
         "vlm_model_name": str(vlm_path),
         "load_vlm_weights": False,
-        "num_vlm_layers": 2,
         "chunk_size": chunk_size,
         "n_action_steps": chunk_size,
         "resize_imgs_with_padding": (image_size, image_size),
-        "max_state_dim": 8,
-        "max_action_dim": 8,
         "device": "cpu",
         "input_features": inputs,
         "output_features": {"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))},

@@ -44,11 +44,7 @@ def vlm_dir(tmp_path_factory) -> Path:
 
 
 # debug-sized SmolVLA around `vlm_dir` (chunk of 10 actions, 64 px images, a small future head)
-TINY_POLICY = (
-    ("num_vlm_layers", 2), ("chunk_size", 10), ("n_action_steps", 10), ("resize_imgs_with_padding", (64, 64)),
-    ("max_state_dim", 8), ("max_action_dim", 8), ("head_width", 16), ("head_num_heads", 2),
-    ("scheduler_warmup_steps", 2),
-)  # fmt: skip
+TINY_POLICY = tuple({**tiny.SMOLVLA_DEBUG, "head_width": 16, "head_num_heads": 2, "scheduler_warmup_steps": 2}.items())
 
 
 @pytest.fixture(scope="session")

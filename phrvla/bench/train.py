@@ -25,16 +25,9 @@ import torch
 
 from phrvla import tiny
 from phrvla.bench.common import emit, machine
+from phrvla.bench.precompute import SIZES
 
 CAM = "observation.images.wrist"
-TINY_POLICY = {
-    "num_vlm_layers": 2,
-    "chunk_size": 10,
-    "n_action_steps": 10,
-    "resize_imgs_with_padding": (64, 64),
-    "max_state_dim": 8,
-    "max_action_dim": 8,
-}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -98,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
             cfg = TrainConfig(
                 targets=tmp / "store.zarr", output_dir=tmp / f"out{lam}", vlm_path=str(vlm), lambda_align=lam,
                 horizon=args.horizon, steps=total_steps, batch_size=args.batch_size, num_workers=args.workers,
-                holdout_episodes=0, policy_overrides=tuple(TINY_POLICY.items()), progress=False,
+                holdout_episodes=0, policy_overrides=tuple(tiny.SMOLVLA_DEBUG.items()), progress=False,
             )  # fmt: skip
             return prepare(cfg)
 
@@ -106,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         plain.loader = torch.utils.data.DataLoader(  # lerobot's samples only, the same batches
             plain.loader.dataset.dataset, batch_sampler=plain.loader.batch_sampler, num_workers=args.workers
         )
-        siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **_SIGLIP_BASE)), "cpu")
+        siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **SIZES["base"])), "cpu")
         offsets = [k / src.fps for k in range(args.horizon + 1)]
         online_ds = LeRobotDataset(
             "bench/train",
@@ -188,9 +181,6 @@ def run(args: argparse.Namespace) -> int:
     )
     emit(result)
     return 0
-
-
-_SIGLIP_BASE = {"image_size": 224, "patch_size": 16, "hidden_size": 768, "num_layers": 12, "num_heads": 12}
 
 
 class _TargetsOnly(torch.utils.data.Dataset):

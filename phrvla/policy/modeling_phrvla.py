@@ -50,13 +50,7 @@ class PHRVLAPolicy(SmolVLAPolicy):
             return loss, info
         if reduction != "mean":
             raise ValueError("the PHR loss supports reduction='mean' only")
-        captured: list[torch.Tensor] = []
-        hook = self.model.action_out_proj.register_forward_pre_hook(lambda _m, args: captured.append(args[0]))
-        try:
-            loss_vla, info = super().forward(batch, noise=noise, time=time)
-        finally:
-            hook.remove()
-        z = captured[-1]  # (B, chunk, E), float32
+        loss_vla, info, z = self._vla_forward(batch, noise, time)
         pred = self.future_head(z)  # (B, H, N, D)
         loss_align = masked_mse(pred, batch[TARGET], batch[TARGET_MASK])
         loss = loss_vla + self.config.lambda_align * loss_align
@@ -67,10 +61,14 @@ class PHRVLAPolicy(SmolVLAPolicy):
         """The head's prediction (B, H, N, D) for a batch, as in training (for held-out checks)."""
         if self.future_head is None:
             raise ValueError("this policy has no future head (lambda_align = 0)")
+        return self.future_head(self._vla_forward(batch, noise, time)[2])
+
+    def _vla_forward(self, batch, noise, time) -> tuple[torch.Tensor, dict, torch.Tensor]:
+        """SmolVLA's training forward; returns (L_VLA, its loss dict, z_t (B, chunk, E) float32)."""
         captured: list[torch.Tensor] = []
         hook = self.model.action_out_proj.register_forward_pre_hook(lambda _m, args: captured.append(args[0]))
         try:
-            super().forward(batch, noise=noise, time=time)
+            loss_vla, info = super().forward(batch, noise=noise, time=time)
         finally:
             hook.remove()
-        return self.future_head(captured[-1])
+        return loss_vla, info, captured[-1]
