@@ -1,7 +1,9 @@
-"""Summaries of datasets and target stores, and `check_store`, the store-vs-dataset validator."""
+"""Summaries of datasets, target stores and training runs, and `check_store`, the store-vs-dataset validator."""
 
 from __future__ import annotations
 
+import json
+import math
 from collections import Counter
 from pathlib import Path
 
@@ -162,10 +164,68 @@ def open_any(path: str) -> TargetStore | LeRobotSource:
     if (p / "meta" / "info.json").is_file():
         return LeRobotSource(p.name, p)
     if p.exists():
-        raise PhrvlaError(f"{path} is neither a phrvla target store nor a LeRobot dataset directory")
+        raise PhrvlaError(
+            f"{path} is neither a phrvla target store, a LeRobot dataset directory nor a training run directory "
+            "(with metrics.jsonl)"
+        )
     if path.count("/") == 1:
         return LeRobotSource(path)
     raise PhrvlaError(f"{path} does not exist; pass a target store, a dataset directory or a dataset repo id")
+
+
+def is_run_dir(path: str | Path) -> bool:
+    """True when `path` is a `phrvla-train` output directory (it holds metrics.jsonl)."""
+    return (Path(path).expanduser() / "metrics.jsonl").is_file()
+
+
+def read_metrics(run_dir: str | Path) -> list[dict]:
+    """The records of a run's metrics.jsonl, one per step, sorted by step.
+
+    A resumed run may log a step twice (it re-runs the steps after its last checkpoint); the last
+    record of a step wins.
+    """
+    path = Path(run_dir).expanduser() / "metrics.jsonl"
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise PhrvlaError(f"cannot read {path}: {e}") from e
+    by_step: dict[int, dict] = {}
+    for n, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            record = None
+        if not isinstance(record, dict) or not isinstance(record.get("step"), int):
+            raise PhrvlaError(f"{path} line {n} is not a JSON object with an integer 'step'; is it a phrvla-train log?")
+        by_step[record["step"]] = record
+    if not by_step:
+        raise PhrvlaError(f"{path} is empty: the run has not logged a step yet")
+    return [by_step[k] for k in sorted(by_step)]
+
+
+def run_labels(paths: list[str]) -> list[str]:
+    """Directory names of runs, or the paths as given where two names coincide."""
+    names = [Path(p).expanduser().resolve().name for p in paths]
+    return names if len(set(names)) == len(names) else [str(p) for p in paths]
+
+
+def _last(records: list[dict], key: str) -> float | None:
+    values = [r[key] for r in records if isinstance(r.get(key), int | float) and math.isfinite(r[key])]
+    return values[-1] if values else None
+
+
+def summarize_run(path: str | Path, label: str, records: list[dict]) -> dict:
+    """Steps logged and the last losses and held-out R² of a training run."""
+    return {
+        "path": str(path),
+        "label": label,
+        "steps_logged": len(records),
+        "first_step": records[0]["step"],
+        "last_step": records[-1]["step"],
+        **{key: _last(records, key) for key in ("loss", "loss_vla", "loss_align", "heldout_r2")},
+    }
 
 
 def store_dataset(store: TargetStore, repo_id: str | None, root: str | None) -> LeRobotSource:
@@ -180,6 +240,15 @@ def store_dataset(store: TargetStore, repo_id: str | None, root: str | None) -> 
 def format_summary(summary: dict) -> str:
     """Human-readable text of `summarize_dataset` or `summarize_store` output."""
     lines = []
+    if summary["kind"] == "runs":
+        for r in summary["runs"]:
+            lines.append(
+                f"training run {r['label']} at {r['path']}: {r['steps_logged']} steps logged "
+                f"({r['first_step']}..{r['last_step']})"
+            )
+            values = ", ".join(f"{k} {_fmt(r[k])}" for k in ("loss", "loss_vla", "loss_align", "heldout_r2"))
+            lines.append(f"  last {values}")
+        return "\n".join(lines)
     if summary["kind"] == "dataset":
         s = summary
         el = s["episode_length"]
@@ -224,3 +293,7 @@ def format_summary(summary: dict) -> str:
                 f"compression {v['compression_ratio']}x"
             )
     return "\n".join(lines)
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.4g}"

@@ -35,7 +35,7 @@ from phrvla.errors import PhrvlaError
 from phrvla.faults import crash_point
 
 FORMAT = "phrvla-targets"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: Blosc cname recorded in `layout`, lz4 by default (1: zstd only)
 PATCH_ARRAYS = ("patch", "delta_patch")
 MEAN_ARRAYS = ("mean", "delta_mean")
 ARRAYS = PATCH_ARRAYS + MEAN_ARRAYS
@@ -51,7 +51,8 @@ class StoreLayout:
 
     chunk_rows: int | None = None  # frames per chunk of the patch arrays; None: `auto_chunk_rows`
     shard_rows: int = 256  # frames per shard file; every per-frame array shards rows identically
-    clevel: int = 3  # Blosc zstd level
+    cname: str = "lz4"  # Blosc compressor: "lz4" (fast random reads, the default) or "zstd" (smaller)
+    clevel: int | None = None  # Blosc level; None: 5 for lz4, 3 for zstd
     dtype: str = "float16"  # storage dtype of the latents ("float16" or "float32")
 
     def __post_init__(self):
@@ -61,19 +62,29 @@ class StoreLayout:
             raise PhrvlaError(f"shard_rows ({self.shard_rows}) must be a multiple of chunk_rows ({self.chunk_rows})")
         if self.dtype not in ("float16", "float32"):
             raise PhrvlaError(f"storage dtype must be float16 or float32, got '{self.dtype}'")
-        if not 0 <= self.clevel <= 9:
+        if self.cname not in CNAMES:
+            raise PhrvlaError(f"compressor must be one of {', '.join(CNAMES)}, got '{self.cname}'")
+        if self.clevel is not None and not 0 <= self.clevel <= 9:
             raise PhrvlaError(f"clevel must be in 0..9, got {self.clevel}")
 
     def resolved(self, *, num_frames: int, row_bytes: int) -> StoreLayout:
         """The concrete layout for an array of `num_frames` rows of `row_bytes` bytes each."""
         chunk = self.chunk_rows or auto_chunk_rows(row_bytes, self.shard_rows)
         shard = min(self.shard_rows, _round_up(num_frames, chunk))  # a small dataset gets one shard
-        return replace(self, chunk_rows=chunk, shard_rows=shard)
+        return replace(
+            self,
+            chunk_rows=chunk,
+            shard_rows=shard,
+            clevel=DEFAULT_CLEVEL[self.cname] if self.clevel is None else self.clevel,
+        )
 
     def compressor(self) -> BloscCodec:
-        return BloscCodec(cname="zstd", clevel=self.clevel, shuffle="shuffle", typesize=np.dtype(self.dtype).itemsize)
+        clevel = DEFAULT_CLEVEL[self.cname] if self.clevel is None else self.clevel
+        return BloscCodec(cname=self.cname, clevel=clevel, shuffle="shuffle", typesize=np.dtype(self.dtype).itemsize)
 
 
+CNAMES = ("lz4", "zstd")
+DEFAULT_CLEVEL = {"lz4": 5, "zstd": 3}
 CHUNK_TARGET_BYTES = 512 * 1024
 
 
@@ -254,7 +265,7 @@ class TargetStore:
 
     @property
     def layout(self) -> StoreLayout:
-        return StoreLayout(**self.attrs["layout"])
+        return StoreLayout(**{"cname": "zstd", **self.attrs["layout"]})  # version 1 stores were zstd
 
     def episodes(self) -> list[Episode]:
         """The store's episode table (tasks are not stored and come back empty)."""

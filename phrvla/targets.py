@@ -1,9 +1,11 @@
 """Stage two's reader: the PHR targets of a frame, read from a target store next to LeRobot samples.
 
 `TargetReader` turns a global frame index into (target (H, N, D), mask (H,)); `PHRDataset` wraps a
-`LeRobotDataset` and adds them to every sample under `phr.target` / `phr.target_mask`. The store is
-opened lazily in each DataLoader worker, and a sample reads one contiguous row window per camera
-(H rows for stride-1 dynamics), which is the access the store's small chunks are laid out for.
+`LeRobotDataset` and adds them to every sample under `phr.target` / `phr.target_mask`. A sample
+reads one contiguous row window per camera (H rows for stride-1 dynamics), which is the access the
+store's small chunks are laid out for, straight from the shard files (`phrvla.shards`). Targets
+read as stored stay in the store's dtype (float16) until the trainer moves them to the device,
+which halves what DataLoader workers pass to the main process; strided differences are float32.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import torch
 from phrvla.errors import PhrvlaError
 from phrvla.policy.configuration_phrvla import GRANULARITIES, TARGET_TYPES
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
+from phrvla.shards import RowReader
 from phrvla.store import TargetStore
 
 
@@ -57,13 +60,20 @@ class TargetReader:
             )
         self.num_tokens_per_camera = store.attrs["num_patches"] if spec.granularity == "patch" else 1
         self.dim = int(store.attrs["dim"])
+        # as stored (float16) when read as stored; float32 when computed (differences of strided frames)
+        computed = spec.target_type == "dynamics" and spec.stride > 1
+        self.dtype = np.dtype(np.float32 if computed else store.attrs["dtype"])
         self.last_of_row = np.empty(store.num_frames, dtype=np.int64)  # (N,): last row of each row's episode
         for e in store.episodes():
             self.last_of_row[e.first : e.last + 1] = e.last
-        self._store: TargetStore | None = None
+        patch = spec.granularity == "patch"
+        name = ("delta_patch" if patch else "delta_mean") if self._reads_deltas else ("patch" if patch else "mean")
+        self.arrays = {cam: RowReader(self.store_path / cam / name) for cam in spec.cameras}  # maps open lazily
 
-    def __getstate__(self) -> dict:
-        return {**self.__dict__, "_store": None}  # each worker opens its own
+    @property
+    def _reads_deltas(self) -> bool:
+        """Stride-1 dynamics are the stored deltas; everything else is computed from absolute latents."""
+        return self.spec.target_type == "dynamics" and self.spec.stride == 1
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -73,13 +83,11 @@ class TargetReader:
     def bytes_per_sample(self, itemsize: int = 2) -> int:
         """Bytes read from the store for one sample (stride-1 dynamics read H rows per camera)."""
         h, n, d = self.shape
-        rows = h if (self.spec.target_type == "dynamics" and self.spec.stride == 1) else h + 1
+        rows = h if self._reads_deltas else h + 1
         return rows * n * d * itemsize
 
     def __call__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Targets of global frame `index`: ((H, N, D) float32, (H,) bool mask of steps inside the episode)."""
-        if self._store is None:
-            self._store = TargetStore.open(self.store_path)
+        """Targets of global frame `index`: ((H, N, D) `self.dtype`, (H,) bool mask of steps inside the episode)."""
         h, s = self.spec.horizon, self.spec.stride
         last = int(self.last_of_row[index])
         offsets = np.arange(1, h + 1) * s  # (H,): frame offsets of the supervised steps
@@ -89,21 +97,18 @@ class TargetReader:
         return torch.from_numpy(target), torch.from_numpy(mask)
 
     def _camera(self, cam: str, t: int, last: int, offsets: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        patch = self.spec.granularity == "patch"
         h = len(offsets)
-        out = np.zeros((h, self.num_tokens_per_camera, self.dim), dtype=np.float32)  # (H, n, D); 0 where invalid
+        out = np.zeros((h, self.num_tokens_per_camera, self.dim), dtype=self.dtype)  # (H, n, D); 0 where invalid
         n_valid = int(mask.sum())
         if n_valid == 0:
             return out
-        if self.spec.target_type == "dynamics" and self.spec.stride == 1:
+        if self._reads_deltas:
             # y_k = s[t+k] - s[t+k-1] = delta[t+k-1]: rows t .. t+n_valid-1 of the stored deltas
-            arr = self._store.array(cam, "delta_patch" if patch else "delta_mean")
-            rows = arr[t : t + n_valid].astype(np.float32)
+            rows = self.arrays[cam].read(t, t + n_valid)
         else:
             # s at t, t+S, ..., t+HS (only those inside the episode), read as one window and subsampled
-            arr = self._store.array(cam, "patch" if patch else "mean")
             stop = t + int(offsets[n_valid - 1]) + 1
-            window = arr[t:stop].astype(np.float32)[:: self.spec.stride]  # (n_valid + 1, ...)
+            window = self.arrays[cam].read(t, stop).astype(self.dtype)[:: self.spec.stride]  # (n_valid + 1, ...)
             rows = window[1:] - window[:-1] if self.spec.target_type == "dynamics" else window[1:]
         out[:n_valid] = rows.reshape(n_valid, self.num_tokens_per_camera, self.dim)
         return out

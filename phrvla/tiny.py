@@ -99,6 +99,10 @@ class SyntheticSpec:
     square: int = 12  # side of the moving square, in pixels
     seed: int = 0
     video_files_size_in_mb: float | None = None  # small values put each episode in its own video file
+    # "wrap": the square runs diagonally and wraps around; "left-right": even episodes move it right, odd
+    # ones left, at `speed` pixels per frame, and the task text says which (so the future is predictable)
+    motion: str = "wrap"
+    speed: int = 3
 
 
 def square_position(
@@ -107,9 +111,18 @@ def square_position(
     """Top-left (row, col) of the moving square; a pure function so tests can locate it."""
     h, w = hw
     span_r, span_c = max(h - spec.square, 1), max(w - spec.square, 1)
+    if spec.motion == "left-right":
+        c = min(spec.speed * t, span_c)
+        return (span_r // 2 + 3 * (episode // 2)) % span_r, c if episode % 2 == 0 else span_c - c
     r = (3 * t + 5 * episode + 7 * camera_index) % span_r
     c = (4 * t + 11 * episode) % span_c
     return r, c
+
+
+def task_text(spec: SyntheticSpec, episode: int) -> str:
+    if spec.motion == "left-right":
+        return f"move the square {'right' if episode % 2 == 0 else 'left'}"
+    return f"move the square ({episode % 2})"
 
 
 def synthetic_frame(spec: SyntheticSpec, camera_index: int, episode: int, t: int, hw: tuple[int, int]) -> np.ndarray:
@@ -147,7 +160,7 @@ def make_dataset(root: str | Path, *, repo_id: str = "phrvla/synthetic", spec: S
             phase = np.float32(t / max(length - 1, 1))
             frame["observation.state"] = np.array([phase, e, 0, 1], np.float32)
             frame["action"] = np.array([1 - phase, phase, 0, 0], np.float32)
-            frame["task"] = f"move the square ({e % 2})"
+            frame["task"] = task_text(spec, e)
             ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()
@@ -195,6 +208,7 @@ def build_smolvlm(
     torch.manual_seed(seed)
     path = Path(path)
     words = "a the move pick place put open close push pull square cube red blue green to of on in and".split()
+    words += "left right up down".split()
     specials = ["<pad>", "<unk>", "<|im_start|>", "<row_1_col_1>", *SMOLVLM_SPECIAL_TOKENS.values()]
     vocab = {tok: i for i, tok in enumerate(specials + words + [str(i) for i in range(10)] + list("(),.:"))}
     backend = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))

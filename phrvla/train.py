@@ -5,12 +5,19 @@ The trainer never imports or loads the frozen encoder: targets come from the sto
     prepare(cfg)      store + dataset checks, policy, lerobot processors, loader, optimizer, scheduler
     train_step(...)   one optimisation step (forward, backward, clip, step), lerobot's update_policy
     save(run, step)   lerobot's checkpoint layout; pretrained_model/ is a plain SmolVLA
+
+Data-parallel through `accelerate`, as lerobot's own trainer does:
+`accelerate launch --multi_gpu --num_processes W phrvla-train ...` (W processes, on CPU too with
+`--device cpu`). `--batch-size` is per process, the global batch is W times it. Each step's global
+batch, flow-matching noise and time depend only on (seed, step), and each process takes its slice
+of them, so W processes compute the same loss as one process with the global batch.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -71,7 +78,9 @@ class TrainConfig:
 @dataclass
 class Run:
     cfg: TrainConfig
-    policy: PHRVLAPolicy
+    accelerator: object  # accelerate.Accelerator
+    policy: PHRVLAPolicy  # the module itself (checkpoints, evaluation)
+    model: torch.nn.Module  # what the step calls: `policy`, wrapped for data parallelism when W > 1
     preprocessor: object
     postprocessor: object
     loader: torch.utils.data.DataLoader
@@ -83,20 +92,49 @@ class Run:
 
 
 class StepBatches(torch.utils.data.Sampler):
-    """Batches of indices that depend only on (seed, step), so a resumed run sees the same batches."""
+    """Batches of indices that depend only on (seed, step), so a resumed run sees the same batches.
 
-    def __init__(self, num_samples: int, batch_size: int, seed: int, start_step: int, num_steps: int):
+    The global batch of a step has `batch_size * world` samples; process `rank` gets its slice.
+    """
+
+    def __init__(
+        self,
+        num_samples: int,
+        batch_size: int,
+        seed: int,
+        start_step: int,
+        num_steps: int,
+        rank: int = 0,
+        world: int = 1,
+    ):
         self.n, self.bs, self.seed, self.start, self.stop = num_samples, batch_size, seed, start_step, num_steps
+        self.rank, self.world = rank, world
 
     def __len__(self) -> int:
         return self.stop - self.start
 
     def __iter__(self):
-        per_epoch = max(self.n // self.bs, 1)
+        g = self.bs * self.world
+        per_epoch = max(self.n // g, 1)
         for step in range(self.start, self.stop):
             epoch, k = divmod(step, per_epoch)
             perm = torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed * 100_003 + epoch))
-            yield perm[k * self.bs : (k + 1) * self.bs].tolist() if self.n >= self.bs else perm.tolist()
+            batch = perm[k * g : (k + 1) * g] if self.n >= g else perm
+            yield batch[self.rank * self.bs : (self.rank + 1) * self.bs].tolist()
+
+
+def step_noise(
+    seed: int, step: int, global_batch: int, chunk: int, action_dim: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flow-matching noise (G, chunk, A) and time (G,) of a step's global batch, from (seed, step) alone.
+
+    The same distributions as SmolVLA's `sample_noise` / `sample_time`: standard normal noise, and
+    t = 0.999 * Beta(1.5, 1) + 0.001, drawn by inverting the Beta(1.5, 1) CDF x^1.5.
+    """
+    gen = torch.Generator().manual_seed(seed * 1_000_003 + step)
+    noise = torch.randn(global_batch, chunk, action_dim, generator=gen)
+    u = torch.rand(global_batch, generator=gen)
+    return noise, u.pow(1 / 1.5) * 0.999 + 0.001
 
 
 def _check_store_matches_dataset(store: TargetStore, src) -> None:
@@ -144,6 +182,10 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
         target_num_patches=int(store.attrs["num_patches"]),
         target_dim=int(store.attrs["dim"]),
     )
+    known = {f.name for f in fields(PHRVLAConfig) if f.init}
+    unknown = [k for k, _ in cfg.policy_overrides if k not in known]
+    if unknown:
+        raise PhrvlaError(f"--policy-set: '{unknown[0]}' is not a SmolVLA/PHR config field; see PHRVLAConfig")
     kwargs.update(dict(cfg.policy_overrides))
     try:
         return PHRVLAConfig(**kwargs)
@@ -168,6 +210,30 @@ def last_checkpoint(output_dir: Path) -> Path | None:
     return link.resolve() if link.exists() else None
 
 
+MPI_SIZE_VARS = ("WORLD_SIZE", "PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE")
+
+
+def make_accelerator(device: str):
+    """lerobot's trainer settings: scheduler stepped by us, unused parameters allowed, bf16 on GPU."""
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs
+
+    env = os.environ
+    if env.get("ACCELERATE_USE_CPU", "").lower() in ("true", "1") and "MASTER_ADDR" in env:
+        if not any(k in env for k in MPI_SIZE_VARS):  # `accelerate launch --cpu --num_processes N>1`, no mpirun
+            raise PhrvlaError(
+                "accelerate launch --cpu starts only one process (several need --mpirun_hostfile); for N processes "
+                "on CPU run `accelerate launch --multi_gpu --num_processes N phrvla-train --device cpu ...`"
+            )
+
+    return Accelerator(
+        cpu=device == "cpu",
+        mixed_precision="bf16" if device.startswith("cuda") else "no",
+        step_scheduler_with_optimizer=False,
+        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
+    )
+
+
 def prepare(cfg: TrainConfig) -> Run:
     """Checks the store against the dataset and builds everything a run needs (or resumes one)."""
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -176,6 +242,9 @@ def prepare(cfg: TrainConfig) -> Run:
 
     from phrvla.dataset import LeRobotSource
 
+    accelerator = make_accelerator(cfg.device)
+    if not accelerator.is_main_process:  # one process reports
+        logging.getLogger("phrvla").setLevel(logging.WARNING)
     store = TargetStore.open(cfg.targets)
     recorded = store.attrs["dataset"]
     src = LeRobotSource(cfg.dataset or recorded["repo_id"], cfg.root or recorded["root"])
@@ -199,7 +268,7 @@ def prepare(cfg: TrainConfig) -> Run:
                 raise PhrvlaError(f"weights of {cfg.policy_path} do not fit SmolVLA ({(unexpected or missing)[0]})")
     _check_resumed_settings(cfg, policy.config, cameras) if checkpoint is not None else None
     _warn_if_untrained(store, policy.config.vlm_model_name)
-    policy.to(cfg.device)
+    policy.to(accelerator.device)
     episodes = [e.index for e, ok in zip(store.episodes(), store.complete(), strict=True) if ok]
     num_held = cfg.holdout_episodes if len(episodes) > cfg.holdout_episodes else 0
     train_eps, held_eps = episodes[: len(episodes) - num_held], episodes[len(episodes) - num_held :]
@@ -220,19 +289,30 @@ def prepare(cfg: TrainConfig) -> Run:
         start, optimizer, scheduler = load_training_state(checkpoint, optimizer, scheduler)
     loader = torch.utils.data.DataLoader(
         PHRDataset(dataset, reader, shuffle_seed=cfg.seed + 1 if cfg.shuffle_targets else None),
-        batch_sampler=StepBatches(len(dataset), cfg.batch_size, cfg.seed, start, cfg.steps),
+        batch_sampler=StepBatches(
+            len(dataset),
+            cfg.batch_size,
+            cfg.seed,
+            start,
+            cfg.steps,
+            accelerator.process_index,
+            accelerator.num_processes,
+        ),
         num_workers=cfg.num_workers,
         generator=torch.Generator().manual_seed(cfg.seed),  # the global RNG stays the model's alone
         pin_memory=cfg.device.startswith("cuda"),
     )
     log.info(
-        "targets %s of %s, %s, horizon %d x stride %d: %.1f kB per sample read from the store",
+        "targets %s of %s, %s, horizon %d x stride %d: %.1f kB per sample read from the store; "
+        "global batch %d = %d x %d processes",
         "+".join(cameras), cfg.target_type, cfg.granularity, cfg.horizon, cfg.stride, reader.bytes_per_sample() / 1e3,
+        cfg.batch_size * accelerator.num_processes, cfg.batch_size, accelerator.num_processes,
     )  # fmt: skip
     target_mean = torch.zeros(reader.shape[1:])
     if heldout is not None and policy.future_head is not None:
         target_mean = _mean_target(dataset, reader)
-    return Run(cfg, policy, pre, post, loader, optimizer, scheduler, start, heldout, target_mean)
+    model, optimizer = accelerator.prepare(policy, optimizer)
+    return Run(cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean)
 
 
 def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, cameras: tuple[str, ...]) -> None:
@@ -267,7 +347,7 @@ def _mean_target(dataset, reader: TargetReader, max_samples: int = 512) -> torch
     total, count = torch.zeros(reader.shape[1:]), 0
     for row in rows:
         target, mask = reader(int(row))
-        total += target[mask].sum(dim=0)
+        total += target[mask].float().sum(dim=0)
         count += int(mask.sum())
     return total / max(count, 1)
 
@@ -275,7 +355,10 @@ def _mean_target(dataset, reader: TargetReader, max_samples: int = 512) -> torch
 def _split_targets(run: Run, batch: dict) -> tuple[dict, dict]:
     targets = {k: batch.pop(k) for k in (TARGET, TARGET_MASK) if k in batch}  # lerobot's processors drop them
     batch = run.preprocessor(batch)
-    return batch, {k: v.to(run.cfg.device, non_blocking=True) for k, v in targets.items()}
+    targets = {k: v.to(run.accelerator.device, non_blocking=True) for k, v in targets.items()}
+    if TARGET in targets:
+        targets[TARGET] = targets[TARGET].float()  # stored as float16; the loss is taken in float32
+    return batch, targets
 
 
 @torch.no_grad()
@@ -291,13 +374,15 @@ def heldout_r2(run: Run) -> dict:
         return {}
     policy.eval()
     gen = torch.Generator().manual_seed(cfg.seed)
-    mean = run.target_mean.to(cfg.device)
+    mean = run.target_mean.to(run.accelerator.device)
     sse = sse_mean = sse_zero = 0.0
     for raw in run.heldout:
         batch, t = _split_targets(run, raw)
         b = t[TARGET].shape[0]
-        noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=gen).to(cfg.device)
-        pred = policy.predict_future(batch, noise=noise, time=torch.full((b,), 0.5, device=cfg.device))
+        noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=gen).to(
+            run.accelerator.device
+        )
+        pred = policy.predict_future(batch, noise=noise, time=torch.full((b,), 0.5, device=run.accelerator.device))
         sse, sse_mean, sse_zero = (
             acc + part
             for acc, part in zip(
@@ -315,24 +400,32 @@ def squared_errors(pred, target, mask, mean) -> tuple[float, float, float]:
     return float((pred[mask] - y).pow(2).sum()), float((y - mean).pow(2).sum()), float(y.pow(2).sum())
 
 
-def train_step(run: Run, batch: dict) -> dict:
-    """One optimisation step on a raw batch; returns the step's metrics."""
-    policy, cfg = run.policy, run.cfg
+def train_step(run: Run, batch: dict, step: int) -> dict:
+    """Optimisation step `step` (1-based) on a raw batch; returns its metrics (averaged over processes)."""
+    acc, config, cfg = run.accelerator, run.policy.config, run.cfg
     batch, targets = _split_targets(run, batch)
     batch.update(targets)
-    policy.train()
-    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cfg.device.startswith("cuda")):
-        loss, info = policy.forward(batch)
+    world, rank, b = acc.num_processes, acc.process_index, cfg.batch_size
+    noise, time = step_noise(cfg.seed, step, b * world, config.chunk_size, config.max_action_dim)
+    noise, time = (x[rank * b : (rank + 1) * b].to(acc.device) for x in (noise, time))  # this process's slice
+    denominator = None
+    if world > 1 and TARGET_MASK in batch:  # valid steps of the global batch, shared out over the processes
+        denominator = acc.reduce(batch[TARGET_MASK].sum().float(), "sum").clamp(min=1.0) / world
+    run.model.train()
+    with acc.autocast():
+        loss, info = run.model(batch, noise=noise, time=time, align_denominator=denominator)
     run.optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), policy.config.optimizer_grad_clip_norm)
+    acc.backward(loss)
+    grad_norm = acc.clip_grad_norm_(run.model.parameters(), config.optimizer_grad_clip_norm)
     run.optimizer.step()
     if run.scheduler is not None:
         run.scheduler.step()
+    parts = torch.tensor([info["loss"], info["loss_vla"], info["loss_align"]], device=acc.device)
+    loss, loss_vla, loss_align = (float(x) for x in (acc.reduce(parts, "mean") if world > 1 else parts))
     return {
-        "loss": info["loss"],
-        "loss_vla": info["loss_vla"],
-        "loss_align": info["loss_align"],
+        "loss": loss,
+        "loss_vla": loss_vla,
+        "loss_align": loss_align,
         "grad_norm": float(grad_norm),
         "lr": run.optimizer.param_groups[0]["lr"],
     }
@@ -354,31 +447,39 @@ def save(run: Run, step: int) -> Path:
 
 
 def train(cfg: TrainConfig) -> list[dict]:
-    """Runs (or resumes) training; returns the metrics of the steps run."""
+    """Runs (or resumes) training; returns the metrics of the steps run (on every process)."""
     run = prepare(cfg)
-    cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    metrics_path = cfg.output_dir / "metrics.jsonl"
+    acc = run.accelerator
+    main = acc.is_main_process
+    if main:
+        cfg.output_dir.mkdir(parents=True, exist_ok=True)
     history = []
-    bar = tqdm(total=cfg.steps, initial=run.start_step, disable=not cfg.progress, desc="train", unit="step")
+    bar = tqdm(total=cfg.steps, initial=run.start_step, disable=not (cfg.progress and main), desc="train", unit="step")
+    metrics_file = (cfg.output_dir / "metrics.jsonl").open("a") if main else None
     t_data = time.perf_counter()
-    with metrics_path.open("a") as metrics_file:
+    try:
         for step, batch in enumerate(run.loader, start=run.start_step + 1):
             data_wait = time.perf_counter() - t_data
             t0 = time.perf_counter()
-            m = {"step": step, **train_step(run, batch)}
-            m["samples_per_s"] = cfg.batch_size / max(time.perf_counter() - t0 + data_wait, 1e-9)
+            m = {"step": step, **train_step(run, batch, step)}
+            m["samples_per_s"] = cfg.batch_size * acc.num_processes / max(time.perf_counter() - t0 + data_wait, 1e-9)
             m["data_wait_s"] = data_wait
-            if (cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps:
+            if main and ((cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps):
                 with torch.random.fork_rng():  # evaluation must not change the training run
                     m.update(heldout_r2(run))
             history.append(m)
-            if step % cfg.log_every == 0 or step == cfg.steps:
+            if main and (step % cfg.log_every == 0 or step == cfg.steps):
                 metrics_file.write(json.dumps(m) + "\n")
                 metrics_file.flush()
             bar.update(1)
             bar.set_postfix(loss=f"{m['loss']:.4f}", align=f"{m['loss_align']:.4f}", refresh=False)
             if (cfg.save_every and step % cfg.save_every == 0) or step == cfg.steps:
-                save(run, step)
+                if main:
+                    save(run, step)
+                acc.wait_for_everyone()
             t_data = time.perf_counter()
-    bar.close()
+    finally:
+        bar.close()
+        if metrics_file is not None:
+            metrics_file.close()
     return history

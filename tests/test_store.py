@@ -18,7 +18,7 @@ from phrvla.store import StoreLayout, TargetStore
 def test_store_opens_with_plain_zarr_and_dask(siglip_store):
     g = zarr.open_group(siglip_store, mode="r")
     n = sum(LENGTHS)
-    assert g.attrs["format"] == "phrvla-targets" and g.attrs["format_version"] == 1
+    assert g.attrs["format"] == "phrvla-targets" and g.attrs["format_version"] == 2
     assert sorted(g.attrs["cameras"]) == sorted([WRIST, FRONT])
     for cam in (WRIST, FRONT):
         assert g[cam]["patch"].shape == g[cam]["delta_patch"].shape == (n, 16, 32)
@@ -39,7 +39,7 @@ def test_compression_chunks_and_shards_are_as_configured(siglip_store):
     assert sharding["name"] == "sharding_indexed"
     assert sharding["configuration"]["chunk_shape"] == [4, 16, 32]
     blosc = [c for c in sharding["configuration"]["codecs"] if c["name"] == "blosc"][0]["configuration"]
-    assert (blosc["cname"], blosc["shuffle"], blosc["typesize"]) == ("zstd", "shuffle", 2)
+    assert (blosc["cname"], blosc["shuffle"], blosc["typesize"]) == ("lz4", "shuffle", 2)
     assert meta["fill_value"] == "NaN"
 
 
@@ -112,3 +112,22 @@ def test_layout_rejects_bad_values():
         StoreLayout(chunk_rows=3, shard_rows=8)
     with pytest.raises(PhrvlaError, match="float16 or float32"):
         StoreLayout(dtype="bfloat16")
+
+
+@pytest.mark.parametrize(("cname", "clevel"), [("lz4", 5), ("zstd", 3)])
+def test_compressor_choice_reaches_the_arrays_and_the_layout_attribute(tmp_path, cname, clevel):
+    from phrvla.dataset import Episode
+
+    eps = [Episode(0, 0, 9, ())]
+    store = TargetStore.create(
+        tmp_path / "s.zarr", attrs={"dataset": {}, "encoder": {}}, episodes=eps, num_frames=10, cameras=["cam"],
+        num_patches=4, dim=8, layout=StoreLayout(cname=cname),
+    )  # fmt: skip
+    for name in ("patch", "mean"):
+        meta = json.loads((tmp_path / "s.zarr" / "cam" / name / "zarr.json").read_text())
+        codecs = meta["codecs"][0]["configuration"]["codecs"] if name == "patch" else meta["codecs"]
+        blosc = [c for c in codecs if c["name"] == "blosc"][0]["configuration"]
+        assert (blosc["cname"], blosc["clevel"]) == (cname, clevel)
+    assert (store.layout.cname, store.layout.clevel) == (cname, clevel)
+    with pytest.raises(PhrvlaError, match="compressor must be one of"):
+        StoreLayout(cname="gzip")

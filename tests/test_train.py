@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -63,11 +64,11 @@ def test_resume_reproduces_the_uninterrupted_losses(tmp_path, siglip_store, vlm_
 
     real, calls = tr.train_step, []
 
-    def interrupted(run, batch):
+    def interrupted(run, batch, step):
         if len(calls) == 2:
             raise KeyboardInterrupt  # the run dies after step 2's checkpoint
         calls.append(1)
-        return real(run, batch)
+        return real(run, batch, step)
 
     monkeypatch.setattr(tr, "train_step", interrupted)
     with pytest.raises(KeyboardInterrupt):
@@ -125,6 +126,16 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "--target must be one of dynamics, absolute" in err
     rc, err = _cli(capsys, *base, "--resume")
     assert rc == 2 and "--resume: no checkpoint" in err
+    rc, err = _cli(capsys, *base, "--policy-set", "chunk_sise=10")
+    assert rc == 2 and "'chunk_sise' is not a SmolVLA/PHR config field" in err
+    rc, err = _cli(capsys, *base, "--policy-set", "chunk_size")
+    assert rc == 2 and "--policy-set expects FIELD=VALUE" in err
+
+
+def test_policy_set_values_are_json_or_strings():
+    assert train_cli.parse_overrides(["chunk_size=10", "resize_imgs_with_padding=[64, 64]", "vlm_model_name=a/b"]) == (
+        ("chunk_size", 10), ("resize_imgs_with_padding", (64, 64)), ("vlm_model_name", "a/b"),
+    )  # fmt: skip
 
 
 def test_pretrained_policy_with_other_features_is_refused(tmp_path, siglip_store, vlm_dir, capsys):
@@ -204,3 +215,60 @@ def test_resume_with_other_target_settings_is_refused(tmp_path, siglip_store, vl
     train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1))
     with pytest.raises(PhrvlaError, match="--resume: the checkpoint was trained with"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, lambda_align=0.05))
+
+
+def _policy_set(overrides) -> list[str]:
+    return [a for k, v in overrides for a in ("--policy-set", f"{k}={json.dumps(v)}")]
+
+
+@pytest.mark.slow
+def test_two_accelerate_processes_match_one_process_at_the_same_global_batch(tmp_path, siglip_store, vlm_dir):
+    common = [
+        "--targets", str(siglip_store), "--vlm-path", str(vlm_dir), "--steps", "3", "--horizon", "3",
+        "--num-workers", "0", "--no-progress", *_policy_set(TINY_POLICY),
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    train_cli_module = ["-m", "phrvla.cli.train"]
+    one = subprocess.run(
+        [sys.executable, *train_cli_module, *common, "--batch-size", "4", "--output-dir", str(tmp_path / "one")],
+        env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    assert one.returncode == 0, one.stderr[-2000:]
+    # accelerate's --cpu launcher starts one process; --multi_gpu starts W (torchrun) and runs on CPU too
+    launch = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2"]
+    launch += ["--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no"]
+    two = subprocess.run(
+        [*launch, *train_cli_module, *common, "--batch-size", "2", "--output-dir", str(tmp_path / "two")],
+        env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    assert two.returncode == 0, two.stderr[-2000:]
+    assert "global batch 4 = 2 x 2 processes" in two.stderr and "global batch 4 = 4 x 1 processes" in one.stderr
+    assert two.stdout.count("phrvla-train: step 3") == 1  # one process reports
+    a, b = ([json.loads(x) for x in (tmp_path / r / "metrics.jsonl").read_text().splitlines()] for r in ("one", "two"))
+    assert [m["step"] for m in b] == [1, 2, 3]  # one metrics file, written once
+    for x, y in zip(a, b, strict=True):
+        for key in ("loss", "loss_vla", "loss_align", "grad_norm", "heldout_r2"):
+            if key in x:
+                assert y[key] == pytest.approx(x[key], rel=1e-3, abs=1e-6), (x["step"], key)
+    p1, p2 = (
+        PHRVLAPolicy.from_pretrained(tmp_path / r / "checkpoints" / "last" / "training_state" / "phrvla_policy")
+        for r in ("one", "two")
+    )
+    for (name, w1), w2 in zip(p1.state_dict().items(), p2.state_dict().values(), strict=True):
+        # bf16 weights: a one-ulp rounding difference in a few elements is within tolerance
+        torch.testing.assert_close(w2.float(), w1.float(), rtol=1e-2, atol=5e-4, msg=lambda m, n=name: f"{n}: {m}")
+    assert a[0]["loss"] != a[-1]["loss"]  # and training moved
+
+
+def test_accelerate_cpu_launcher_asking_for_several_processes_is_refused(
+    tmp_path, siglip_store, vlm_dir, monkeypatch, capsys
+):
+    # what `accelerate launch --cpu --num_processes 2` hands its single process
+    monkeypatch.setenv("ACCELERATE_USE_CPU", "True")
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    rc = run_cli("phrvla-train", train_cli.main, ["--targets", str(siglip_store), "--vlm-path", str(vlm_dir),
+                                                  "--output-dir", str(tmp_path / "x"), "--no-progress"])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "--multi_gpu --num_processes N" in err[-1] and "Traceback" not in "".join(err)
+    assert not (tmp_path / "x").exists()

@@ -62,7 +62,8 @@ def _timed_steps(run, it, num_steps: int, step_fn) -> list[float]:
     times = []
     for _ in range(num_steps):
         t = time.perf_counter()
-        step_fn(run, next(it))
+        run.start_step += 1  # the bench's step counter (noise and time are derived from the step)
+        step_fn(run, next(it), run.start_step)
         times.append(time.perf_counter() - t)
     return times
 
@@ -112,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
         )
         preprocess = siglip.preprocessor()
 
-        def online_step(run, batch):  # encode the H+1 future frames now, then train on their dynamics
+        def online_step(run, batch, step):  # encode the H+1 future frames now, then train on their dynamics
             frames = batch[CAM]  # (B, H+1, 3, h, w) float in [0, 1]
             b = frames.shape[0]
             flat = (frames.flatten(0, 1) * 255).round().to(torch.uint8)
@@ -120,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
             batch[CAM] = frames[:, 0]
             batch[TARGET] = s[:, 1:] - s[:, :-1]
             batch[TARGET_MASK] = ~batch[f"{CAM}_is_pad"][:, 1:]
-            return train_step(run, batch)
+            return train_step(run, batch, step)
 
         variants = {"plain": (plain, train_step), "phr": (phr, train_step), "online": (online, online_step)}
         iters = {name: iter(r.loader) for name, (r, _) in variants.items()}

@@ -37,6 +37,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=d.chunk_rows,
         help="frames per chunk (default: about 512 KiB per chunk, at least 2 frames)",
     )
+    p.add_argument(
+        "--compressor",
+        choices=["lz4", "zstd"],
+        default=d.cname,
+        help=f"Blosc compressor of the latents (default: {d.cname}, fastest to read; zstd: smaller, slower reads)",
+    )
     p.add_argument("--shard-rows", type=int, default=d.shard_rows, help=f"frames per shard (default: {d.shard_rows})")
     p.add_argument("--overwrite", action="store_true", help="replace a store made with another dataset/encoder/cameras")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -59,7 +65,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         batch_size=args.batch_size,
         device=args.device,
         overwrite=args.overwrite,
-        layout=StoreLayout(chunk_rows=args.chunk_rows, shard_rows=args.shard_rows, dtype=args.dtype),
+        layout=StoreLayout(
+            chunk_rows=args.chunk_rows, shard_rows=args.shard_rows, dtype=args.dtype, cname=args.compressor
+        ),
         progress=not args.no_progress,
         num_threads=args.threads,
         **({"num_decode_workers": args.workers} if args.workers is not None else {}),

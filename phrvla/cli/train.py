@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from phrvla.errors import run_cli
+from phrvla.errors import PhrvlaError, run_cli
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,8 +39,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--holdout-episodes", type=int, default=1, help="last episodes kept out for the head's R²")
     p.add_argument("--eval-every", type=int, default=0, help="held-out R² every N steps (default: at the end)")
     p.add_argument("--shuffle-targets", action="store_true", help="control: train on other samples' targets")
+    p.add_argument(
+        "--policy-set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="set a SmolVLA/PHR config field, e.g. chunk_size=10 or resize_imgs_with_padding=[64,64] (JSON values)",
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, object], ...]:
+    """`FIELD=VALUE` pairs; VALUE is JSON when it parses (lists become tuples), else a string."""
+    out = []
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise PhrvlaError(f"--policy-set expects FIELD=VALUE, got '{item}'")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out.append((key.strip(), tuple(value) if isinstance(value, list) else value))
+    return tuple(out)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -75,10 +98,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         holdout_episodes=args.holdout_episodes,
         eval_every=args.eval_every,
         shuffle_targets=args.shuffle_targets,
+        policy_overrides=parse_overrides(args.policy_set),
         progress=not args.no_progress,
     )
+    from accelerate import PartialState
+
     history = train(cfg)
-    if history:
+    if history and PartialState().is_main_process:
         last = history[-1]
         print(
             f"phrvla-train: step {last['step']}: loss {last['loss']:.4f} (vla {last['loss_vla']:.4f}, align "

@@ -49,13 +49,18 @@ class FutureHead(nn.Module):
         return self.out(x).reshape(b, self.horizon, self.num_tokens, self.out_dim)  # (B, H, N, D)
 
 
-def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def masked_mse(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, denominator: torch.Tensor | None = None
+) -> torch.Tensor:
     """Mean squared error over the valid steps only.
 
     Args:
         pred: (B, H, N, D) predictions.
         target: (B, H, N, D) targets (any values where invalid).
         mask: (B, H) bool, True where step h of sample b lies inside its episode.
+        denominator: what the summed per-step errors are divided by; None: the number of valid steps.
+            With W data-parallel processes the trainer passes (valid steps of the global batch) / W, so
+            that the average of the processes' losses is the global batch's masked mean.
 
     Returns:
         Scalar: mean over valid (b, h) of the mean over (N, D) of the squared error; 0 if none is valid.
@@ -63,4 +68,5 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> 
     target = torch.where(mask[:, :, None, None], target, pred.detach())  # invalid steps carry no gradient
     se = (pred.float() - target.float()).pow(2).mean(dim=(2, 3))  # (B, H)
     m = mask.to(se.dtype)
-    return (se * m).sum() / m.sum().clamp(min=1.0)
+    count = m.sum().clamp(min=1.0) if denominator is None else denominator
+    return (se * m).sum() / count

@@ -38,11 +38,12 @@ class PHRVLAPolicy(SmolVLAPolicy):
             )
 
     def forward(
-        self, batch: dict[str, torch.Tensor], noise=None, time=None, reduction: str = "mean"
+        self, batch: dict[str, torch.Tensor], noise=None, time=None, reduction: str = "mean", align_denominator=None
     ) -> tuple[torch.Tensor, dict]:
         """Training loss; keeps lerobot's contract: returns (loss, loss_dict of floats).
 
-        `noise` and `time` are passed to SmolVLA's flow matching, so tests can fix them.
+        `noise` and `time` are passed to SmolVLA's flow matching (the trainer derives them from the
+        seed and step; tests fix them). `align_denominator`: see `masked_mse` (data-parallel runs).
         """
         if self.future_head is None:
             loss, info = super().forward(batch, noise=noise, time=time, reduction=reduction)
@@ -52,7 +53,7 @@ class PHRVLAPolicy(SmolVLAPolicy):
             raise ValueError("the PHR loss supports reduction='mean' only")
         loss_vla, info, z = self._vla_forward(batch, noise, time)
         pred = self.future_head(z)  # (B, H, N, D)
-        loss_align = masked_mse(pred, batch[TARGET], batch[TARGET_MASK])
+        loss_align = masked_mse(pred, batch[TARGET], batch[TARGET_MASK], align_denominator)
         loss = loss_vla + self.config.lambda_align * loss_align
         info.update(loss=loss.item(), loss_vla=loss_vla.item(), loss_align=loss_align.item())
         return loss, info

@@ -1,0 +1,128 @@
+"""Fast reads of row windows from a store's sharded arrays, straight from the shard files.
+
+zarr-python 3.1 reads a chunk through its asyncio event loop and a thread hop per file access, about
+0.6 ms per chunk whatever its size: a trainer's random 5-frame windows of SigLIP-base patch latents
+then arrive at ~250 windows/s per core, whatever the codec. `RowReader` reads the same bytes itself:
+it memory-maps each shard file once, reads the shard index (Zarr v3 `sharding_indexed`, index at
+the end, little-endian uint64 (offset, nbytes) pairs and a crc32c) and decompresses the chunks it
+needs with numcodecs' Blosc, the codec zarr itself uses. That is 5-10x faster
+(docs/performance.md). It handles exactly the codec chain phrvla writes (bytes, optional Blosc);
+anything else is read through zarr. Tests check it against zarr on every layout.
+"""
+
+from __future__ import annotations
+
+import json
+import mmap
+from pathlib import Path
+
+import numpy as np
+from numcodecs import Blosc
+
+EMPTY = 2**64 - 1  # offset and nbytes of a chunk that was never written
+
+
+class RowReader:
+    """Rows `[a, b)` of one sharded array of a store, as numpy.
+
+    Args:
+        array_dir: the array's directory (holding its `zarr.json`), e.g. `STORE.zarr/<camera>/delta_patch`.
+    """
+
+    def __init__(self, array_dir: str | Path):
+        self.dir = Path(array_dir)
+        meta = json.loads((self.dir / "zarr.json").read_text())
+        self.shape = tuple(meta["shape"])
+        self.dtype = np.dtype(meta["data_type"]).newbyteorder("<")
+        self.fill = np.nan if meta["fill_value"] == "NaN" else meta["fill_value"]
+        self.shard_shape = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
+        self._zarr = None
+        self.direct = _direct_layout(meta, len(self.shape))
+        if self.direct is not None:
+            self.chunk_shape, self.compressed, self.sharded = self.direct
+            self.chunks_per_shard = self.shard_shape[0] // self.chunk_shape[0]
+        self._shards: dict[int, tuple[mmap.mmap, np.ndarray | None] | None] = {}
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_shards": {}, "_zarr": None}  # maps are reopened per process
+
+    def read(self, a: int, b: int) -> np.ndarray:
+        """Rows a..b-1: (b - a, *row_shape) in the store's dtype; unwritten rows are the fill value."""
+        if self.direct is None:
+            return self._read_zarr(a, b)
+        out = np.empty((b - a, *self.shape[1:]), dtype=self.dtype)
+        rows = self.chunk_shape[0]
+        for c in range(a // rows, -(-b // rows)):  # every chunk the window touches
+            lo, hi = max(a, c * rows), min(b, (c + 1) * rows)
+            out[lo - a : hi - a] = self._chunk(c)[lo - c * rows : hi - c * rows]
+        return out
+
+    def _chunk(self, c: int) -> np.ndarray:
+        shard, j = divmod(c, self.chunks_per_shard)
+        mapped = self._shard(shard)
+        n_rows = min(self.chunk_shape[0], self.shape[0] - c * self.chunk_shape[0])
+        if mapped is not None:
+            buf, index = mapped
+            offset, nbytes = (int(v) for v in index[j]) if index is not None else (0, len(buf))
+            if offset != EMPTY:
+                raw = buf[offset : offset + nbytes]
+                data = Blosc().decode(raw) if self.compressed else raw
+                return np.frombuffer(data, dtype=self.dtype).reshape(self.chunk_shape)[:n_rows]
+        return np.full((n_rows, *self.shape[1:]), self.fill, dtype=self.dtype)
+
+    def _shard(self, k: int) -> tuple[mmap.mmap, np.ndarray] | None:
+        if k not in self._shards:
+            key = "/".join(["c", str(k)] + ["0"] * (len(self.shape) - 1))
+            try:
+                with open(self.dir / key, "rb") as f:
+                    buf = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+            except FileNotFoundError:
+                self._shards[k] = None  # never written: fill value
+                return None
+            n = self.chunks_per_shard
+            index = None  # an unsharded array: the file is one chunk
+            if self.sharded:
+                index = np.frombuffer(buf, dtype="<u8", count=2 * n, offset=len(buf) - 4 - 16 * n).reshape(n, 2)
+            self._shards[k] = (buf, index)
+        return self._shards[k]
+
+    def _read_zarr(self, a: int, b: int) -> np.ndarray:
+        import zarr
+
+        if self._zarr is None:
+            self._zarr = zarr.open_array(self.dir, mode="r")
+        return self._zarr[a:b]
+
+
+def _direct_layout(meta: dict, ndim: int) -> tuple[tuple[int, ...], bool, bool] | None:
+    """(chunk_shape, compressed, sharded) when the array uses a codec chain phrvla writes, else None.
+
+    Those are: `sharding_indexed` (index at the end, bytes + crc32c) around bytes (little-endian)
+    and optionally Blosc, or the same bytes (+ Blosc) chain unsharded, whole rows per chunk.
+    """
+    codecs = meta.get("codecs", [])
+    if meta.get("storage_transformers") or meta["chunk_key_encoding"] != {
+        "name": "default",
+        "configuration": {"separator": "/"},
+    }:
+        return None
+    grid = meta["chunk_grid"]["configuration"]["chunk_shape"]
+    sharded = len(codecs) == 1 and codecs[0]["name"] == "sharding_indexed"
+    chunk = grid
+    if sharded:
+        cfg = codecs[0]["configuration"]
+        codecs, chunk = cfg["codecs"], cfg["chunk_shape"]
+        if cfg.get("index_location", "end") != "end" or [c["name"] for c in cfg["index_codecs"]] != ["bytes", "crc32c"]:
+            return None
+    names = [c["name"] for c in codecs]
+    if (
+        not names
+        or names[0] != "bytes"
+        or names[1:] not in ([], ["blosc"])
+        or codecs[0].get("configuration", {}).get("endian", "little") != "little"
+        or len(chunk) != ndim
+        or any(s % c for s, c in zip(grid, chunk, strict=True))
+        or list(chunk[1:]) != list(meta["shape"][1:])  # whole rows per chunk
+    ):
+        return None
+    return tuple(chunk), names[1:] == ["blosc"], sharded

@@ -1,0 +1,61 @@
+"""`RowReader` reads exactly what zarr reads, on every layout phrvla writes, and falls back to zarr otherwise."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zarr
+from zarr.codecs import BloscCodec, ZstdCodec
+
+from phrvla.shards import RowReader
+
+ROWS, P, D = 37, 3, 5  # 37 rows: the last shard and the last chunk are partial
+
+
+def _array(path, *, compressors, shards=(16, P, D), chunks=(4, P, D), filled=slice(0, ROWS)):
+    a = zarr.create_array(
+        path, shape=(ROWS, P, D), dtype="float16", chunks=chunks, shards=shards, compressors=compressors,
+        fill_value=np.nan,
+    )  # fmt: skip
+    data = np.random.default_rng(0).normal(size=(ROWS, P, D)).astype(np.float16)
+    a[filled] = data[filled]
+    return a
+
+
+WINDOWS = [(0, 1), (0, ROWS), (3, 9), (14, 19), (15, 17), (30, ROWS), (36, ROWS), (5, 5)]
+LAYOUTS = {
+    "lz4 sharded": dict(compressors=BloscCodec(cname="lz4", clevel=5, shuffle="shuffle", typesize=2)),
+    "zstd sharded": dict(compressors=BloscCodec(cname="zstd", clevel=3, shuffle="shuffle", typesize=2)),
+    "uncompressed sharded": dict(compressors=None),
+    "lz4 unsharded": dict(compressors=BloscCodec(cname="lz4"), shards=None, chunks=(8, P, D)),
+    "partly written": dict(compressors=BloscCodec(cname="lz4"), filled=slice(18, 27)),  # shards 0 and 2 missing
+}
+
+
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+def test_direct_reads_equal_zarr(tmp_path, layout):
+    a = _array(tmp_path / "a.zarr", **LAYOUTS[layout])
+    reader = RowReader(tmp_path / "a.zarr")
+    assert reader.direct is not None  # a layout phrvla writes is read directly, not through zarr
+    for lo, hi in WINDOWS:
+        got = reader.read(lo, hi)
+        assert got.dtype == np.float16 and got.shape == (hi - lo, P, D)
+        np.testing.assert_array_equal(got, a[lo:hi])  # NaN (unwritten) rows included
+
+
+def test_other_codecs_fall_back_to_zarr(tmp_path):
+    a = _array(tmp_path / "z.zarr", compressors=ZstdCodec(level=1))  # not a Blosc chain phrvla writes
+    reader = RowReader(tmp_path / "z.zarr")
+    assert reader.direct is None
+    np.testing.assert_array_equal(reader.read(3, 20), a[3:20])
+
+
+def test_a_pickled_reader_reopens_its_maps(tmp_path):
+    import pickle
+
+    a = _array(tmp_path / "a.zarr", **LAYOUTS["lz4 sharded"])
+    reader = RowReader(tmp_path / "a.zarr")
+    reader.read(0, 5)  # maps a shard in this process
+    clone = pickle.loads(pickle.dumps(reader))  # what a DataLoader worker gets
+    assert clone._shards == {}
+    np.testing.assert_array_equal(clone.read(10, 20), a[10:20])
