@@ -8,11 +8,15 @@ LINT_PATHS := phrvla tests pipelines
 
 .PHONY: demo test lint format bench sysdeps clean-demo
 
-# FFmpeg shared libraries for torchcodec (lerobot's video decoder).
+# FFmpeg shared libraries for torchcodec (lerobot's video decoder); OSMesa for MuJoCo's CPU rendering (Meta-World).
 sysdeps:
 	@if ! ldconfig -p | grep -q 'libavcodec\.so'; then \
 		echo "installing FFmpeg libraries (apt-get)"; \
 		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq --no-install-recommends ffmpeg; \
+	fi
+	@if ! ldconfig -p | grep -q 'libOSMesa'; then \
+		echo "installing OSMesa (apt-get)"; \
+		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq --no-install-recommends libosmesa6; \
 	fi
 
 $(STAMP): pyproject.toml
@@ -23,7 +27,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: sysdeps $(STAMP)
-	$(PY) pipelines/demo.py
+	$(VENV)/bin/phrvla-pipeline pipelines/demo.toml
 
 test: sysdeps $(STAMP) lint
 	$(VENV)/bin/pytest -q

@@ -47,6 +47,7 @@ class TrainConfig:
     dataset: str | None = None  # repo id; None: the one recorded in the store
     root: Path | None = None  # dataset directory; None: the one recorded in the store
     cameras: tuple[str, ...] | None = None  # target cameras; None: the store's first camera
+    policy_cameras: tuple[str, ...] | None = None  # cameras the policy sees; None: every dataset camera
     granularity: str = "patch"
     target_type: str = "dynamics"
     lambda_align: float = 0.02
@@ -152,6 +153,14 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
     from lerobot.datasets.utils import dataset_to_policy_features
 
     features = dataset_to_policy_features(meta.features)
+    if cfg.policy_cameras is not None:  # e.g. keep a wrist camera as a source of targets only
+        visual = [k for k, f in features.items() if f.type is FeatureType.VISUAL]
+        unknown = [c for c in cfg.policy_cameras if c not in visual]
+        if unknown or not cfg.policy_cameras:
+            raise PhrvlaError(
+                f"--policy-cameras: '{(unknown or [''])[0]}' is not a camera of the dataset; it has {', '.join(visual)}"
+            )
+        features = {k: f for k, f in features.items() if f.type is not FeatureType.VISUAL or k in cfg.policy_cameras}
     inputs = {k: f for k, f in features.items() if f.type is not FeatureType.ACTION}
     outputs = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
     kwargs = {}

@@ -272,3 +272,25 @@ def test_accelerate_cpu_launcher_asking_for_several_processes_is_refused(
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and "--multi_gpu --num_processes N" in err[-1] and "Traceback" not in "".join(err)
     assert not (tmp_path / "x").exists()
+
+
+def test_policy_cameras_keep_a_target_camera_out_of_the_policy(tmp_path, siglip_store, vlm_dir, capsys):
+    from conftest import FRONT
+
+    out = tmp_path / "run"
+    history = train(_cfg(siglip_store, out, vlm_dir, steps=1, cameras=(WRIST,), policy_cameras=(FRONT,)))
+    assert history[0]["loss_align"] > 0  # the wrist camera is still supervised
+    pretrained = out / "checkpoints" / "last" / "pretrained_model"
+    features = json.loads((pretrained / "config.json").read_text())["input_features"]
+    assert sorted(features) == [FRONT, "observation.state"]  # the policy does not see the wrist camera
+    policy = SmolVLAPolicy.from_pretrained(pretrained)
+    obs = {
+        FRONT: torch.rand(1, 3, 48, 64),
+        "observation.state": torch.rand(1, 4),
+        "observation.language.tokens": torch.randint(0, 20, (1, 5)),
+        "observation.language.attention_mask": torch.ones(1, 5, dtype=torch.bool),
+    }
+    assert policy.predict_action_chunk(obs).shape == (1, 10, 4)  # runs without a wrist image
+    rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", vlm_dir, "--output-dir", tmp_path / "o",
+                   "--policy-cameras", "observation.images.top")  # fmt: skip
+    assert rc == 2 and "--policy-cameras: 'observation.images.top' is not a camera of the dataset" in err

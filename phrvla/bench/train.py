@@ -7,6 +7,7 @@
     loader_cost             samples/s of the plain lerobot DataLoader / samples/s of the one with targets
     target_read_efficiency  target bytes/s delivered by a targets-only DataLoader (same workers) / a
                             sequential read of the store's files with a warm page cache
+    direct_vs_zarr          random H-row window reads in one process: phrvla.shards / zarr-python
 
 The store has SigLIP-base-shaped latents (196 x 768, float16) filled with synthetic values (no encoder
 needed for timing); the policy is the tiny debug SmolVLA (`--size tiny`), random weights.
@@ -150,6 +151,24 @@ def run(args: argparse.Namespace) -> int:
         plain_rate = loader_rate(plain.loader.dataset)
         phr_rate = loader_rate(phr.loader.dataset)
         targets_rate = loader_rate(_TargetsOnly(reader, src.total_frames - args.horizon))
+        # the read path itself, one process: zarr-python's Array slicing vs phrvla.shards.RowReader
+        import zarr
+
+        from phrvla.shards import RowReader
+
+        arr_dir = tmp / "store.zarr" / CAM / "delta_patch"
+        starts = np.random.default_rng(0).integers(0, src.total_frames - args.horizon, 200)
+        z, direct = zarr.open_array(arr_dir, mode="r"), RowReader(arr_dir)
+        path_rate = {}
+        for name, read in (
+            ("zarr", lambda a: z[a : a + args.horizon]),
+            ("direct", lambda a: direct.read(a, a + args.horizon)),
+        ):
+            read(0)
+            t = time.perf_counter()
+            for a in starts:
+                read(int(a))
+            path_rate[name] = len(starts) / (time.perf_counter() - t)
         files = [f for f in (tmp / "store.zarr" / CAM / "delta_patch").rglob("*") if f.is_file()]
         for f in files:
             f.read_bytes()
@@ -171,6 +190,8 @@ def run(args: argparse.Namespace) -> int:
         "loader_cost": round(plain_rate / phr_rate, 3),
         "target_read_efficiency": round(target_bps / seq_bps, 3),
         "target_MBps": round(target_bps / 1e6, 1),
+        "windows_per_s": {k: round(v, 1) for k, v in path_rate.items()},
+        "direct_vs_zarr": round(path_rate["direct"] / path_rate["zarr"], 2),
         "sequential_MBps": round(seq_bps / 1e6, 1),
     }
     print(
@@ -178,7 +199,9 @@ def run(args: argparse.Namespace) -> int:
         f"online SigLIP-base {step['online']:.3f} s\n"
         f"  aux_overhead {result['aux_overhead']}  online_overhead {result['online_overhead']}  "
         f"loader_cost {result['loader_cost']}  target_read_efficiency {result['target_read_efficiency']} "
-        f"({result['target_MBps']} of {result['sequential_MBps']} MB/s)"
+        f"({result['target_MBps']} of {result['sequential_MBps']} MB/s)\n"
+        f"  one-process window reads: zarr {path_rate['zarr']:.0f}/s, phrvla.shards {path_rate['direct']:.0f}/s "
+        f"({result['direct_vs_zarr']}x)"
     )
     emit(result)
     return 0

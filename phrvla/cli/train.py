@@ -23,6 +23,10 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--policy-path", help="pretrained SmolVLA to start from (hub id or directory)")
     src.add_argument("--vlm-path", help="SmolVLM to build SmolVLA around (hub id or directory)")
     p.add_argument("--camera", default=None, help="target camera key, or 'multicam' (all store cameras)")
+    p.add_argument(
+        "--policy-cameras",
+        help="comma-separated cameras the policy sees (default: all); others can still be --camera targets",
+    )
     p.add_argument("--granularity", default="patch", help="patch or mean (default: patch)")
     p.add_argument("--target", default="dynamics", help="dynamics or absolute (default: dynamics)")
     p.add_argument("--lambda", dest="lambda_align", type=float, default=0.02, help="alignment weight (default 0.02)")
@@ -83,6 +87,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         dataset=args.dataset,
         root=args.root,
         cameras=cameras,
+        policy_cameras=tuple(c.strip() for c in args.policy_cameras.split(",") if c.strip())
+        if args.policy_cameras is not None
+        else None,
         granularity=args.granularity,
         target_type=args.target,
         lambda_align=args.lambda_align,

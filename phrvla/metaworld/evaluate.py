@@ -1,0 +1,218 @@
+"""Closed-loop evaluation of an exported SmolVLA checkpoint on Meta-World (`phrvla-eval`).
+
+The policy and its saved pre/post processors are loaded as lerobot-eval loads them, and every task
+runs through lerobot's own `eval_policy` (rollout, success = any success before the episode ends)
+in a `gym.vector.SyncVectorEnv` of `MetaworldSim` environments. Episode i of every task is reset with
+seed `seed + i`, and the global RNGs are reset with lerobot's `set_seed(seed)` before each task, so a
+task's result does not depend on which other tasks are evaluated.
+
+Results follow the paper's Meta-World table: success per task, per difficulty tier (the mean of its
+tasks), and the average (the mean of the evaluated tiers, as the paper averages its four tiers).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+from phrvla.errors import PhrvlaError
+from phrvla.metaworld.env import (
+    IMAGE_KEY,
+    MAX_STEPS,
+    STATE_KEY,
+    TIER_NAMES,
+    TIERS,
+    check_image_size,
+    check_max_steps,
+    make_env,
+    tier_of,
+)
+
+log = logging.getLogger("phrvla.metaworld")
+ENV_INPUTS = (IMAGE_KEY, STATE_KEY)  # what lerobot's Meta-World env gives a policy
+
+
+@dataclass
+class EvalConfig:
+    """What `phrvla-eval` evaluates."""
+
+    policy_path: Path  # an exported checkpoint: OUTPUT_DIR/checkpoints/last/pretrained_model
+    out: Path  # results directory (results.json, results.md)
+    tasks: tuple[str, ...]  # Meta-World task names
+    num_episodes: int = 10  # episodes per task
+    seed: int = 1000  # episode i is reset with seed + i (keep it apart from the recording's seeds)
+    image_size: int = 128  # render size; SmolVLA resizes images itself (resize_imgs_with_padding)
+    max_steps: int = MAX_STEPS  # steps per episode (lerobot-eval: 500)
+    device: str = "cpu"
+    batch_size: int = 1  # environments stepped together (lerobot-eval's --eval.batch_size)
+    progress: bool = True
+
+    def __post_init__(self):
+        self.policy_path, self.out = Path(self.policy_path), Path(self.out)
+        if not (self.policy_path / "config.json").is_file():
+            raise PhrvlaError(
+                f"--policy-path {self.policy_path}: no config.json there; "
+                "point it at an exported checkpoint, e.g. OUTPUT_DIR/checkpoints/last/pretrained_model"
+            )
+        if not self.tasks:
+            raise PhrvlaError("no tasks to evaluate; give --tasks or --tier")
+        if self.num_episodes < 1 or self.batch_size < 1:
+            raise PhrvlaError(f"--episodes {self.num_episodes} and --batch-size {self.batch_size} must be >= 1")
+        check_image_size(self.image_size)
+        check_max_steps(self.max_steps)
+
+
+def load_policy(path: Path, device: str):
+    """The SmolVLA of an exported checkpoint and its saved processors, as lerobot-eval builds them."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    try:
+        config = PreTrainedConfig.from_pretrained(path)
+    except Exception as e:
+        raise PhrvlaError(f"cannot load a policy config from {path} ({type(e).__name__}: {e})".splitlines()[0]) from e
+    if config.type != "smolvla":
+        raise PhrvlaError(f"{path} holds a '{config.type}' policy; evaluate the exported SmolVLA (pretrained_model/)")
+    extra = sorted(set(config.input_features) - set(ENV_INPUTS))
+    if extra or IMAGE_KEY not in config.input_features:
+        raise PhrvlaError(
+            f"{path} expects inputs {sorted(config.input_features)}, but the Meta-World env gives only "
+            f"{', '.join(ENV_INPUTS)}; train on {IMAGE_KEY} and {STATE_KEY} only (the gripper camera is a target)"
+        )
+    if not (path / "policy_preprocessor.json").is_file():
+        raise PhrvlaError(f"{path} has no policy_preprocessor.json; export it with its processors (phrvla-train does)")
+    config.device = device
+    policy = SmolVLAPolicy.from_pretrained(path, config=config)
+    pre, post = make_pre_post_processors(
+        policy_cfg=config, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}}
+    )
+    return policy, pre, post
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    """Evaluates the checkpoint on every task; writes `results.json` and `results.md`; returns the results."""
+    import gymnasium as gym
+    import torch
+    from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
+    from lerobot.envs.factory import make_env_pre_post_processors
+    from lerobot.scripts.lerobot_eval import eval_policy
+    from lerobot.utils.random_utils import set_seed
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    policy, pre, post = load_policy(cfg.policy_path, cfg.device)
+    env_pre, env_post = make_env_pre_post_processors(MetaworldEnvConfig(task=",".join(cfg.tasks)), policy.config)
+    per_task = {}
+    for task in tqdm(cfg.tasks, desc="tasks", disable=not cfg.progress or len(cfg.tasks) == 1):
+        factory = partial(make_env, task, image_size=cfg.image_size, max_steps=cfg.max_steps)
+        envs = gym.vector.SyncVectorEnv([factory] * cfg.batch_size)
+        set_seed(cfg.seed)
+        try:
+            with torch.no_grad():
+                info = eval_policy(
+                    envs, policy, env_pre, env_post, pre, post, n_episodes=cfg.num_episodes, start_seed=cfg.seed
+                )
+        finally:
+            envs.close()
+        episodes = [{"seed": e["seed"], "success": bool(e["success"])} for e in info["per_episode"]]
+        per_task[task] = {
+            "tier": tier_of(task),
+            "success_rate": sum(e["success"] for e in episodes) / len(episodes),
+            "num_episodes": len(episodes),
+            "episodes": episodes,
+        }
+        log.info("%s: success %.0f%% of %d episodes", task, 100 * per_task[task]["success_rate"], len(episodes))
+    results = summarize(per_task)
+    results["settings"] = {
+        "policy_path": str(cfg.policy_path),
+        "episodes_per_task": cfg.num_episodes,
+        "seed": cfg.seed,
+        "image_size": cfg.image_size,
+        "max_steps": cfg.max_steps,
+        "device": cfg.device,
+        "batch_size": cfg.batch_size,
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+    write_results(results, cfg.out)
+    return results
+
+
+def summarize(per_task: dict[str, dict]) -> dict:
+    """Adds the per-tier means and the average (the mean of the tiers present) to per-task results."""
+    tiers = {}
+    for tier in TIERS:
+        rows = [r for r in per_task.values() if r["tier"] == tier]
+        if rows:
+            tiers[tier] = {
+                "success_rate": sum(r["success_rate"] for r in rows) / len(rows),
+                "num_tasks": len(rows),
+                "num_episodes": sum(r["num_episodes"] for r in rows),
+            }
+    average = {
+        "success_rate": sum(t["success_rate"] for t in tiers.values()) / len(tiers),
+        "num_tasks": len(per_task),
+        "num_episodes": sum(r["num_episodes"] for r in per_task.values()),
+    }
+    return {"tasks": per_task, "tiers": tiers, "average": average}
+
+
+def _pct(rate: float | None) -> str:
+    return "–" if rate is None or math.isnan(rate) else f"{100 * rate:.1f}%"
+
+
+def results_table(results: dict) -> str:
+    """The Markdown results of one run: the paper's tier table, then one row per task."""
+    return compare_tables({"success": results})
+
+
+def compare_tables(results: dict[str, dict]) -> str:
+    """One Markdown table of several evaluated runs side by side (a column per run, e.g. PHR vs λ = 0).
+
+    Args:
+        results: run name -> the dict `evaluate` returned (or read from its results.json).
+
+    Returns:
+        Markdown: a row per tier present in any run, the average, the episodes, then a row per task.
+        A run without a task or tier shows "–".
+    """
+    names = list(results)
+    tiers = [t for t in TIERS if any(t in r["tiers"] for r in results.values())]
+    tasks = list(dict.fromkeys(task for r in results.values() for task in r["tasks"]))
+    lines = ["| | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names)]
+
+    def row(label: str, cells: list[str]) -> None:
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+
+    for tier in tiers:
+        row(TIER_NAMES[tier], [_pct(r["tiers"].get(tier, {}).get("success_rate")) for r in results.values()])
+    row("**Average**", [f"**{_pct(r['average']['success_rate'])}**" for r in results.values()])
+    row("episodes", [str(r["average"]["num_episodes"]) for r in results.values()])
+    for task in tasks:
+        cells = [_pct(r["tasks"][task]["success_rate"]) if task in r["tasks"] else "–" for r in results.values()]
+        row(f"{task} ({TIER_NAMES[tier_of(task)]})", cells)
+    return "\n".join(lines) + "\n"
+
+
+def write_results(results: dict, out: Path) -> None:
+    """Writes `results.json` and `results.md` (the table plus the settings) to `out`."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    s = results.get("settings", {})
+    head = ", ".join(f"{k} {v}" for k, v in s.items() if k != "policy_path")
+    md = f"# Meta-World closed-loop evaluation\n\nPolicy: `{s.get('policy_path')}`; {head}.\n\n"
+    md += "Success rate; a tier is the mean of its tasks, the average the mean of the tiers.\n\n"
+    (out / "results.md").write_text(md + results_table(results))
+
+
+def read_results(out: str | Path) -> dict:
+    """The results a run wrote to `out/results.json` (for `compare_tables`)."""
+    path = Path(out) / "results.json"
+    if not path.is_file():
+        raise PhrvlaError(f"{path} does not exist; run phrvla-eval --out {out} first")
+    return json.loads(path.read_text())

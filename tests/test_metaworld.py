@@ -1,0 +1,232 @@
+"""Meta-World on CPU (OSMesa): expert demonstrations as LeRobot datasets, closed-loop evaluation, bad input."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from phrvla import tiny
+from phrvla.cli import eval as eval_cli
+from phrvla.cli import make_metaworld as record_cli
+from phrvla.errors import run_cli
+from phrvla.metaworld import env as mw
+from phrvla.metaworld.evaluate import EvalConfig, compare_tables, evaluate, read_results, summarize
+from phrvla.metaworld.record import read_attempts
+
+SIZE = 64  # render size of the recorded cameras and of the evaluation
+REPO = "phrvla/metaworld-reach"
+# reach-v3's expert succeeds after 46, 51 and 41 steps from seeds 0, 1, 2: with 48 steps seed 1 fails
+EXPECTED = [(0, 46, True, 0), (1, 48, False, None), (2, 41, True, 1)]  # (seed, steps, success, episode)
+
+
+def _record(*args) -> tuple[int, str]:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = run_cli("phrvla-make-metaworld", record_cli.main, ["--no-progress", *map(str, args)])
+    return rc, out.getvalue()
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> tuple[Path, str]:
+    root = tmp_path_factory.mktemp("metaworld") / "reach"
+    rc, printed = _record(
+        "--tasks", "reach-v3", "--episodes-per-task", 3, "--max-steps", 48, "--image-size", SIZE, "--seed", 0,
+        "--out", root, "--repo-id", REPO,
+    )  # fmt: skip
+    assert rc == 0
+    return root, printed
+
+
+def _episode(ds: LeRobotDataset, episode: int) -> list[dict]:
+    return [ds[i] for i in range(len(ds)) if int(ds[i]["episode_index"]) == episode]
+
+
+def _uint8(chw: torch.Tensor) -> np.ndarray:
+    return (chw.permute(1, 2, 0).numpy() * 255).round().astype(np.float32)  # (H, W, 3)
+
+
+def test_recording_is_a_lerobot_dataset_with_both_cameras_and_success_bookkeeping(recorded):
+    root, printed = recorded
+    assert "2 episodes kept, 1 dropped" in printed
+    attempts = read_attempts(root)
+    assert [(a["seed"], a["num_steps"], a["success"], a["episode_index"]) for a in attempts] == EXPECTED
+    ds = LeRobotDataset(REPO, root=root)
+    assert ds.meta.total_episodes == 2 and ds.meta.total_frames == 46 + 41
+    assert ds.meta.camera_keys == [mw.IMAGE_KEY, mw.GRIPPER_KEY]
+    assert ds.meta.features[mw.STATE_KEY]["shape"] == (4,) and ds.meta.features["action"]["shape"] == (4,)
+    item = ds[50]  # in episode 1
+    assert item[mw.IMAGE_KEY].shape == item[mw.GRIPPER_KEY].shape == (3, SIZE, SIZE)
+    assert item[mw.STATE_KEY].shape == item["action"].shape == (4,)
+    assert item["task"] == "Reach a goal position" == mw.TASK_DESCRIPTIONS["reach-v3"]
+    assert int(item["episode_index"]) == 1 and int(item["frame_index"]) == 50 - 46
+    for key in ds.meta.camera_keys:  # the dropped attempt left no frames behind in the videos
+        with av.open(str(root / "videos" / key / "chunk-000" / "file-000.mp4")) as f:
+            assert sum(1 for _ in f.decode(video=0)) == 46 + 41
+
+
+def test_recorded_episode_replays_from_its_seed(recorded):
+    root, _ = recorded
+    ds = LeRobotDataset(REPO, root=root, episodes=[1])
+    frames = _episode(ds, 1)
+    assert len(frames) == 41
+    env = mw.make_env("reach-v3", image_size=SIZE)
+    try:
+        obs, _ = env.reset(seed=2)  # episode 1 is the attempt with seed 2
+        for t, frame in enumerate(frames):
+            if t in (0, len(frames) - 1):  # the cameras: corner2 as lerobot flips it, and gripperPOV
+                for key, live in ((mw.IMAGE_KEY, obs["pixels"]), (mw.GRIPPER_KEY, env.render_gripper())):
+                    decoded, live = _uint8(frame[key]), live.astype(np.float32)
+                    err = np.abs(decoded - live).mean()
+                    assert err < 0.5 * np.abs(decoded - np.flip(live, (0, 1))).mean(), key  # AV1 is lossy
+                other = _uint8(frame[mw.GRIPPER_KEY])
+                assert np.abs(_uint8(frame[mw.IMAGE_KEY]) - other).mean() > 10  # two different cameras
+            assert torch.equal(frame[mw.STATE_KEY], torch.from_numpy(env.raw_obs[:4].astype(np.float32)))
+            obs, _, _, _, info = env.step(frame["action"].numpy())  # the recorded action, open loop
+            assert info["is_success"] == (t == len(frames) - 1)  # success exactly at the last recorded step
+    finally:
+        env.close()
+
+
+def test_corner2_frame_is_lerobots_rendering():
+    from lerobot.envs.metaworld import MetaworldEnv
+
+    ours = mw.make_env("reach-v3")  # lerobot's size, 480
+    theirs = MetaworldEnv(task="reach-v3", obs_type="pixels_agent_pos")
+    try:
+        obs, _ = ours.reset(seed=7)
+        theirs._env._freeze_rand_vec, theirs._env._last_rand_vec = True, ours._env._last_rand_vec
+        ref, _ = theirs.reset()
+        assert np.array_equal(obs["agent_pos"], ref["agent_pos"])
+        action = np.array([0.5, -0.3, 0.2, 1.0], np.float32)
+        # one step: reset leaves the goal marker's drawn position stale until the next physics step
+        (obs, *_), (ref, *_) = ours.step(action), theirs.step(action)
+        assert np.array_equal(obs["agent_pos"], ref["agent_pos"])
+        assert np.array_equal(obs["pixels"], ref["pixels"])  # same camera placement, same flip
+        assert not np.array_equal(obs["pixels"], np.flip(ref["pixels"], (0, 1)))
+    finally:
+        ours.close()
+        theirs.close()
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, recorded, vlm_dir) -> Path:
+    """A tiny SmolVLA on the env's inputs (corner2 + state) with processors fitted to the recorded stats."""
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+
+    out = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
+    config = SmolVLAConfig(**tiny.smolvla_kwargs(vlm_dir, image_size=SIZE, cameras=(mw.IMAGE_KEY,)))
+    torch.manual_seed(0)
+    pre, post = make_smolvla_pre_post_processors(
+        config, dataset_stats=LeRobotDataset(REPO, root=recorded[0]).meta.stats
+    )
+    for part in (SmolVLAPolicy(config), pre, post):
+        part.save_pretrained(out)
+    return out
+
+
+def _eval(*args) -> int:
+    return run_cli("phrvla-eval", eval_cli.main, ["--no-progress", *map(str, args)])
+
+
+def test_eval_runs_an_exported_checkpoint_end_to_end(tmp_path, checkpoint, capsys):
+    out = tmp_path / "results"
+    rc = _eval(
+        "--policy-path", checkpoint, "--tasks", "reach-v3", "--episodes", 1, "--max-steps", 8, "--image-size", SIZE,
+        "--seed", 3, "--out", out,
+    )  # fmt: skip
+    assert rc == 0 and "average success" in capsys.readouterr().out
+    results = json.loads((out / "results.json").read_text())
+    assert results == read_results(out)
+    task = results["tasks"]["reach-v3"]
+    assert task["num_episodes"] == results["average"]["num_episodes"] == 1 and task["episodes"][0]["seed"] == 3
+    rate = results["average"]["success_rate"]
+    assert 0.0 <= rate <= 1.0 and rate == task["success_rate"] == results["tiers"]["easy"]["success_rate"]
+    md = (out / "results.md").read_text()
+    assert f"| **Average** | **{100 * rate:.1f}%** |" in md and "| episodes | 1 |" in md
+    assert "| Easy |" in md and "| Medium |" not in md
+
+
+@pytest.mark.filterwarnings("ignore:Constant")  # Meta-World's experts warn about their own gains
+def test_eval_counts_successes_through_lerobots_rollout(tmp_path, checkpoint, monkeypatch):
+    real_step = mw.MetaworldSim.step
+
+    def expert_step(self, action):  # the scripted expert drives, whatever the policy says
+        return real_step(self, np.clip(self.expert_policy.get_action(self.raw_obs), -1, 1).astype(np.float32))
+
+    monkeypatch.setattr(mw.MetaworldSim, "step", expert_step)
+    cfg = EvalConfig(
+        policy_path=checkpoint, out=tmp_path / "r", tasks=("reach-v3",), num_episodes=2, seed=0, image_size=SIZE,
+        max_steps=48, batch_size=2, progress=False,
+    )  # fmt: skip
+    results = evaluate(cfg)
+    # the recorder's seeds 0 and 1: the expert succeeds from seed 0 within 48 steps, not from seed 1
+    assert results["tasks"]["reach-v3"]["episodes"] == [{"seed": 0, "success": True}, {"seed": 1, "success": False}]
+    assert results["average"]["success_rate"] == 0.5
+    assert "| reach-v3 (Easy) | 50.0% |" in (tmp_path / "r" / "results.md").read_text()
+
+
+def test_tier_means_average_and_side_by_side_table():
+    def run(rates: dict[str, float]) -> dict:
+        return summarize({t: {"tier": mw.tier_of(t), "success_rate": r, "num_episodes": 4} for t, r in rates.items()})
+
+    phr = run({"reach-v3": 1.0, "button-press-v3": 0.5, "push-v3": 0.25})  # easy, easy, hard
+    base = run({"reach-v3": 0.75, "push-v3": 0.0, "basketball-v3": 0.5})  # easy, hard, medium
+    assert phr["tiers"]["easy"]["success_rate"] == 0.75 and phr["tiers"]["hard"]["success_rate"] == 0.25
+    assert phr["average"]["success_rate"] == 0.5  # mean of the tiers (as the paper), not of the 3 tasks
+    assert base["average"]["success_rate"] == pytest.approx(0.75 / 3 + 0.5 / 3)
+    table = compare_tables({"PHR": phr, "λ=0": base})
+    lines = table.splitlines()
+    assert lines[0] == "| | PHR | λ=0 |"
+    assert "| Easy | 75.0% | 75.0% |" in lines and "| Medium | – | 50.0% |" in lines
+    assert "| Hard | 25.0% | 0.0% |" in lines and "| **Average** | **50.0%** | **41.7%** |" in lines
+    assert "| episodes | 12 | 12 |" in lines and "| button-press-v3 (Easy) | 50.0% | – |" in lines
+    assert [line.split(" | ")[0] for line in lines[2:6]] == ["| Easy", "| Medium", "| Hard", "| **Average**"]
+
+
+def _one_line_error(capsys, prog: str) -> str:
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err
+    last = err.splitlines()[-1]
+    assert last.startswith(f"{prog}: error: ")
+    return last
+
+
+def test_bad_input(tmp_path, checkpoint, vlm_dir, capsys):
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    out = ["--out", tmp_path / "x", "--repo-id", "a/b"]
+    assert _record("--tasks", "reach-v3,reach-v9", *out)[0] == 2
+    assert "unknown Meta-World task 'reach-v9'" in _one_line_error(capsys, "phrvla-make-metaworld")
+    assert _record("--tier", "impossible", *out)[0] == 2
+    assert "unknown tier 'impossible'; use one of easy, medium, hard, very_hard" in _one_line_error(
+        capsys, "phrvla-make-metaworld"
+    )
+    assert _record("--tasks", "reach-v3", "--episodes-per-task", 1, "--max-steps", 5, "--image-size", 32, *out)[0] == 2
+    assert "no successful demonstration in 1 attempts" in _one_line_error(capsys, "phrvla-make-metaworld")
+    assert not (tmp_path / "x").exists()  # nothing left to block the re-run
+
+    ev = ["--out", tmp_path / "r", "--episodes", 1]
+    assert _eval("--policy-path", tmp_path / "missing", "--tasks", "reach-v3", *ev) == 2
+    assert "no config.json there" in _one_line_error(capsys, "phrvla-eval")
+    assert _eval("--policy-path", checkpoint, "--tasks", "fly-v3", *ev) == 2
+    assert "unknown Meta-World task 'fly-v3'" in _one_line_error(capsys, "phrvla-eval")
+    assert _eval("--policy-path", checkpoint, "--tier", "expert", *ev) == 2
+    assert "unknown tier 'expert'" in _one_line_error(capsys, "phrvla-eval")
+    both = SmolVLAConfig(**tiny.smolvla_kwargs(vlm_dir, image_size=SIZE, cameras=(mw.IMAGE_KEY, mw.GRIPPER_KEY)))
+    SmolVLAPolicy(both).save_pretrained(tmp_path / "both")
+    assert _eval("--policy-path", tmp_path / "both", "--tasks", "reach-v3", *ev) == 2
+    assert "but the Meta-World env gives only observation.image, observation.state" in _one_line_error(
+        capsys, "phrvla-eval"
+    )
+    assert not (tmp_path / "r").exists()
