@@ -46,11 +46,16 @@ class RowReader:
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_shards": {}, "_zarr": None}  # maps are reopened per process
 
-    def read(self, a: int, b: int) -> np.ndarray:
-        """Rows a..b-1: (b - a, *row_shape) in the store's dtype; unwritten rows are the fill value."""
+    def read(self, a: int, b: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Rows a..b-1: (b - a, *row_shape) in the store's dtype; unwritten rows are the fill value.
+
+        `out`: an array of that shape (any dtype) to read into, saving a copy.
+        """
+        if out is None:
+            out = np.empty((b - a, *self.shape[1:]), dtype=self.dtype)
         if self.direct is None:
-            return self._read_zarr(a, b)
-        out = np.empty((b - a, *self.shape[1:]), dtype=self.dtype)
+            out[...] = self._read_zarr(a, b)
+            return out
         rows = self.chunk_shape[0]
         for c in range(a // rows, -(-b // rows)):  # every chunk the window touches
             lo, hi = max(a, c * rows), min(b, (c + 1) * rows)

@@ -92,26 +92,27 @@ class TargetReader:
         last = int(self.last_of_row[index])
         offsets = np.arange(1, h + 1) * s  # (H,): frame offsets of the supervised steps
         mask = index + offsets <= last  # (H,)
-        parts = [self._camera(cam, index, last, offsets, mask) for cam in self.spec.cameras]
-        target = np.concatenate(parts, axis=1)  # (H, N, D)
+        target = np.zeros(self.shape, dtype=self.dtype)  # (H, N, D); 0 where invalid
+        n = self.num_tokens_per_camera
+        for i, cam in enumerate(self.spec.cameras):  # cameras side by side along the tokens
+            self._camera(cam, index, offsets, mask, target[:, i * n : (i + 1) * n])
         return torch.from_numpy(target), torch.from_numpy(mask)
 
-    def _camera(self, cam: str, t: int, last: int, offsets: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        h = len(offsets)
-        out = np.zeros((h, self.num_tokens_per_camera, self.dim), dtype=self.dtype)  # (H, n, D); 0 where invalid
+    def _camera(self, cam: str, t: int, offsets: np.ndarray, mask: np.ndarray, out: np.ndarray) -> None:
+        """Fills `out` (H, n, D) with one camera's targets of frame t (valid steps only)."""
         n_valid = int(mask.sum())
         if n_valid == 0:
-            return out
+            return
+        # a view shaped as the stored rows (basic slicing only, so writes land in `out`)
+        valid = out[:n_valid] if self.spec.granularity == "patch" else out[:n_valid, 0]
         if self._reads_deltas:
             # y_k = s[t+k] - s[t+k-1] = delta[t+k-1]: rows t .. t+n_valid-1 of the stored deltas
-            rows = self.arrays[cam].read(t, t + n_valid)
-        else:
-            # s at t, t+S, ..., t+HS (only those inside the episode), read as one window and subsampled
-            stop = t + int(offsets[n_valid - 1]) + 1
-            window = self.arrays[cam].read(t, stop).astype(self.dtype)[:: self.spec.stride]  # (n_valid + 1, ...)
-            rows = window[1:] - window[:-1] if self.spec.target_type == "dynamics" else window[1:]
-        out[:n_valid] = rows.reshape(n_valid, self.num_tokens_per_camera, self.dim)
-        return out
+            self.arrays[cam].read(t, t + n_valid, out=valid)
+            return
+        # s at t, t+S, ..., t+HS (only those inside the episode), read as one window and subsampled
+        stop = t + int(offsets[n_valid - 1]) + 1
+        window = self.arrays[cam].read(t, stop).astype(self.dtype)[:: self.spec.stride]  # (n_valid + 1, ...)
+        valid[...] = window[1:] - window[:-1] if self.spec.target_type == "dynamics" else window[1:]
 
 
 class PHRDataset(torch.utils.data.Dataset):

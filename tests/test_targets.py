@@ -92,3 +92,11 @@ def test_reader_and_dataset_refuse_what_the_store_lacks(tmp_path, siglip_store, 
     with pytest.raises(PhrvlaError, match=r"episodes \[1, 2\] are not complete"):
         PHRDataset(LeRobotDataset(REPO_ID, root=dataset_root), reader)
     PHRDataset(LeRobotDataset(REPO_ID, root=dataset_root, episodes=[0]), reader)  # the complete one is fine
+
+
+def test_patch_dynamics_multicam_puts_each_camera_in_its_token_block(siglip_store):
+    reader = TargetReader(siglip_store, TargetSpec(cameras=(WRIST, FRONT), horizon=2))
+    target, mask = reader(8)  # rows 8, 9 of the stored deltas, both inside episode 1
+    assert target.shape == (2, 32, 32) and mask.all()
+    np.testing.assert_array_equal(target[:, :16].numpy(), _rows(siglip_store, WRIST, "delta_patch")[8:10])
+    np.testing.assert_array_equal(target[:, 16:].numpy(), _rows(siglip_store, FRONT, "delta_patch")[8:10])
