@@ -296,8 +296,10 @@ def prepare(cfg: TrainConfig) -> Run:
         from lerobot.utils.train_utils import load_training_state
 
         start, optimizer, scheduler = load_training_state(checkpoint, optimizer, scheduler)
+    with_head = policy.future_head is not None  # lambda = 0: plain SmolVLA training, no targets read
+    samples = PHRDataset(dataset, reader, shuffle_seed=cfg.seed + 1 if cfg.shuffle_targets else None)
     loader = torch.utils.data.DataLoader(
-        PHRDataset(dataset, reader, shuffle_seed=cfg.seed + 1 if cfg.shuffle_targets else None),
+        samples if with_head else dataset,
         batch_sampler=StepBatches(
             len(dataset),
             cfg.batch_size,
@@ -311,14 +313,18 @@ def prepare(cfg: TrainConfig) -> Run:
         generator=torch.Generator().manual_seed(cfg.seed),  # the global RNG stays the model's alone
         pin_memory=cfg.device.startswith("cuda"),
     )
+    what = (
+        f"targets {'+'.join(cameras)} of {cfg.target_type}, {cfg.granularity}, horizon {cfg.horizon} x stride "
+        f"{cfg.stride}: {reader.bytes_per_sample() / 1e3:.1f} kB per sample read from the store"
+        if with_head
+        else "lambda = 0: plain SmolVLA training, no future head, no targets read"
+    )
     log.info(
-        "targets %s of %s, %s, horizon %d x stride %d: %.1f kB per sample read from the store; "
-        "global batch %d = %d x %d processes",
-        "+".join(cameras), cfg.target_type, cfg.granularity, cfg.horizon, cfg.stride, reader.bytes_per_sample() / 1e3,
-        cfg.batch_size * accelerator.num_processes, cfg.batch_size, accelerator.num_processes,
+        "%s; global batch %d = %d x %d processes",
+        what, cfg.batch_size * accelerator.num_processes, cfg.batch_size, accelerator.num_processes,
     )  # fmt: skip
     target_mean = torch.zeros(reader.shape[1:])
-    if heldout is not None and policy.future_head is not None:
+    if heldout is not None and with_head:
         target_mean = _mean_target(dataset, reader)
     model, optimizer = accelerator.prepare(policy, optimizer)
     return Run(cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean)

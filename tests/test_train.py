@@ -294,3 +294,15 @@ def test_policy_cameras_keep_a_target_camera_out_of_the_policy(tmp_path, siglip_
     rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", vlm_dir, "--output-dir", tmp_path / "o",
                    "--policy-cameras", "observation.images.top")  # fmt: skip
     assert rc == 2 and "--policy-cameras: 'observation.images.top' is not a camera of the dataset" in err
+
+
+def test_lambda_zero_reads_no_targets(tmp_path, siglip_store, vlm_dir):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from phrvla.train import prepare
+
+    plain = prepare(_cfg(siglip_store, tmp_path / "p", vlm_dir, lambda_align=0.0))
+    assert type(plain.loader.dataset) is LeRobotDataset and plain.policy.future_head is None
+    assert "phr.target" not in next(iter(plain.loader))  # lerobot's samples only: plain SmolVLA training
+    phr = prepare(_cfg(siglip_store, tmp_path / "q", vlm_dir))
+    assert "phr.target" in next(iter(phr.loader))

@@ -98,9 +98,7 @@ def run(args: argparse.Namespace) -> int:
             return prepare(cfg)
 
         plain, phr = make(0.0), make(0.02)
-        plain.loader = torch.utils.data.DataLoader(  # lerobot's samples only, the same batches
-            plain.loader.dataset.dataset, batch_sampler=plain.loader.batch_sampler, num_workers=args.workers
-        )
+        # lambda = 0 trains on lerobot's samples alone (no targets read), the same batches as PHR
         siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **SIZES["base"])), "cpu")
         offsets = [k / src.fps for k in range(args.horizon + 1)]
         online_ds = LeRobotDataset(
