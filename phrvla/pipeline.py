@@ -263,6 +263,21 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
     return write_results(p)
 
 
+def _untrained(p: Pipeline) -> list[str]:
+    """Which of the run's models are random-weight ones (the store's encoder, the VLM)."""
+    from phrvla import RANDOM_INIT_FLAG
+    from phrvla.store import TargetStore, is_store
+
+    out = []
+    if is_store(p.store) and TargetStore.open(p.store).attrs["encoder"].get("random_init"):
+        out.append("the target encoder is")
+    vlm = p.train.get("vlm_path")
+    config = (p.output_dir / "models" / "smolvlm-tiny" if vlm == TINY else Path(str(vlm))) / "config.json"
+    if vlm and config.is_file() and json.loads(config.read_text()).get(RANDOM_INIT_FLAG):
+        out.append("the VLM is")
+    return out
+
+
 def write_results(p: Pipeline) -> Path:
     """results.md / results.json: the runs side by side (one column per run and seed) plus mean ± std."""
     from phrvla.metaworld.evaluate import compare_tables, read_results
@@ -284,6 +299,12 @@ def write_results(p: Pipeline) -> Path:
         p.description,
         "",
         f"Sized for: {p.hardware}. Config: `{p.path}`.",
+        "",
+        *(
+            f"**WARNING: {w} randomly initialised (built locally for the demo/tests): these success rates say "
+            "nothing about PHR-VLA.**\n"
+            for w in _untrained(p)
+        ),
         "",
         compare_tables(results),
         "",

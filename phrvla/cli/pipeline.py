@@ -30,6 +30,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if results is not None:
         print(results.read_text())
         print(f"pipeline {pipeline.name}: results in {results} and {results.with_suffix('.json')}")
+        print(
+            f"pipeline {pipeline.name}: figures in {pipeline.output_dir / 'plots'} and "
+            f"{pipeline.output_dir / 'store-report.html'}"
+        )
     return 0
 
 
