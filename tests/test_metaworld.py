@@ -117,20 +117,25 @@ def test_corner2_frame_is_lerobots_rendering():
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory, recorded, vlm_dir) -> Path:
-    """A tiny SmolVLA on the env's inputs (corner2 + state) with processors fitted to the recorded stats."""
-    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
-    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
-    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+def checkpoint(tmp_path_factory, recorded, vlm_dir, siglip_dir) -> Path:
+    """Freshly exported by phrvla-train on the recorded data: the env's inputs (corner2 + state) as
+    policy cameras, the gripper camera as a target-only camera (2 steps; tiny random models)."""
+    from conftest import TINY_POLICY, precompute
 
-    out = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
-    config = SmolVLAConfig(**tiny.smolvla_kwargs(vlm_dir, image_size=SIZE, cameras=(mw.IMAGE_KEY,)))
-    torch.manual_seed(0)
-    pre, post = make_smolvla_pre_post_processors(
-        config, dataset_stats=LeRobotDataset(REPO, root=recorded[0]).meta.stats
-    )
-    for part in (SmolVLAPolicy(config), pre, post):
-        part.save_pretrained(out)
+    from phrvla.train import TrainConfig, train
+
+    work = tmp_path_factory.mktemp("ckpt")
+    store = work / "store.zarr"
+    assert precompute("--dataset", REPO, "--root", recorded[0], "--encoder", "siglip", "--encoder-path", siglip_dir,
+                      "--out", store) == 0  # fmt: skip
+    cfg = TrainConfig(
+        targets=store, output_dir=work / "run", vlm_path=str(vlm_dir), cameras=(mw.GRIPPER_KEY,),
+        policy_cameras=(mw.IMAGE_KEY,), steps=2, batch_size=2, num_workers=0, horizon=3,
+        policy_overrides=TINY_POLICY, progress=False,
+    )  # fmt: skip
+    assert train(cfg)[-1]["loss_align"] > 0  # trained with gripper-camera targets
+    out = work / "run" / "checkpoints" / "last" / "pretrained_model"
+    assert sorted(json.loads((out / "config.json").read_text())["input_features"]) == [mw.IMAGE_KEY, mw.STATE_KEY]
     return out
 
 
