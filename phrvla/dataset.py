@@ -69,6 +69,8 @@ def _load_metadata(repo_id: str, root: Path | None):
                 f"{local} is a LeRobot {version} dataset, phrvla reads {CODEBASE_VERSION}; convert it with "
                 "`python -m lerobot.datasets.v30.convert_dataset_v21_to_v30`"
             )
+        if not info.get("total_episodes") or not (local / "meta" / "episodes").is_dir():
+            raise PhrvlaError(f"dataset {local} has no episodes; record or convert some first")
         try:
             return LeRobotDatasetMetadata(repo_id, root=local)
         except Exception as e:  # a malformed dataset: name it, do not dump lerobot's traceback

@@ -16,6 +16,7 @@ import os
 import shutil
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -52,15 +53,30 @@ class PrecomputeConfig:
     layout: StoreLayout = field(default_factory=StoreLayout)
     piece_frames: int = 32  # frames per decode call (a small first piece starts the encoder sooner)
     num_prefetch: int = 8  # decoded pieces queued ahead of the encoder, over all workers
-    num_decode_workers: int = field(default_factory=lambda: min(4, os.cpu_count() or 1))  # 0: decode in-process
-    num_threads: int | None = None  # torch intra-op threads of the encoder on CPU; None: torch's default
+    # DataLoader decode processes per encoder (0: decode in-process); None: min(4, cores) in a single process,
+    # 0 in a Dask worker (its parallelism is the cluster's)
+    num_decode_workers: int | None = None
+    num_threads: int | None = None  # torch intra-op threads of the encoder on CPU (per Dask worker); None: torch's
     progress: bool = True  # tqdm progress bar
+    num_workers: int | None = None  # Dask LocalCluster worker processes, 1 thread each; None: no Dask
+    scheduler: str | None = None  # address of an existing Dask scheduler (e.g. tcp://host:8786); None: no Dask
+    connect_timeout: float = 10.0  # seconds to reach --scheduler before giving up
 
     def __post_init__(self):
         if self.batch_size <= 0:
             raise PhrvlaError(f"--batch-size must be positive, got {self.batch_size}")
-        if self.piece_frames <= 0 or self.num_prefetch <= 0 or self.num_decode_workers < 0:
-            raise PhrvlaError("piece_frames and num_prefetch must be positive, num_decode_workers at least 0")
+        if self.piece_frames <= 0 or self.num_prefetch <= 0:
+            raise PhrvlaError("piece_frames and num_prefetch must be positive")
+        if self.num_decode_workers is not None and self.num_decode_workers < 0:
+            raise PhrvlaError(f"--decode-workers must be at least 0, got {self.num_decode_workers}")
+        if self.num_workers is not None and self.num_workers <= 0:
+            raise PhrvlaError(f"--workers must be positive, got {self.num_workers}")
+        if self.num_workers is not None and self.scheduler is not None:
+            raise PhrvlaError(
+                "--workers starts a local Dask cluster and --scheduler uses an existing one; pass only one"
+            )
+        if self.connect_timeout <= 0:
+            raise PhrvlaError(f"--scheduler-timeout must be positive, got {self.connect_timeout}")
         if self.num_threads is not None and self.num_threads <= 0:
             raise PhrvlaError(f"--threads must be positive, got {self.num_threads}")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
@@ -171,7 +187,7 @@ def _guarded(stream):
                 raise
             raise PhrvlaError(
                 f"a decode worker died ({str(e).splitlines()[0]}); completed episodes are kept: re-run the same "
-                "command to resume (--workers 0 decodes in-process, with less memory)"
+                "command to resume (--decode-workers 0 decodes in-process, with less memory)"
             ) from e
         yield item
 
@@ -236,8 +252,16 @@ def _segment_rows(latents: torch.Tensor, dtype: str) -> dict[str, np.ndarray] | 
 class _Pipeline:
     """One precompute run over the episodes still to do."""
 
-    def __init__(self, src: LeRobotSource, encoder: FrameEncoder, store: TargetStore, cfg: PrecomputeConfig):
+    def __init__(
+        self,
+        src: LeRobotSource,
+        encoder: FrameEncoder,
+        store: TargetStore,
+        cfg: PrecomputeConfig,
+        mark: Callable[[list[int]], None] | None = None,
+    ):
         self.src, self.encoder, self.store, self.cfg = src, encoder, store, cfg
+        self.mark = mark or store.mark_complete  # called with positions whose rows are all durable
         self.cameras = store.cameras
         self.position = {e.index: i for i, e in enumerate(store.episodes())}
         self.writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="phrvla-write")
@@ -275,7 +299,7 @@ class _Pipeline:
         while self.awaiting and self.awaiting[0][0] <= done_seq:
             ready.append(self.awaiting.popleft()[1])
         if ready:
-            self.store.mark_complete(ready)
+            self.mark(ready)
             self.num_done += len(ready)
 
     def _promote_finished(self) -> None:
@@ -341,6 +365,8 @@ class _Pipeline:
         num_pending, encoded = 0, 0
         pieces = _Pieces(self.src, episodes, self.cameras, self.cfg.piece_frames, self.encoder.preprocessor())
         workers = self.cfg.num_decode_workers
+        if workers is None:
+            workers = min(4, os.cpu_count() or 1)
         loader = torch.utils.data.DataLoader(
             pieces,
             batch_size=None,
@@ -390,12 +416,16 @@ class _Pipeline:
 
 
 # -- entry point ----------------------------------------------------------------------------------------------------
-def open_or_create_store(
-    cfg: PrecomputeConfig, src: LeRobotSource, cameras: list[str], encoder: FrameEncoder
-) -> TargetStore:
-    """Opens the store for resuming, or creates it; refuses a store of another dataset, encoder or camera set."""
+def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: list[str], info: dict) -> TargetStore:
+    """Opens the store for resuming, or creates it; refuses a store of another dataset, encoder or camera set.
+
+    Args:
+        cfg: the run's configuration.
+        src: the dataset.
+        cameras: the selected camera keys.
+        info: the encoder's `EncoderInfo.to_json()`.
+    """
     dataset = src.identity()
-    info = encoder.info.to_json()
     if is_store(cfg.out):
         store = TargetStore.open(cfg.out, mode="r+")
         why = _identity_mismatch(store, dataset, cameras, cfg.layout) or _encoder_mismatch(store, info)
@@ -417,55 +447,111 @@ def open_or_create_store(
         episodes=src.episodes,
         num_frames=src.total_frames,
         cameras=cameras,
-        num_patches=encoder.info.num_patches,
-        dim=encoder.info.dim,
+        num_patches=info["num_patches"],
+        dim=info["dim"],
         layout=cfg.layout,
     )
 
 
-def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None) -> PrecomputeReport:
-    """Runs stage one; resumes into an existing store of the same dataset, encoder and cameras.
+def open_source(cfg: PrecomputeConfig) -> tuple[LeRobotSource, list[str], list[Episode]]:
+    """Opens the dataset and checks the selection and `--out` before any encoder is loaded.
 
-    Args:
-        cfg: the run's configuration.
-        encoder: an already loaded encoder (benchmarks reuse one); None loads `cfg.encoder`.
+    Returns:
+        The dataset (the caller closes it), the selected cameras and the selected episodes.
     """
-    t0 = time.perf_counter()
-    out = Path(cfg.out)
     src = LeRobotSource(cfg.dataset, cfg.root)
     try:
         cameras = src.select_cameras(list(cfg.cameras) if cfg.cameras else None)
         episodes = src.select_episodes(cfg.episodes)
+        out = Path(cfg.out)
         _check_out_path(out)
         if is_store(out) and not cfg.overwrite:  # fail before loading a large encoder
             why = _identity_mismatch(TargetStore.open(out), src.identity(), cameras, cfg.layout)
             if why:
                 raise _refuse(out, why)
+    except BaseException:
+        src.close()
+        raise
+    return src, cameras, episodes
+
+
+def episodes_to_do(store: TargetStore, episodes: list[Episode]) -> list[Episode]:
+    """The selected episodes that are not complete in `store` yet."""
+    position = {e.index: i for i, e in enumerate(store.episodes())}
+    complete = store.complete()
+    return [e for e in episodes if not complete[position[e.index]]]
+
+
+def encode_episodes(
+    src: LeRobotSource,
+    encoder: FrameEncoder,
+    store: TargetStore,
+    cfg: PrecomputeConfig,
+    episodes: list[Episode],
+    *,
+    mark: Callable[[list[int]], None] | None = None,
+) -> tuple[int, list[str], int]:
+    """Encodes `episodes` into `store` with the in-process pipeline (decode workers, encoder, write thread).
+
+    Args:
+        src: the dataset.
+        encoder: the loaded encoder.
+        store: the store, open for writing.
+        cfg: the run's configuration (batch size, threads, decode workers, progress).
+        episodes: the episodes to encode.
+        mark: called with store positions of episodes whose rows are all durable; None marks them
+            complete in `store` (a Dask task collects them for the driver instead).
+
+    Returns:
+        (frames x cameras encoded, failure messages, episodes made durable).
+    """
+    pipeline = _Pipeline(src, encoder, store, cfg, mark)
+    threads = torch.get_num_threads()
+    if cfg.num_threads is not None:
+        torch.set_num_threads(cfg.num_threads)
+    try:
+        encoded, failures = pipeline.run(episodes)
+    finally:
+        torch.set_num_threads(threads)
+    return encoded, failures, pipeline.num_done
+
+
+def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None) -> PrecomputeReport:
+    """Runs stage one; resumes into an existing store of the same dataset, encoder and cameras.
+
+    With `cfg.num_workers` or `cfg.scheduler` the episodes are encoded on a Dask cluster
+    (`phrvla.distributed`); otherwise in this process.
+
+    Args:
+        cfg: the run's configuration.
+        encoder: an already loaded encoder (benchmarks reuse one; single-process runs only); None
+            loads `cfg.encoder`.
+    """
+    if cfg.num_workers is not None or cfg.scheduler is not None:
+        if encoder is not None:
+            raise ValueError("a preloaded encoder cannot be used on a Dask cluster")
+        from phrvla.distributed import run_distributed
+
+        return run_distributed(cfg)
+    t0 = time.perf_counter()
+    src, cameras, episodes = open_source(cfg)
+    try:
         encoder = encoder or load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
-        store = open_or_create_store(cfg, src, cameras, encoder)
-        position = {e.index: i for i, e in enumerate(store.episodes())}
-        complete = store.complete()
-        todo = [e for e in episodes if not complete[position[e.index]]]
+        store = open_or_create_store(cfg, src, cameras, encoder.info.to_json())
+        todo = episodes_to_do(store, episodes)
         skipped = len(episodes) - len(todo)
         if skipped:
-            log.info("resuming %s: %d of %d selected episodes are already complete", out, skipped, len(episodes))
-        pipeline = _Pipeline(src, encoder, store, cfg)
-        threads = torch.get_num_threads()
-        if cfg.num_threads is not None:
-            torch.set_num_threads(cfg.num_threads)
+            log.info("resuming %s: %d of %d selected episodes are already complete", cfg.out, skipped, len(episodes))
         t1 = time.perf_counter()
-        try:
-            encoded, failures = pipeline.run(todo)
-        finally:
-            torch.set_num_threads(threads)
+        encoded, failures, num_done = encode_episodes(src, encoder, store, cfg, todo)
         pipeline_seconds = time.perf_counter() - t1
     finally:
         src.close()
     return PrecomputeReport(
-        store=out,
+        store=Path(cfg.out),
         episodes_total=len(episodes),
         episodes_skipped=skipped,
-        episodes_done=pipeline.num_done,
+        episodes_done=num_done,
         frames_encoded=encoded,
         seconds=time.perf_counter() - t0,
         pipeline_seconds=pipeline_seconds,

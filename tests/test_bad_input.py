@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -198,9 +199,116 @@ def test_a_decode_worker_that_dies_gives_a_clear_error(tmp_path, dataset_root, s
 
     monkeypatch.setattr(pc._Pieces, "__getitem__", dying)
     out = tmp_path / "s.zarr"
-    args = _base(dataset_root, siglip_dir, out) + ["--workers", "1"]
+    args = _base(dataset_root, siglip_dir, out) + ["--decode-workers", "1"]
     assert precompute(*args) == 2
     assert "a decode worker died" in _error_line(capsys)
     monkeypatch.undo()
     assert precompute(*_base(dataset_root, siglip_dir, out)) == 0  # and the run resumes
     assert zarr.open_group(out, mode="r")["meta"]["complete"][:].all()
+
+
+def test_camera_stored_as_images_is_refused(tmp_path, dataset_root, siglip_dir, capsys):
+    images = copy_tree(dataset_root, tmp_path / "images")
+    info = json.loads((images / "meta" / "info.json").read_text())
+    info["features"][WRIST]["dtype"] = "image"  # as LeRobot records a camera saved as PNG frames
+    (images / "meta" / "info.json").write_text(json.dumps(info))
+    assert precompute(*_base(images, siglip_dir, tmp_path / "s.zarr"), "--cameras", WRIST) == 2
+    line = _error_line(capsys)
+    assert f"camera '{WRIST}' is stored as images, not video" in line and "observation.images.front" in line
+
+
+def test_store_of_a_newer_format_version_is_refused_by_the_clis(
+    tmp_path, dataset_root, siglip_store, siglip_dir, capsys
+):
+    from conftest import inspect
+
+    store = copy_tree(siglip_store, tmp_path / "newer.zarr")
+    zarr.open_group(store, mode="r+").attrs["format_version"] = 99
+    before = _tree_digest(store)
+    assert precompute(*_base(dataset_root, siglip_dir, store)) == 2
+    assert "has format version 99, newer than this phrvla reads (2); upgrade phrvla" in _error_line(capsys)
+    assert inspect(store) == 2
+    assert "newer than this phrvla reads" in capsys.readouterr().err
+    assert _tree_digest(store) == before
+
+
+def _in_small_filesystem(tmp_path, options: str, args: list) -> subprocess.CompletedProcess:
+    """Runs phrvla-precompute with its --out on a fresh tmpfs mounted with `options`, in a private mount namespace."""
+    import shlex
+    import sys
+
+    if shutil.which("unshare") is None:
+        pytest.fail("these tests need util-linux's unshare (user and mount namespaces) to mount a small tmpfs")
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    cmd = shlex.join([sys.executable, "-m", "phrvla.cli.precompute", "--no-progress", *map(str, args)])
+    script = f"mount -t tmpfs -o {options} tmpfs {shlex.quote(str(mnt))} && {cmd}"
+    return subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, timeout=120)
+
+
+def test_full_disk_fails_with_one_line_and_keeps_completed_work(tmp_path, dataset_root, siglip_dir):
+    # 96 KiB: the empty store fits, the first shards of latents do not
+    out = tmp_path / "mnt" / "s.zarr"
+    r = _in_small_filesystem(tmp_path, "size=96k", _base(dataset_root, siglip_dir, out) + ["--shard-rows", "8"])
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    lines = [line for line in r.stderr.splitlines() if line.startswith("phrvla-precompute: error:")]
+    assert len(lines) == 1, r.stderr
+    assert "No space left on device" in lines[0] and "completed episodes are kept" in lines[0]
+
+
+def test_read_only_output_location(tmp_path, dataset_root, siglip_dir):
+    out = tmp_path / "mnt" / "s.zarr"
+    r = _in_small_filesystem(tmp_path, "ro,size=1m", _base(dataset_root, siglip_dir, out))
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    lines = [line for line in r.stderr.splitlines() if line.startswith("phrvla-precompute: error:")]
+    assert len(lines) == 1 and f"cannot create the store at {out} (Read-only file system)" in lines[0], r.stderr
+
+
+class _Payload:
+    """Pickles to a call of os.system: what a malicious pytorch_model.bin carries."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_pickle_checkpoint_code_is_never_run(tmp_path, dataset_root, siglip_dir, capsys):
+    from safetensors.torch import load_file
+
+    evil = copy_tree(siglip_dir, tmp_path / "evil")
+    weights = load_file(evil / "model.safetensors")
+    (evil / "model.safetensors").unlink()
+    marker = tmp_path / "code-ran"
+    torch.save({**weights, "payload": _Payload(marker)}, evil / "pytorch_model.bin")  # pickle-only checkpoint
+    assert precompute(*_base(dataset_root, evil, tmp_path / "s.zarr")) == 2
+    assert "cannot load SigLIP vision weights" in _error_line(capsys)
+    assert not marker.exists()  # loaded with weights_only: the pickled call was refused, not run
+    # the same weights as a plain pickle of tensors load (weights_only accepts them) and give the same store
+    torch.save(weights, evil / "pytorch_model.bin")
+    assert precompute(*_base(dataset_root, evil, tmp_path / "s.zarr")) == 0
+
+
+def test_store_attributes_are_plain_json(siglip_store):
+    meta = json.loads((siglip_store / "zarr.json").read_text())  # plain JSON: nothing is unpickled on open
+    assert meta["attributes"]["format"] == "phrvla-targets"
+    assert json.loads(json.dumps(meta["attributes"])) == dict(zarr.open_group(siglip_store, mode="r").attrs)
+    for f in siglip_store.rglob("zarr.json"):
+        json.loads(f.read_text())
+    assert not [f for f in siglip_store.rglob("*") if f.suffix in (".pkl", ".pickle", ".pt", ".bin")]
+
+
+def test_empty_dataset(tmp_path, siglip_dir, capsys):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {"observation.images.wrist": {"dtype": "video", "shape": (32, 32, 3), "names": ["h", "w", "c"]}}
+    LeRobotDataset.create(repo_id="phrvla/empty", fps=10, features=features, root=tmp_path / "empty")  # no episode
+    args = ["--dataset", "phrvla/empty", "--root", tmp_path / "empty", "--encoder", "siglip"]
+    assert precompute(*args, "--encoder-path", siglip_dir, "--out", tmp_path / "s.zarr") == 2
+    assert "has no episodes; record or convert some first" in _error_line(capsys)
+    assert not (tmp_path / "s.zarr").exists()

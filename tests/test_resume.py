@@ -79,3 +79,75 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path, split_dataset_root, sigl
     _assert_same_store(out, reference_store)
     src = LeRobotSource("phrvla/split", split_dataset_root)
     assert check_store(TargetStore.open(out), src) == []
+
+
+# a precompute that pauses as it starts marking episodes complete the second time (the first episodes are
+# marked, more are durable but not yet marked), until the file GO exists (having written PAUSED)
+_PAUSING_RUN = """
+import pathlib, sys, time
+import phrvla.store as st
+crash_point, hits, tmp = st.crash_point, [0], pathlib.Path(sys.argv[1])
+def pausing(name):
+    if name == "mark":
+        hits[0] += 1
+        if hits[0] == 2:
+            (tmp / "PAUSED").touch()
+            while not (tmp / "GO").exists():
+                time.sleep(0.05)
+    crash_point(name)
+st.crash_point = pausing
+from phrvla.cli.precompute import entry
+sys.argv = ["phrvla-precompute", *sys.argv[2:]]
+entry()
+"""
+
+
+def test_readers_during_a_run_see_only_complete_episodes(tmp_path, split_dataset_root, siglip_dir, reference_store):
+    """A trainer's DataLoader workers read a store that a precompute in another process is still writing."""
+    import time
+
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from phrvla.errors import PhrvlaError
+    from phrvla.targets import PHRDataset, TargetReader, TargetSpec
+
+    out = tmp_path / "live.zarr"
+    cmd = [
+        sys.executable, "-c", _PAUSING_RUN, str(tmp_path), "--no-progress", "--dataset", "phrvla/split",
+        "--root", str(split_dataset_root), "--encoder", "siglip", "--encoder-path", str(siglip_dir), "--out", str(out),
+        "--batch-size", "4", "--chunk-rows", "4", "--shard-rows", "8", "--decode-workers", "0",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (tmp_path / "PAUSED").exists():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.05)
+        store = TargetStore.open(out)
+        done = store.complete()
+        episodes = store.episodes()
+        complete = [e.index for e, ok in zip(episodes, done, strict=True) if ok]
+        incomplete = [e for e, ok in zip(episodes, done, strict=True) if not ok]
+        assert 0 < len(complete) < 6  # the first marked episodes; the next are durable, not yet marked
+        rows = [r for e in episodes if e.index in complete for r in range(e.first, e.last + 1)]
+        assert np.flatnonzero(store.filled_rows()).tolist() == rows
+        # the rows a reader may use are exactly those of the complete episodes, and they are final
+        spec = TargetSpec(cameras=(CAM,), horizon=2)
+        live, ref = TargetReader(out, spec), TargetReader(reference_store, spec)
+        loader = torch.utils.data.DataLoader(rows, batch_size=None, num_workers=2, collate_fn=live)
+        for row, (target, mask) in zip(rows, loader, strict=True):
+            want, want_mask = ref(row)
+            torch.testing.assert_close(target, want, atol=1e-3, rtol=1e-3)
+            assert torch.equal(mask, want_mask)
+        # a trainer's dataset over an episode still being computed is refused; over complete ones it works
+        with pytest.raises(PhrvlaError, match=rf"episodes \[{incomplete[0].index}.*are not complete"):
+            PHRDataset(LeRobotDataset("phrvla/split", root=split_dataset_root), live)
+        ds = PHRDataset(LeRobotDataset("phrvla/split", root=split_dataset_root, episodes=complete), live)
+        assert len(ds) == len(rows)
+    finally:
+        (tmp_path / "GO").touch()
+        stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr
+    assert "6 episodes written" in stdout
+    _assert_same_store(out, reference_store)

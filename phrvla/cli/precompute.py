@@ -28,8 +28,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="target store directory, e.g. stores/NAME.zarr")
     p.add_argument("--batch-size", type=int, default=32, help="frames per encoder forward (default: 32)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (bf16 autocast on cuda)")
-    p.add_argument("--workers", type=int, help="decode worker processes (default: min(4, cores); 0: in-process)")
-    p.add_argument("--threads", type=int, help="torch threads of the encoder on CPU (default: torch's; tiny: 1)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="run on a local Dask cluster of N worker processes, 1 thread each (default: no Dask, this process)",
+    )
+    p.add_argument("--scheduler", help="run on an existing Dask cluster: its scheduler address, e.g. tcp://host:8786")
+    p.add_argument(
+        "--scheduler-timeout",
+        type=float,
+        default=10.0,
+        help="seconds to reach --scheduler before giving up (default: 10)",
+    )
+    p.add_argument(
+        "--decode-workers",
+        type=int,
+        help="DataLoader decode processes per encoder (default: min(4, cores) without Dask, 0 in Dask workers; "
+        "0: decode in-process)",
+    )
+    p.add_argument(
+        "--threads",
+        type=int,
+        help="torch threads of the encoder on CPU, per Dask worker with --workers (default: torch's)",
+    )
     p.add_argument("--dtype", default=d.dtype, help=f"storage dtype, float16 or float32 (default: {d.dtype})")
     p.add_argument(
         "--chunk-rows",
@@ -70,7 +91,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         ),
         progress=not args.no_progress,
         num_threads=args.threads,
-        **({"num_decode_workers": args.workers} if args.workers is not None else {}),
+        num_decode_workers=args.decode_workers,
+        num_workers=args.workers,
+        scheduler=args.scheduler,
+        connect_timeout=args.scheduler_timeout,
     )
     report = run_precompute(cfg)
     print(

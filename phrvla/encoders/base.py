@@ -163,7 +163,7 @@ def load_frozen(model_cls, checkpoint: str, *, accepted_types: tuple[str, ...], 
         raise PhrvlaError(f"{directory} is not a Hugging Face model directory (no config.json)")
     digest = weights_sha256(directory)
     try:
-        config = AutoConfig.from_pretrained(directory)
+        config = AutoConfig.from_pretrained(directory, trust_remote_code=False)  # never a checkpoint's own code
     except Exception as e:
         raise PhrvlaError(f"cannot read the model config in {directory}: {type(e).__name__}: {e}") from e
     if config.model_type not in accepted_types:
@@ -201,7 +201,7 @@ def load_frozen(model_cls, checkpoint: str, *, accepted_types: tuple[str, ...], 
 def load_processor(loader, directory: Path, **kwargs):
     """Loads the checkpoint's own processor (`AutoImageProcessor` / `AutoVideoProcessor`)."""
     try:
-        return loader.from_pretrained(directory, **kwargs)
+        return loader.from_pretrained(directory, trust_remote_code=False, **kwargs)
     except Exception as e:
         raise PhrvlaError(
             f"cannot load the preprocessing config of {directory} ({type(e).__name__}); the checkpoint must ship "

@@ -1,0 +1,337 @@
+"""Stage one on a Dask cluster: episodes in shard-aligned tasks, encoded by workers, marked by the driver.
+
+    driver (this process)                            Dask workers (processes, 1 thread each)
+      plan: contiguous runs of episodes (tasks)        task: the encoder, loaded once per process;
+      start a task only when no running task     ->          the in-process pipeline over the task's
+        shares a shard with it                               episodes, rows written to the store
+      mark a task's episodes complete            <-          returns the episodes it made durable
+        when it returns (only the driver writes meta/)
+
+The layout rules that make this safe are in docs/store-format.md ("Durability and concurrency").
+A worker that dies loses only its task's episodes: they stay incomplete, are reported, and a
+re-run computes just them.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import signal
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from tqdm import tqdm
+
+from phrvla.dataset import Episode, LeRobotSource
+from phrvla.encoders import FrameEncoder, load_encoder
+from phrvla.errors import PhrvlaError
+from phrvla.precompute import (
+    PrecomputeConfig,
+    PrecomputeReport,
+    _encoder_mismatch,
+    encode_episodes,
+    episodes_to_do,
+    open_or_create_store,
+    open_source,
+)
+from phrvla.store import TargetStore
+
+log = logging.getLogger(__name__)
+
+CRASH_ENV = "PHRVLA_CRASH_EPISODE"  # test hook: a worker kill -9s itself once this episode's rows are durable
+TASKS_PER_THREAD = 4  # tasks aimed for per worker thread (smaller tasks balance better, cost more start-ups)
+
+
+# -- planning -------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Task:
+    """A contiguous run of episodes, encoded by one Dask task."""
+
+    number: int
+    episodes: tuple[Episode, ...]
+    shards: tuple[int, int]  # first and last shard (row // shard_rows) its rows fall in
+
+    @property
+    def num_frames(self) -> int:
+        return sum(e.length for e in self.episodes)
+
+    def shares_shard(self, other: Task) -> bool:
+        return self.shards[0] <= other.shards[1] and other.shards[0] <= self.shards[1]
+
+    def describe(self) -> str:
+        idx = [e.index for e in self.episodes]
+        return f"episode {idx[0]}" if len(idx) == 1 else f"episodes {', '.join(map(str, idx))}"
+
+
+def plan_tasks(episodes: list[Episode], *, shard_rows: int, task_frames: int) -> list[Task]:
+    """Splits episodes into tasks of whole episodes, about `task_frames` frames each.
+
+    Episodes are first grouped so that no two groups have rows in the same shard (an episode
+    spanning a shard boundary joins the groups of both shards, and so do two episodes meeting
+    inside a shard). A group larger than `task_frames` is cut between episodes into several
+    tasks; such tasks share a boundary shard with their neighbours, and `run_distributed` never
+    runs two tasks that share a shard at the same time.
+
+    Args:
+        episodes: the episodes to encode (any order).
+        shard_rows: rows per shard of the store (its resolved layout).
+        task_frames: frames per task aimed for.
+    """
+    groups: list[list[Episode]] = []
+    last_shard = -1
+    for ep in sorted(episodes, key=lambda e: e.first):
+        if groups and ep.first // shard_rows <= last_shard:
+            groups[-1].append(ep)
+        else:
+            groups.append([ep])
+        last_shard = ep.last // shard_rows
+    tasks: list[Task] = []
+    for group in groups:
+        run: list[Episode] = []
+        for i, ep in enumerate(group):
+            run.append(ep)
+            if sum(e.length for e in run) >= task_frames or i == len(group) - 1:
+                shards = (run[0].first // shard_rows, run[-1].last // shard_rows)
+                tasks.append(Task(len(tasks), tuple(run), shards))
+                run = []
+    return tasks
+
+
+# -- worker side ----------------------------------------------------------------------------------------------------
+_ENCODERS: dict[tuple, FrameEncoder] = {}  # this worker process's loaded encoder, kept between tasks and runs
+
+
+def _worker_encoder(cfg: PrecomputeConfig) -> FrameEncoder:
+    key = (cfg.encoder, cfg.encoder_path, cfg.device)
+    if key not in _ENCODERS:
+        _ENCODERS.clear()  # one encoder per process
+        _ENCODERS[key] = load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
+    return _ENCODERS[key]
+
+
+def _prepare_worker(cfg: PrecomputeConfig) -> dict:
+    """Loads the encoder (kept for the worker's tasks), checks the dataset is readable here; returns the encoder info.
+
+    Opening the dataset once also pays lerobot's first-use imports before any task is timed.
+    """
+    info = _worker_encoder(cfg).info.to_json()
+    LeRobotSource(cfg.dataset, cfg.root).close()
+    return info
+
+
+def _collector(durable: list[int], positions: dict[int, int]):
+    """`mark` for a task: collects durable positions; with `PHRVLA_CRASH_EPISODE` set, dies like a killed worker."""
+    crash = os.environ.get(CRASH_ENV)
+    crash_at = positions.get(int(crash)) if crash else None
+
+    def mark(ready: list[int]) -> None:
+        durable.extend(ready)
+        if crash_at is not None and crash_at in ready:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    return mark
+
+
+def _run_task(cfg: PrecomputeConfig, indices: list[int]) -> dict:
+    """One Dask task: encodes the episodes `indices` into `cfg.out`; returns what it made durable.
+
+    Never writes `meta/`: the driver marks the returned positions complete.
+    """
+    if (cfg.num_decode_workers or 0) > 0 and multiprocessing.current_process().daemon:
+        raise PhrvlaError(
+            "--decode-workers needs Dask workers that may start processes: start them with "
+            "DASK_DISTRIBUTED__WORKER__DAEMON=False, or pass --decode-workers 0"
+        )
+    encoder = _worker_encoder(cfg)
+    src = LeRobotSource(cfg.dataset, cfg.root)
+    try:
+        store = TargetStore.open(cfg.out, mode="r+")
+        why = _encoder_mismatch(store, encoder.info.to_json())
+        if why is not None:
+            raise PhrvlaError(f"a Dask worker loads another encoder than the store's: the store has {why}")
+        by_index = {e.index: e for e in src.episodes}
+        positions = {e.index: i for i, e in enumerate(store.episodes())}
+        durable: list[int] = []
+        mark = _collector(durable, positions)
+        encoded, failures, _ = encode_episodes(src, encoder, store, cfg, [by_index[i] for i in indices], mark=mark)
+    finally:
+        src.close()
+    return {"durable": durable, "frames": encoded, "failures": failures}
+
+
+# -- driver side ----------------------------------------------------------------------------------------------------
+@contextmanager
+def connect(cfg: PrecomputeConfig) -> Iterator:
+    """A `distributed.Client` on `cfg.scheduler`, or on a new LocalCluster of `cfg.num_workers` processes."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    if cfg.scheduler is not None:
+        try:
+            client = Client(cfg.scheduler, timeout=cfg.connect_timeout, set_as_default=False)
+        except (OSError, TimeoutError, ValueError) as e:
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise PhrvlaError(
+                f"cannot reach the Dask scheduler at {cfg.scheduler} within {cfg.connect_timeout:g} s ({msg}); "
+                "check the address, or use --workers N for a local cluster"
+            ) from e
+        with client:
+            yield client
+        return
+    settings = {"distributed.worker.daemon": False} if (cfg.num_decode_workers or 0) > 0 else {}
+    with dask.config.set(settings):  # held while the cluster lives: a restarted worker reads it again
+        cluster = LocalCluster(
+            n_workers=cfg.num_workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",  # Dask runs pickled code: listen on loopback only
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+            # a task whose worker died is reported, not retried; no fixed HTTP port (8787 may be taken)
+            scheduler_kwargs={"allowed_failures": 0, "dashboard_address": "127.0.0.1:0"},
+        )
+        with cluster, Client(cluster, set_as_default=False) as client:
+            yield client
+
+
+def _num_threads(client) -> int:
+    return sum(w["nthreads"] for w in client.scheduler_info()["workers"].values())
+
+
+def _failure_message(task: Task, error: BaseException) -> str:
+    from distributed.scheduler import KilledWorker
+
+    if isinstance(error, KilledWorker):
+        why = "the Dask worker running them died (killed, out of memory or crashed)"
+    else:
+        msg = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        why = f"{type(error).__name__}: {msg}"
+    return f"{task.describe()} ({task.num_frames} frames): {why}"
+
+
+def _worker_infos(client, cfg: PrecomputeConfig) -> dict:
+    """Prepares every worker (`_prepare_worker`); returns the encoder info, refusing workers that disagree on it."""
+    workers = list(client.scheduler_info()["workers"])
+    if not workers:
+        client.wait_for_workers(1, timeout=cfg.connect_timeout * 6)
+        workers = list(client.scheduler_info()["workers"])
+    futures = [client.submit(_prepare_worker, cfg, workers=[w], allow_other_workers=False, pure=False) for w in workers]
+    try:
+        infos = client.gather(futures)
+    except PhrvlaError:
+        raise
+    except Exception as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise PhrvlaError(f"preparing the Dask workers failed ({type(e).__name__}: {msg})") from e
+    for w, info in zip(workers[1:], infos[1:], strict=True):
+        if info["weights_sha256"] != infos[0]["weights_sha256"]:
+            raise PhrvlaError(
+                f"Dask workers {workers[0]} and {w} load different weights for {cfg.encoder_path or cfg.encoder} "
+                f"({infos[0]['weights_sha256'][:19]} vs {info['weights_sha256'][:19]}); give every worker the same "
+                "checkpoint"
+            )
+    return infos[0]
+
+
+def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
+    """Runs stage one on Dask; same store, resumption and refusals as the single-process run.
+
+    Args:
+        cfg: the run's configuration, with `num_workers` or `scheduler` set (or `client` given).
+        client: an already connected `distributed.Client` (benchmarks reuse a cluster); None
+            connects as `cfg` says.
+    """
+    from distributed import as_completed
+
+    t0 = time.perf_counter()
+    src, cameras, episodes = open_source(cfg)
+    task_cfg = replace(
+        cfg,
+        out=Path(cfg.out).resolve(),  # workers may run in another directory
+        root=Path(cfg.root).expanduser().resolve() if cfg.root is not None else None,
+        progress=False,
+        num_workers=None,
+        scheduler=None,
+        num_decode_workers=cfg.num_decode_workers or 0,  # a worker decodes in-process unless told otherwise
+    )
+    try:
+        with nullcontext(client) if client is not None else connect(cfg) as client:
+            info = _worker_infos(client, task_cfg)
+            store = open_or_create_store(cfg, src, cameras, info)
+            todo = episodes_to_do(store, episodes)
+            skipped = len(episodes) - len(todo)
+            if skipped:
+                log.info(
+                    "resuming %s: %d of %d selected episodes are already complete", cfg.out, skipped, len(episodes)
+                )
+            threads = max(1, _num_threads(client))
+            frames = sum(e.length for e in todo)
+            tasks = plan_tasks(
+                todo,
+                shard_rows=store.layout.shard_rows,
+                task_frames=max(store.layout.shard_rows, -(-frames // (TASKS_PER_THREAD * threads))),
+            )
+            pending = sorted(tasks, key=lambda t: -t.num_frames)  # longest first: the last to finish is short
+            running: dict = {}  # future -> Task
+            failures: list[str] = []
+            encoded = num_done = 0
+            token = uuid.uuid4().hex[:8]
+            finished = as_completed(loop=client.loop)
+            bar = tqdm(
+                total=frames * len(cameras), unit="frame", disable=not cfg.progress, dynamic_ncols=True,
+                desc=f"precompute ({threads} workers)",
+            )  # fmt: skip
+
+            def start_ready() -> None:
+                slots = max(1, _num_threads(client)) - len(running)
+                for task in list(pending):
+                    if slots <= 0:
+                        break
+                    if any(task.shares_shard(r) for r in running.values()):
+                        continue  # never two writers on one shard
+                    indices = [e.index for e in task.episodes]
+                    fut = client.submit(_run_task, task_cfg, indices, key=f"phrvla-task-{task.number}-{token}")
+                    running[fut] = task
+                    finished.add(fut)
+                    pending.remove(task)
+                    slots -= 1
+
+            t1 = time.perf_counter()
+            try:
+                start_ready()
+                for fut in finished:
+                    task = running.pop(fut)
+                    if fut.status == "finished":
+                        result = fut.result()
+                        if result["durable"]:
+                            store.mark_complete(sorted(result["durable"]))
+                        num_done += len(result["durable"])
+                        encoded += result["frames"]
+                        failures += result["failures"]
+                    else:
+                        failures.append(_failure_message(task, fut.exception()))
+                        log.warning("%s; going on with the other tasks", failures[-1])
+                    bar.update(task.num_frames * len(cameras))
+                    bar.set_postfix(episodes=f"{num_done}/{len(todo)}", refresh=False)
+                    start_ready()
+                    fut.release()
+            finally:
+                bar.close()
+            pipeline_seconds = time.perf_counter() - t1
+    finally:
+        src.close()
+    return PrecomputeReport(
+        store=Path(cfg.out),
+        episodes_total=len(episodes),
+        episodes_skipped=skipped,
+        episodes_done=num_done,
+        frames_encoded=encoded,
+        seconds=time.perf_counter() - t0,
+        pipeline_seconds=pipeline_seconds,
+        failures=failures,
+    )

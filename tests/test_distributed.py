@@ -1,0 +1,183 @@
+"""Stage one on Dask: same store as one process, on a LocalCluster and on separate loopback processes;
+a killed worker loses only its task's episodes; an unreachable scheduler fails fast."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zarr
+from conftest import WRIST, precompute
+
+from phrvla.dataset import Episode, LeRobotSource
+from phrvla.distributed import CRASH_ENV, plan_tasks
+from phrvla.inspect import check_store
+from phrvla.store import ARRAYS, TargetStore
+
+LAYOUT = ["--batch-size", "4", "--chunk-rows", "4", "--shard-rows", "8"]
+LENGTHS = [9, 14, 6, 11, 8, 13]  # the split fixture: rows 0-8, 9-22, 23-28, 29-39, 40-47, 48-60
+
+
+def _args(root, model, out) -> list:
+    return ["--dataset", "phrvla/split", "--root", root, "--encoder", "siglip", "--encoder-path", model, "--out", out]
+
+
+def _assert_same_store(a_path, b_path) -> None:
+    a, b = zarr.open_group(a_path, mode="r"), zarr.open_group(b_path, mode="r")
+    for name in ("episode_index", "first_index", "last_index", "complete", "delta_valid"):
+        np.testing.assert_array_equal(a["meta"][name][:], b["meta"][name][:])
+    for name in ARRAYS:
+        np.testing.assert_allclose(a[WRIST][name][:], b[WRIST][name][:], rtol=1e-3, atol=1e-3)
+        assert a[WRIST][name].metadata.to_dict() == b[WRIST][name].metadata.to_dict()  # chunks, shards, codecs
+    strip = lambda attrs: {k: v for k, v in attrs.items() if k != "created"}  # noqa: E731
+    assert strip(dict(a.attrs)) == strip(dict(b.attrs))
+
+
+def _check(root, out) -> None:
+    assert check_store(TargetStore.open(out), LeRobotSource("phrvla/split", root)) == []
+
+
+def _counts(stdout: str) -> tuple[int, int, int]:
+    m = re.search(r"(\d+) episodes written, (\d+) already complete, (\d+) frames x cameras", stdout)
+    return int(m.group(1)), int(m.group(2)), int(m.group(3))
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, split_dataset_root, siglip_dir):
+    out = tmp_path_factory.mktemp("ref") / "single.zarr"
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def loopback_cluster(tmp_path_factory):
+    """`dask scheduler` and two `dask worker` processes on 127.0.0.1, as a user would start them."""
+    from distributed import Client
+
+    d = tmp_path_factory.mktemp("dask")
+    file = d / "scheduler.json"
+    log = open(d / "cluster.log", "w")
+    env = {**os.environ, "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "0"}  # a killed task is not retried
+    dask = [sys.executable, "-m", "dask"]
+    procs = [
+        subprocess.Popen(
+            [*dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", file],
+            env=env, stdout=log, stderr=log,
+        )
+    ]  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        while not file.exists():
+            assert time.monotonic() < deadline and procs[0].poll() is None, (d / "cluster.log").read_text()
+            time.sleep(0.2)
+        for _ in range(2):
+            worker = [*dask, "worker", "--scheduler-file", file, "--host", "127.0.0.1", "--nthreads", "1"]
+            procs.append(
+                subprocess.Popen([*worker, "--no-dashboard", "--local-directory", d], env=env, stdout=log, stderr=log)
+            )
+        address = json.loads(file.read_text())["address"]
+        with Client(address, timeout=30, set_as_default=False) as client:
+            client.wait_for_workers(2, timeout=120)
+        yield address
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        log.close()
+
+
+def test_tasks_never_split_a_shard_between_groups():
+    eps, first = [], 0
+    for i, n in enumerate(LENGTHS):
+        eps.append(Episode(i, first, first + n - 1, ()))
+        first += n
+    # one task per group: episodes meeting inside a shard are joined; 40-47 is exactly shard 5
+    tasks = plan_tasks(eps, shard_rows=8, task_frames=10**9)
+    assert [[e.index for e in t.episodes] for t in tasks] == [[0, 1, 2, 3], [4], [5]]
+    assert [t.shards for t in tasks] == [(0, 4), (5, 5), (6, 7)]
+    assert not any(a.shares_shard(b) for a in tasks for b in tasks if a is not b)
+    # a group larger than task_frames is cut between episodes; the pieces share shards with neighbours
+    tasks = plan_tasks(eps, shard_rows=8, task_frames=8)
+    assert [[e.index for e in t.episodes] for t in tasks] == [[0], [1], [2, 3], [4], [5]]
+    assert [a.number for a in tasks for b in tasks if a.number < b.number and a.shares_shard(b)] == [0, 1]
+    assert sorted(e.index for t in tasks for e in t.episodes) == list(range(6))
+
+
+@pytest.mark.slow
+def test_local_cluster_of_two_workers_writes_the_single_process_store(
+    tmp_path, split_dataset_root, siglip_dir, reference, capsys
+):
+    out = tmp_path / "dask.zarr"
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--workers", "2") == 0
+    assert _counts(capsys.readouterr().out) == (6, 0, sum(LENGTHS))
+    _assert_same_store(out, reference)
+    _check(split_dataset_root, out)
+
+
+@pytest.mark.slow
+def test_separate_scheduler_and_workers_write_the_single_process_store(
+    tmp_path, split_dataset_root, siglip_dir, reference, loopback_cluster, capsys
+):
+    out = tmp_path / "dask.zarr"
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--scheduler", loopback_cluster) == 0
+    assert _counts(capsys.readouterr().out) == (6, 0, sum(LENGTHS))
+    _assert_same_store(out, reference)
+    _check(split_dataset_root, out)
+
+
+@pytest.mark.slow
+def test_a_killed_worker_loses_only_its_task(
+    tmp_path, split_dataset_root, siglip_dir, reference, loopback_cluster, monkeypatch, capsys
+):
+    out = tmp_path / "killed.zarr"
+    # every LocalCluster worker kill -9s itself once episode 2's rows are written (before its task returns);
+    # tasks here: [0] [1] [2, 3] [4] [5] (test above), so episodes 2 and 3 are lost, the other four complete
+    monkeypatch.setenv(CRASH_ENV, "2")
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--workers", "2") == 1
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err
+    assert "failed: episodes 2, 3 (17 frames): the Dask worker running them died" in captured.err
+    assert "1 episodes failed" in captured.err
+    assert _counts(captured.out)[:2] == (4, 0)
+    assert TargetStore.open(out).complete().tolist() == [True, True, False, False, True, True]
+    monkeypatch.delenv(CRASH_ENV)
+    # the re-run (here on the other cluster) encodes exactly the missing 6 + 11 frames
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--scheduler", loopback_cluster) == 0
+    assert _counts(capsys.readouterr().out) == (2, 4, 6 + 11)
+    _assert_same_store(out, reference)
+    _check(split_dataset_root, out)
+
+
+def test_unreachable_scheduler_fails_within_seconds(tmp_path, split_dataset_root, siglip_dir, capsys):
+    t = time.monotonic()
+    args = _args(split_dataset_root, siglip_dir, tmp_path / "s.zarr")
+    assert precompute(*args, "--scheduler", "tcp://127.0.0.1:9", "--scheduler-timeout", "2") == 2
+    assert time.monotonic() - t < 15
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if line.startswith("phrvla-precompute: error:")]
+    assert len(lines) == 1 and "cannot reach the Dask scheduler at tcp://127.0.0.1:9 within 2 s" in lines[0]
+    assert not (tmp_path / "s.zarr").exists()
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--workers", "0"], "--workers must be positive"),
+        (["--workers", "2", "--scheduler", "tcp://127.0.0.1:9"], "pass only one"),
+        (["--decode-workers", "-1"], "--decode-workers must be at least 0"),
+    ],
+)
+def test_bad_cluster_options(tmp_path, split_dataset_root, siglip_dir, extra, message, capsys):
+    assert precompute(*_args(split_dataset_root, siglip_dir, tmp_path / "s.zarr"), *extra) == 2
+    assert message in capsys.readouterr().err
