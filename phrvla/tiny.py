@@ -100,9 +100,15 @@ class SyntheticSpec:
     seed: int = 0
     video_files_size_in_mb: float | None = None  # small values put each episode in its own video file
     # "wrap": the square runs diagonally and wraps around; "left-right": even episodes move it right, odd
-    # ones left, at `speed` pixels per frame, and the task text says which (so the future is predictable)
+    # ones left, at `speed` pixels per frame, and the task text says which (so the future is predictable);
+    # "fade": the square stays in the middle and even episodes brighten it, odd ones dim it, linearly over the
+    # episode (the task text says "up" or "down")
     motion: str = "wrap"
     speed: int = 3
+    # state and action: "phase": state (phase, episode, 0, 1), action (1 - phase, phase, 0, 0); "square": state is
+    # the square's (column, row, brightness) in the first camera, each in [0, 1], and 1; the action is its next
+    # (column, row, brightness) and 0: the action is what moves (or fades) the square
+    signals: str = "phase"
 
 
 def square_position(
@@ -111,6 +117,8 @@ def square_position(
     """Top-left (row, col) of the moving square; a pure function so tests can locate it."""
     h, w = hw
     span_r, span_c = max(h - spec.square, 1), max(w - spec.square, 1)
+    if spec.motion == "fade":
+        return span_r // 2, span_c // 2
     if spec.motion == "left-right":
         c = min(spec.speed * t, span_c)
         return (span_r // 2 + 3 * (episode // 2)) % span_r, c if episode % 2 == 0 else span_c - c
@@ -119,7 +127,17 @@ def square_position(
     return r, c
 
 
+def square_brightness(spec: SyntheticSpec, episode: int, t: int) -> float:
+    """Brightness of the square in [0, 1]: 1 except for the "fade" motion."""
+    if spec.motion != "fade":
+        return 1.0
+    level = min(max(t / max(spec.episode_lengths[episode] - 1, 1), 0.0), 1.0)
+    return level if episode % 2 == 0 else 1.0 - level
+
+
 def task_text(spec: SyntheticSpec, episode: int) -> str:
+    if spec.motion == "fade":
+        return f"move the square {'up' if episode % 2 == 0 else 'down'}"
     if spec.motion == "left-right":
         return f"move the square {'right' if episode % 2 == 0 else 'left'}"
     return f"move the square ({episode % 2})"
@@ -132,8 +150,25 @@ def synthetic_frame(spec: SyntheticSpec, camera_index: int, episode: int, t: int
     frame = np.empty((h, w, 3), np.uint8)
     frame[:] = rng.integers(30, 120, size=3, dtype=np.uint8)  # per-episode background colour
     r, c = square_position(spec, camera_index, episode, t, hw)
-    frame[r : r + spec.square, c : c + spec.square] = (250, 240, 60)
+    colour = np.array((250, 240, 60)) * (0.2 + 0.8 * square_brightness(spec, episode, t))
+    frame[r : r + spec.square, c : c + spec.square] = np.round(colour).astype(np.uint8)
     return frame
+
+
+def _signals(spec: SyntheticSpec, episode: int, t: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """(state, action) of step t, both (4,) float32."""
+    if spec.signals == "square":
+        hw = next(iter(spec.cameras.values()))
+        span = np.array([max(hw[1] - spec.square, 1), max(hw[0] - spec.square, 1)], np.float32)
+        now, nxt = (
+            [*(np.array(square_position(spec, 0, episode, s, hw)[::-1]) / span), square_brightness(spec, episode, s)]
+            for s in (t, t + 1)
+        )
+        return np.array([*now, 1], np.float32), np.array([*nxt, 0], np.float32)
+    if spec.signals != "phase":
+        raise ValueError(f"signals must be 'phase' or 'square', got {spec.signals!r}")
+    phase = np.float32(t / max(length - 1, 1))
+    return np.array([phase, episode, 0, 1], np.float32), np.array([1 - phase, phase, 0, 0], np.float32)
 
 
 def make_dataset(root: str | Path, *, repo_id: str = "phrvla/synthetic", spec: SyntheticSpec | None = None):
@@ -157,9 +192,7 @@ def make_dataset(root: str | Path, *, repo_id: str = "phrvla/synthetic", spec: S
     for e, length in enumerate(spec.episode_lengths):
         for t in range(length):
             frame = {key: synthetic_frame(spec, ci, e, t, hw) for ci, (key, hw) in enumerate(spec.cameras.items())}
-            phase = np.float32(t / max(length - 1, 1))
-            frame["observation.state"] = np.array([phase, e, 0, 1], np.float32)
-            frame["action"] = np.array([1 - phase, phase, 0, 0], np.float32)
+            frame["observation.state"], frame["action"] = _signals(spec, e, t, length)
             frame["task"] = task_text(spec, e)
             ds.add_frame(frame)
         ds.save_episode()
@@ -186,6 +219,11 @@ def build_smolvlm(
     image_size: int = 64,
     patch_size: int = 16,
     scale_factor: int = 2,
+    intermediate_size: int | None = None,
+    vision_intermediate_size: int | None = None,
+    vision_num_layers: int = 2,
+    vision_num_heads: int = 2,
+    rope_theta: float = 10000.0,
     seed: int = 0,
 ) -> Path:
     """Saves a random-weight SmolVLM (llama text model, SigLIP-like vision) with tokenizer and processor.
@@ -226,19 +264,20 @@ def build_smolvlm(
         text_config={
             "model_type": "llama",
             "hidden_size": hidden_size,
-            "intermediate_size": 2 * hidden_size,
+            "intermediate_size": intermediate_size or 2 * hidden_size,
             "num_hidden_layers": num_layers,
             "num_attention_heads": num_heads,
             "num_key_value_heads": num_kv_heads,
             "head_dim": hidden_size // num_heads,
             "vocab_size": len(vocab),
             "max_position_embeddings": 512,
+            "rope_theta": rope_theta,
         },
         vision_config={
             "hidden_size": vision_hidden_size,
-            "intermediate_size": 2 * vision_hidden_size,
-            "num_hidden_layers": 2,
-            "num_attention_heads": 2,
+            "intermediate_size": vision_intermediate_size or 2 * vision_hidden_size,
+            "num_hidden_layers": vision_num_layers,
+            "num_attention_heads": vision_num_heads,
             "image_size": image_size,
             "patch_size": patch_size,
         },
@@ -264,6 +303,24 @@ def build_smolvlm(
     processor.save_pretrained(path)
     return path
 
+
+# SmolVLM2-500M's architecture from its public description (random weights, for timing only; the
+# word-level test vocabulary stands in for its 49,280 tokens, which only the unused LM head would feel)
+SMOLVLM2_500M = {
+    "hidden_size": 960,
+    "intermediate_size": 2560,
+    "num_layers": 32,
+    "num_heads": 15,
+    "num_kv_heads": 5,
+    "vision_hidden_size": 768,
+    "vision_intermediate_size": 3072,
+    "vision_num_layers": 12,
+    "vision_num_heads": 12,
+    "image_size": 512,
+    "patch_size": 16,
+    "scale_factor": 4,
+    "rope_theta": 100000.0,
+}
 
 SMOLVLA_DEBUG = {  # a debug-sized SmolVLA: 2 VLM layers, chunks of 10 actions, 64 px images
     "num_vlm_layers": 2,

@@ -10,7 +10,9 @@
     direct_vs_zarr          random H-row window reads in one process: phrvla.shards / zarr-python
 
 The store has SigLIP-base-shaped latents (196 x 768, float16) filled with synthetic values (no encoder
-needed for timing); the policy is the tiny debug SmolVLA (`--size tiny`), random weights.
+needed for timing); the policy is the tiny debug SmolVLA (`--size tiny`, 96 px frames) or SmolVLA's
+real architecture around a SmolVLM2-500M-shaped VLM (`--size real`, 256 px frames resized to 512),
+random weights in both cases (timing only).
 """
 
 from __future__ import annotations
@@ -38,6 +40,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--horizon", type=int, default=5)
     p.add_argument("--work", type=Path, help="scratch directory (default: a temporary one)")
+    p.add_argument(
+        "--size",
+        choices=["tiny", "real"],
+        default="tiny",
+        help="policy size: the tiny debug SmolVLA, or SmolVLA's real architecture (SmolVLM2-500M, random weights)",
+    )
 
 
 def _store(path: Path, src, num_patches: int = 196, dim: int = 768) -> None:
@@ -80,20 +88,23 @@ def run(args: argparse.Namespace) -> int:
 
     with tempfile.TemporaryDirectory(dir=args.work) as tmp:
         tmp = Path(tmp)
+        real = args.size == "real"
+        px = 256 if real else 96  # camera frames; SmolVLA resizes them (512 px at real size)
         spec = tiny.SyntheticSpec(
-            episode_lengths=[40] * 8, cameras={CAM: (96, 96), "observation.images.front": (96, 96)}
+            episode_lengths=[40] * 8, cameras={CAM: (px, px), "observation.images.front": (px, px)}
         )
         tiny.make_dataset(tmp / "data", repo_id="bench/train", spec=spec)
         src = LeRobotSource("bench/train", tmp / "data")
         _store(tmp / "store.zarr", src)
-        vlm = tiny.build_smolvlm(tmp / "vlm")
+        vlm = tiny.build_smolvlm(tmp / "vlm", **(tiny.SMOLVLM2_500M if real else {}))
+        overrides = () if real else tuple(tiny.SMOLVLA_DEBUG.items())  # real: SmolVLA's defaults
         total_steps = args.rounds * (args.steps + 2) + 4
 
         def make(lam: float):
             cfg = TrainConfig(
                 targets=tmp / "store.zarr", output_dir=tmp / f"out{lam}", vlm_path=str(vlm), lambda_align=lam,
                 horizon=args.horizon, steps=total_steps, batch_size=args.batch_size, num_workers=args.workers,
-                holdout_episodes=0, policy_overrides=tuple(tiny.SMOLVLA_DEBUG.items()), progress=False,
+                holdout_episodes=0, policy_overrides=overrides, progress=False,
             )  # fmt: skip
             return prepare(cfg)
 
@@ -177,7 +188,8 @@ def run(args: argparse.Namespace) -> int:
 
     result = {
         "bench": "train",
-        "size": "tiny policy, SigLIP-base-shaped targets",
+        "size": f"{'real-size (SmolVLM2-500M architecture)' if args.size == 'real' else 'tiny'} policy, random "
+        "weights, SigLIP-base-shaped targets",
         "machine": machine(),
         "batch_size": args.batch_size,
         "horizon": args.horizon,
