@@ -297,9 +297,11 @@ def prepare(cfg: TrainConfig) -> Run:
 
         start, optimizer, scheduler = load_training_state(checkpoint, optimizer, scheduler)
     with_head = policy.future_head is not None  # lambda = 0: plain SmolVLA training, no targets read
-    samples = PHRDataset(dataset, reader, shuffle_seed=cfg.seed + 1 if cfg.shuffle_targets else None)
+    samples = dataset  # lerobot's samples; with the head, joined with their targets
+    if with_head:
+        samples = PHRDataset(dataset, reader, shuffle_seed=cfg.seed + 1 if cfg.shuffle_targets else None)
     loader = torch.utils.data.DataLoader(
-        samples if with_head else dataset,
+        samples,
         batch_sampler=StepBatches(
             len(dataset),
             cfg.batch_size,

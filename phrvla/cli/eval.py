@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from phrvla.errors import run_cli
+from phrvla.metaworld import add_task_arguments
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -17,9 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(per task, per difficulty tier, average) as results.md and results.json.",
     )
     p.add_argument("--policy-path", type=Path, required=True, help="OUTPUT_DIR/checkpoints/last/pretrained_model")
-    which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--tasks", help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3")
-    which.add_argument("--tier", help="a difficulty tier: easy, medium, hard or very_hard")
+    add_task_arguments(p)
     p.add_argument("--episodes", type=int, default=10, help="episodes per task (default 10)")
     p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i (default 1000)")
     p.add_argument("--image-size", type=int, default=128, help="render size (default 128; lerobot-eval: 480)")

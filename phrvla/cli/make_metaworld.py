@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from phrvla.errors import run_cli
+from phrvla.metaworld import add_task_arguments
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -16,9 +17,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Record Meta-World demonstrations (corner2 + gripperPOV cameras, agent_pos, 4-dim actions) "
         "from the scripted expert policies into a LeRobot v3.0 dataset; only successful ones by default.",
     )
-    which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--tasks", help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3")
-    which.add_argument("--tier", help="a difficulty tier: easy, medium, hard or very_hard")
+    add_task_arguments(p)
     p.add_argument("--episodes-per-task", type=int, default=10, help="attempts per task (default 10)")
     p.add_argument("--seed", type=int, default=0, help="attempt k of a task is reset with seed + k (default 0)")
     p.add_argument("--image-size", type=int, default=128, help="render size of both cameras (default 128)")
