@@ -1,8 +1,8 @@
 """A LeRobot v3.0 dataset as phrvla reads it: episodes, cameras, a fingerprint, decoded frames.
 
-Metadata comes from lerobot's `LeRobotDatasetMetadata`, frames from lerobot's own torchcodec
-decoding path (`decode_video_frames_torchcodec`), so phrvla sees exactly the pixels that a
-`LeRobotDataset` item carries.
+Metadata comes from lerobot's `LeRobotDatasetMetadata`, frames from lerobot's own cached torchcodec
+decoders with `decode_video_frames_torchcodec`'s frame rule, so phrvla sees exactly the pixels that a
+`LeRobotDataset` item carries (as uint8).
 """
 
 from __future__ import annotations
@@ -240,20 +240,40 @@ class LeRobotSource:
     def video_path(self, episode: Episode, camera: str) -> Path:
         return self._video_paths[(episode.index, camera)]
 
+    def timestamps(self, episode: Episode, camera: str, start: int, stop: int) -> list[float]:
+        """Seconds into the camera's video file of frames `start..stop-1` of an episode."""
+        offset = self._video_offsets[(episode.index, camera)]
+        return (offset + self._timestamps[episode.first + start : episode.first + stop]).tolist()
+
     def decode(self, episode: Episode, camera: str, start: int, stop: int) -> torch.Tensor:
-        """Decodes frames `start..stop-1` of an episode through lerobot's torchcodec path (thread-safe).
+        """Decodes frames `start..stop-1` of an episode with lerobot's frame rule (thread-safe).
+
+        The rule is `decode_video_frames_torchcodec`'s: lerobot's cached torchcodec decoder, the frame at
+        index round(t * average_fps) for each timestamp t, the loaded frame closest to t, refused beyond
+        the tolerance. Frames stay uint8: lerobot's per-frame loop and float conversion cost more than
+        the decode itself, and `LeRobotDataset` items are exactly these frames / 255 (tested).
 
         Returns:
             uint8 frames of shape (T, 3, H, W).
         """
-        from lerobot.datasets.video_utils import decode_video_frames_torchcodec
+        from lerobot.datasets.video_utils import FrameTimestampError
 
-        offset = self._video_offsets[(episode.index, camera)]
-        ts = (offset + self._timestamps[episode.first + start : episode.first + stop]).tolist()
-        frames = decode_video_frames_torchcodec(
-            self.video_path(episode, camera), ts, TOLERANCE_S, decoder_cache=self._decoder_cache()
-        )  # (T, 3, H, W) float in [0, 1]
-        return (frames * 255.0).round_().to(torch.uint8)
+        path = self.video_path(episode, camera)
+        ts = self.timestamps(episode, camera, start, stop)
+        decoder = self._decoder_cache().get_decoder(str(path))
+        fps = decoder.metadata.average_fps
+        batch = decoder.get_frames_at(indices=[round(t * fps) for t in ts])
+        query, loaded = torch.tensor(ts), batch.pts_seconds.to(torch.float32)  # float32, as lerobot compares them
+        dist, closest = (query[:, None] - loaded[None, :]).abs().min(1)
+        if not bool((dist < TOLERANCE_S).all()):
+            bad = int((dist >= TOLERANCE_S).nonzero()[0])
+            raise FrameTimestampError(
+                f"frame at {ts[bad]:.4f} s of {path} is {float(dist[bad]):.4f} s from the nearest decodable frame "
+                f"(tolerance {TOLERANCE_S} s): the video and the timestamps disagree"
+            )
+        if torch.equal(closest, torch.arange(len(ts))):
+            return batch.data  # (T, 3, H, W) uint8, the usual case: no copy
+        return batch.data[closest]
 
     def __getstate__(self) -> dict:  # DataLoader workers get their own decoders
         state = self.__dict__.copy()

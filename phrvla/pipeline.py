@@ -18,7 +18,9 @@ option that does not exist.
 `encoder_path = "tiny"` / `vlm_path = "tiny"` build random-weight models locally (no hub; the
 store, logs and results say they are untrained). Outputs go under `output_dir` (default
 `outputs/<name>`): `runs/<run>-s<seed>/` (training), `eval/<run>-s<seed>/`, `results.md`/`.json`,
-`plots/` and `store-report.html` (phrvla-inspect).
+`plots/` and `store-report.html` (phrvla-inspect). The results table reads phrvla-eval's
+`results.json` of each run and seed, or lerobot-eval's `eval_info.json` when `[eval] command` runs it
+(`phrvla.lerobot_eval`).
 """
 
 from __future__ import annotations
@@ -189,7 +191,8 @@ def plan(p: Pipeline) -> list[Step]:
             res = out / "eval" / tag
             if "command" in p.eval:
                 cmd = [str(a).format(policy_path=done, out=res) for a in p.eval["command"]]
-                steps.append(Step(f"evaluate {tag}", cmd[0], cmd[1:], lambda r=res: r.is_dir()))
+                info = res / "eval_info.json"  # written at the very end: a crashed evaluation runs again
+                steps.append(Step(f"evaluate {tag}", cmd[0], cmd[1:], lambda i=info: i.is_file()))
             elif p.eval:
                 argv = ["--policy-path", str(done), *_options(p.eval), "--out", str(res)]
                 steps.append(Step(f"evaluate {tag}", "phrvla-eval", argv, lambda r=res: (r / "results.json").is_file()))
@@ -230,7 +233,7 @@ def _build_tiny_models(p: Pipeline) -> None:
         if not (path / "config.json").is_file():
             log.warning("building a tiny %s with RANDOM weights at %s (no hub needed; the store says so)", enc, path)
             build = tiny.build_siglip if enc == "siglip" else tiny.build_vjepa2
-            build(path, **({"image_size": 64, "patch_size": 16, "hidden_size": 64} if enc == "siglip" else {}))
+            build(path, **(tiny.DEMO_SIGLIP if enc == "siglip" else {}))
     if p.train.get("vlm_path") == TINY and not (models / "smolvlm-tiny" / "config.json").is_file():
         log.warning("building a tiny SmolVLM with RANDOM weights at %s (no hub needed)", models / "smolvlm-tiny")
         tiny.build_smolvlm(models / "smolvlm-tiny")
@@ -258,7 +261,7 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
             rc = run_cli(s.cli, _parser(s.cli).main, s.argv)
         if rc != 0:
             raise PhrvlaError(f"pipeline {p.name}: step '{s.name}' failed (exit {rc}); fix it and re-run to resume")
-    if dry_run or not p.eval or "command" in p.eval:
+    if dry_run or not p.eval:
         return None
     return write_results(p)
 
@@ -278,13 +281,37 @@ def _untrained(p: Pipeline) -> list[str]:
     return out
 
 
+def _reader(p: Pipeline) -> Callable[[Path], dict]:
+    """What reads one run's evaluation: phrvla-eval's results.json, or lerobot-eval's eval_info.json."""
+    from phrvla.lerobot_eval import read_eval_info
+    from phrvla.metaworld.evaluate import read_results
+
+    if "command" not in p.eval:
+        return read_results
+    return {"lerobot-eval": read_eval_info}[p.eval["command"][0]]  # plan() admits EXTERNAL_EVALUATORS only
+
+
+def _how_averaged(p: Pipeline, results: dict[str, dict]) -> list[str]:
+    """For lerobot-eval results: where the figures come from and how the average is formed."""
+    if "command" not in p.eval:
+        return []  # Meta-World: the table as phrvla-eval writes it
+    from phrvla.metaworld.evaluate import _pct
+
+    pooled = ", ".join(f"{k} {_pct(r['average']['lerobot_overall']['success_rate'])}" for k, r in results.items())
+    return [
+        "Success rates from lerobot-eval's `eval_info.json`: a suite is its success over all its episodes "
+        "(lerobot's `per_group` `pc_success`), the average the mean of the suites, as the paper averages them. "
+        f"lerobot's own overall figure (all episodes pooled): {pooled}.",
+        "",
+    ]
+
+
 def write_results(p: Pipeline) -> Path:
     """results.md / results.json: the runs side by side (one column per run and seed) plus mean ± std."""
-    from phrvla.metaworld.evaluate import compare_tables, read_results
+    from phrvla.metaworld.evaluate import compare_tables
 
-    results = {
-        f"{r['name']}-s{s}": read_results(p.output_dir / "eval" / f"{r['name']}-s{s}") for r in p.runs for s in p.seeds
-    }
+    read = _reader(p)
+    results = {f"{r['name']}-s{s}": read(p.output_dir / "eval" / f"{r['name']}-s{s}") for r in p.runs for s in p.seeds}
     summary = {}
     for r in p.runs:
         avgs = [results[f"{r['name']}-s{s}"]["average"]["success_rate"] or 0.0 for s in p.seeds]
@@ -306,6 +333,7 @@ def write_results(p: Pipeline) -> Path:
             for w in _untrained(p)
         ),
         "",
+        *_how_averaged(p, results),
         compare_tables(results),
         "",
         "| run | average success (mean ± std over seeds) | seeds |",

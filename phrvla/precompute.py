@@ -244,7 +244,9 @@ def _segment_rows(latents: torch.Tensor, dtype: str) -> dict[str, np.ndarray] | 
     store_dtype = getattr(torch, dtype)
     rows = {"patch": latents, "mean": mean, "delta_patch": delta, "delta_mean": delta_mean}
     rows = {k: v.to(store_dtype) for k, v in rows.items()}
-    if not all(bool(torch.isfinite(v).all()) for v in rows.values()):
+    # |s| <= max/2 keeps s, its mean and every difference finite; only beyond it is each array checked
+    safe = bool(latents.abs().max() <= torch.finfo(store_dtype).max / 2) if latents.numel() else True
+    if not safe and not all(bool(torch.isfinite(v).all()) for v in rows.values()):
         return None
     return {k: v.numpy() for k, v in rows.items()}
 

@@ -59,21 +59,41 @@ class RowReader:
         rows = self.chunk_shape[0]
         for c in range(a // rows, -(-b // rows)):  # every chunk the window touches
             lo, hi = max(a, c * rows), min(b, (c + 1) * rows)
-            out[lo - a : hi - a] = self._chunk(c)[lo - c * rows : hi - c * rows]
+            dest = out[lo - a : hi - a]
+            whole = lo == c * rows and hi - lo == rows  # (a partial edge chunk is stored full size)
+            if whole and dest.dtype == self.dtype and dest.flags.c_contiguous and self._decode_into(c, dest):
+                continue
+            dest[...] = self._chunk(c)[lo - c * rows : hi - c * rows]
         return out
 
-    def _chunk(self, c: int) -> np.ndarray:
+    def _decode_into(self, c: int, dest: np.ndarray) -> bool:
+        """Decompresses chunk c straight into `dest` (one whole chunk, contiguous); False if it is unwritten."""
+        raw = self._raw(c)
+        if raw is None:
+            return False
+        if self.compressed:
+            Blosc().decode(raw, out=dest)
+        else:
+            dest.reshape(-1).view(np.uint8)[:] = np.frombuffer(raw, dtype=np.uint8)
+        return True
+
+    def _raw(self, c: int) -> memoryview | None:
+        """Chunk c's stored bytes, a view of the mapped shard (no copy); None when it was never written."""
         shard, j = divmod(c, self.chunks_per_shard)
         mapped = self._shard(shard)
+        if mapped is None:
+            return None
+        buf, index = mapped
+        offset, nbytes = (int(v) for v in index[j]) if index is not None else (0, len(buf))
+        return None if offset == EMPTY else memoryview(buf)[offset : offset + nbytes]
+
+    def _chunk(self, c: int) -> np.ndarray:
         n_rows = min(self.chunk_shape[0], self.shape[0] - c * self.chunk_shape[0])
-        if mapped is not None:
-            buf, index = mapped
-            offset, nbytes = (int(v) for v in index[j]) if index is not None else (0, len(buf))
-            if offset != EMPTY:
-                raw = buf[offset : offset + nbytes]
-                data = Blosc().decode(raw) if self.compressed else raw
-                return np.frombuffer(data, dtype=self.dtype).reshape(self.chunk_shape)[:n_rows]
-        return np.full((n_rows, *self.shape[1:]), self.fill, dtype=self.dtype)
+        raw = self._raw(c)
+        if raw is None:
+            return np.full((n_rows, *self.shape[1:]), self.fill, dtype=self.dtype)
+        data = Blosc().decode(raw) if self.compressed else raw
+        return np.frombuffer(data, dtype=self.dtype).reshape(self.chunk_shape)[:n_rows]
 
     def _shard(self, k: int) -> tuple[mmap.mmap, np.ndarray] | None:
         if k not in self._shards:

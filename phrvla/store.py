@@ -116,6 +116,7 @@ class TargetStore:
         self.path = path
         self.read_only = read_only
         self.attrs: dict = dict(root.attrs)
+        self._arrays: dict[tuple[str, str], zarr.Array] = {}  # opened once: each open reads its zarr.json
         self._validate()
 
     # -- construction ---------------------------------------------------------------------------------------------
@@ -275,7 +276,7 @@ class TargetStore:
 
     def complete(self) -> np.ndarray:
         """Per-episode completion flags, (E,) bool, in the order of `episodes()`."""
-        return self.root["meta"]["complete"][:]
+        return self._open("meta", "complete")[:]
 
     def filled_rows(self) -> np.ndarray:
         """(N,) bool: rows whose episode is complete."""
@@ -299,7 +300,7 @@ class TargetStore:
         for i, name in enumerate(ARRAYS):
             if i == 2:
                 crash_point("write")
-            self.root[camera][name][start : start + len(rows[name])] = rows[name]
+            self._open(camera, name)[start : start + len(rows[name])] = rows[name]
 
     def mark_complete(self, positions: list[int]) -> None:
         """Marks episodes (positions in `episodes()`) complete; call only after their rows are written."""
@@ -307,7 +308,13 @@ class TargetStore:
         crash_point("mark")
         flags = self.complete()
         flags[positions] = True
-        self.root["meta"]["complete"][:] = flags
+        self._open("meta", "complete")[:] = flags
+
+    def _open(self, group: str, name: str) -> zarr.Array:
+        key = (group, name)
+        if key not in self._arrays:
+            self._arrays[key] = self.root[group][name]
+        return self._arrays[key]
 
     def _check_writable(self) -> None:
         if self.read_only:

@@ -88,15 +88,21 @@ class TargetReader:
 
     def __call__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Targets of global frame `index`: ((H, N, D) `self.dtype`, (H,) bool mask of steps inside the episode)."""
+        target = np.empty(self.shape, dtype=self.dtype)  # (H, N, D)
+        mask = np.empty(self.spec.horizon, dtype=bool)  # (H,)
+        self.read_into(index, target, mask)
+        return torch.from_numpy(target), torch.from_numpy(mask)
+
+    def read_into(self, index: int, target: np.ndarray, mask: np.ndarray) -> None:
+        """Fills `target` (H, N, D) and `mask` (H,) with the targets of global frame `index`; 0 where invalid."""
         h, s = self.spec.horizon, self.spec.stride
         last = int(self.last_of_row[index])
         offsets = np.arange(1, h + 1) * s  # (H,): frame offsets of the supervised steps
-        mask = index + offsets <= last  # (H,)
-        target = np.zeros(self.shape, dtype=self.dtype)  # (H, N, D); 0 where invalid
+        mask[:] = index + offsets <= last
+        target[int(mask.sum()) :] = 0  # steps past the episode's end (the mask is a prefix)
         n = self.num_tokens_per_camera
         for i, cam in enumerate(self.spec.cameras):  # cameras side by side along the tokens
             self._camera(cam, index, offsets, mask, target[:, i * n : (i + 1) * n])
-        return torch.from_numpy(target), torch.from_numpy(mask)
 
     def _camera(self, cam: str, t: int, offsets: np.ndarray, mask: np.ndarray, out: np.ndarray) -> None:
         """Fills `out` (H, n, D) with one camera's targets of frame t (valid steps only)."""
@@ -148,7 +154,50 @@ class PHRDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict:
         item = self.dataset[i]
-        row = int(item["index"]) if self.target_rows is None else int(self.target_rows[i])
-        target, mask = self.reader(row)
+        target, mask = self.reader(self._row(i, item))
         item[TARGET], item[TARGET_MASK] = target, mask
         return item
+
+    def __getitems__(self, indices: list[int]) -> _Samples:
+        """A batch's samples; their targets are read straight into one batch tensor, which `collate` passes on
+        instead of stacking the samples' views of it (one 12 MB copy and its page faults less per batch)."""
+        items = [self.dataset[i] for i in indices]
+        h, n, d = self.reader.shape
+        dtype = torch.float16 if self.reader.dtype == np.float16 else torch.float32
+        target = _batch_tensor((len(items), h, n, d), dtype)
+        mask = _batch_tensor((len(items), h), torch.bool)
+        t, m = target.numpy(), mask.numpy()
+        for b, (i, item) in enumerate(zip(indices, items, strict=True)):
+            self.reader.read_into(self._row(i, item), t[b], m[b])
+            item[TARGET], item[TARGET_MASK] = target[b], mask[b]  # views: any collate_fn still works
+        return _Samples(items, {TARGET: target, TARGET_MASK: mask})
+
+    def _row(self, i: int, item: dict) -> int:
+        """The global row whose targets sample i gets (its own, or another's with --shuffle-targets)."""
+        return int(item["index"]) if self.target_rows is None else int(self.target_rows[i])
+
+
+class _Samples(list):
+    """A batch's lerobot samples plus its targets, already batched."""
+
+    def __init__(self, items: list[dict], batched: dict[str, torch.Tensor]):
+        super().__init__(items)
+        self.batched = batched
+
+
+def _batch_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised tensor, in shared memory inside a DataLoader worker (as `default_collate` allocates)."""
+    if torch.utils.data.get_worker_info() is None:
+        return torch.empty(shape, dtype=dtype)
+    numel = int(np.prod(shape))
+    storage = torch.empty(0, dtype=dtype)._typed_storage()._new_shared(numel)
+    return torch.empty(0, dtype=dtype).new(storage).resize_(shape)
+
+
+def collate(batch: list[dict]) -> dict:
+    """`default_collate`, plus the targets `PHRDataset.__getitems__` batched already (no second copy)."""
+    from torch.utils.data import default_collate
+
+    batched = getattr(batch, "batched", {})
+    out = default_collate([{k: v for k, v in item.items() if k not in batched} for item in batch])
+    return {**out, **batched}

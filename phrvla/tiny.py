@@ -13,6 +13,8 @@ import numpy as np
 
 from phrvla import RANDOM_INIT_FLAG
 
+DEMO_SIGLIP = {"image_size": 64, "patch_size": 16, "hidden_size": 64}  # the demo's tiny encoder: 16 x 64 latents
+
 
 def build_siglip(
     path: str | Path,

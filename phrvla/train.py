@@ -30,7 +30,7 @@ from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy
 from phrvla.store import TargetStore
-from phrvla.targets import PHRDataset, TargetReader, TargetSpec
+from phrvla.targets import PHRDataset, TargetReader, TargetSpec, collate
 
 log = logging.getLogger(__name__)
 PHR_STATE_DIR = "phrvla_policy"  # inside training_state/: the full policy, head included, for --resume
@@ -286,7 +286,9 @@ def prepare(cfg: TrainConfig) -> Run:
     heldout = None
     if held_eps:
         held = LeRobotDataset(src.repo_id, root=src.root, episodes=held_eps, delta_timestamps=delta_timestamps)
-        heldout = torch.utils.data.DataLoader(PHRDataset(held, reader), batch_size=cfg.batch_size, num_workers=0)
+        heldout = torch.utils.data.DataLoader(
+            PHRDataset(held, reader), batch_size=cfg.batch_size, num_workers=0, collate_fn=collate
+        )
     src.close()
     pre, post = make_smolvla_pre_post_processors(policy.config, dataset_stats=src.meta.stats)
     optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
@@ -314,6 +316,7 @@ def prepare(cfg: TrainConfig) -> Run:
         num_workers=cfg.num_workers,
         generator=torch.Generator().manual_seed(cfg.seed),  # the global RNG stays the model's alone
         pin_memory=cfg.device.startswith("cuda"),
+        collate_fn=collate,
     )
     what = (
         f"targets {'+'.join(cameras)} of {cfg.target_type}, {cfg.granularity}, horizon {cfg.horizon} x stride "

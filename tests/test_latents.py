@@ -142,3 +142,29 @@ def test_forked_workers_do_not_share_the_parents_open_videos(tmp_path):
     loader = torch.utils.data.DataLoader(pieces, batch_size=None, num_workers=2)
     got = [item["pixels"] for item in loader]
     assert all(g is not None and torch.equal(g, e) for g, e in zip(got, expected, strict=True))
+
+
+def test_rows_that_overflow_the_storage_dtype_are_refused():
+    from phrvla.precompute import _segment_rows
+
+    s = torch.zeros(3, 2, 4)  # (T, P, D)
+    s[0, 0, 0], s[1, 0, 0] = -40000.0, 40000.0  # each fits float16 (max 65504), their difference does not
+    assert _segment_rows(s, "float16") is None
+    rows = _segment_rows(s, "float32")
+    assert rows is not None and rows["delta_patch"][0, 0, 0] == 80000.0
+    s[1, 0, 0] = float("nan")
+    assert _segment_rows(s, "float16") is None
+    ok = _segment_rows(torch.full((3, 2, 4), 30000.0), "float16")  # below half the range: the fast path
+    assert ok is not None and ok["patch"].dtype == np.float16 and (ok["delta_patch"] == 0).all()
+
+
+def test_siglip_preprocessing_equals_its_processor_exactly(siglip_dir):
+    from transformers import AutoImageProcessor
+
+    from phrvla.encoders import load_encoder
+
+    encoder = load_encoder("siglip", str(siglip_dir), "cpu")
+    proc = AutoImageProcessor.from_pretrained(siglip_dir, use_fast=True)
+    frames = torch.randint(0, 256, (5, 3, 40, 24), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    expected = proc(images=list(frames), return_tensors="pt")["pixel_values"]  # the processor's own path
+    assert torch.equal(encoder.preprocess(frames), expected)

@@ -59,3 +59,20 @@ def test_a_pickled_reader_reopens_its_maps(tmp_path):
     clone = pickle.loads(pickle.dumps(reader))  # what a DataLoader worker gets
     assert clone._shards == {}
     np.testing.assert_array_equal(clone.read(10, 20), a[10:20])
+
+
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+def test_reads_into_a_given_array_equal_zarr(tmp_path, layout):
+    a = _array(tmp_path / "a.zarr", **LAYOUTS[layout])
+    reader = RowReader(tmp_path / "a.zarr")
+    for lo, hi in WINDOWS:
+        want = a[lo:hi]
+        into = np.full((hi - lo, P, D), 7, dtype=np.float16)  # contiguous: whole chunks decode straight in
+        assert reader.read(lo, hi, out=into) is into
+        np.testing.assert_array_equal(into, want)
+        wide = np.full((hi - lo, 2 * P, D), 7, dtype=np.float16)  # a strided view (multicam token blocks)
+        reader.read(lo, hi, out=wide[:, P:])
+        np.testing.assert_array_equal(wide[:, P:], want)
+        assert (wide[:, :P] == 7).all()  # nothing written outside the view
+        as32 = reader.read(lo, hi, out=np.zeros((hi - lo, P, D), dtype=np.float32))
+        np.testing.assert_array_equal(as32, want.astype(np.float32))

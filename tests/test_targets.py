@@ -100,3 +100,24 @@ def test_patch_dynamics_multicam_puts_each_camera_in_its_token_block(siglip_stor
     assert target.shape == (2, 32, 32) and mask.all()
     np.testing.assert_array_equal(target[:, :16].numpy(), _rows(siglip_store, WRIST, "delta_patch")[8:10])
     np.testing.assert_array_equal(target[:, 16:].numpy(), _rows(siglip_store, FRONT, "delta_patch")[8:10])
+
+
+def test_batched_targets_equal_per_sample_reads_with_any_collate(siglip_store, dataset_root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from phrvla.targets import collate
+
+    reader = TargetReader(siglip_store, TargetSpec(cameras=(WRIST, FRONT), horizon=4))
+    ds = PHRDataset(LeRobotDataset(REPO_ID, root=dataset_root), reader, shuffle_seed=3)
+    indices = [5, 17, 0, 23, 8]  # near episode ends too: masked steps must be zero, not stale memory
+    batches = [
+        next(iter(torch.utils.data.DataLoader(ds, batch_sampler=[indices], num_workers=w, collate_fn=fn)))
+        for w, fn in ((0, collate), (2, collate), (0, None))  # None: torch's default_collate
+    ]
+    for batch in batches:
+        assert batch[TARGET].shape == (5, 4, 32, 32) and batch[TARGET].dtype == torch.float16
+        for b, i in enumerate(indices):
+            want, want_mask = reader(int(ds.target_rows[i]))  # shuffled: another sample's targets
+            assert torch.equal(batch[TARGET][b], want) and torch.equal(batch[TARGET_MASK][b], want_mask)
+        assert batch["index"].tolist() == indices
+    assert not batches[0][TARGET_MASK].all() and batches[0][TARGET].abs().sum() > 0

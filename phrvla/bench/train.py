@@ -3,21 +3,22 @@
     aux_overhead            full step (data, forward, backward, optimizer) with the PHR head and store
                             targets / the same step with lambda = 0, no head, plain lerobot loader
     online_overhead         the naive alternative (decode the supervised future frames through lerobot's
-                            delta_timestamps and run the SigLIP-base architecture on them in the step) / plain
+                            delta_timestamps and run the target encoder's architecture on them in the step) / plain
     loader_cost             samples/s of the plain lerobot DataLoader / samples/s of the one with targets
     target_read_efficiency  target bytes/s delivered by a targets-only DataLoader (same workers) / a
                             sequential read of the store's files with a warm page cache
     direct_vs_zarr          random H-row window reads in one process: phrvla.shards / zarr-python
 
-The store has SigLIP-base-shaped latents (196 x 768, float16) filled with synthetic values (no encoder
-needed for timing); the policy is the tiny debug SmolVLA (`--size tiny`, 96 px frames) or SmolVLA's
-real architecture around a SmolVLM2-500M-shaped VLM (`--size real`, 256 px frames resized to 512),
-random weights in both cases (timing only).
+The store has SigLIP-base-shaped latents (196 x 768, float16; `--target-shape tiny`: the demo's tiny
+SigLIP, 16 x 64) filled with synthetic values (no encoder needed for timing); the policy is the tiny
+debug SmolVLA (`--size tiny`, 96 px frames) or SmolVLA's real architecture around a SmolVLM2-500M-shaped
+VLM (`--size real`, 256 px frames resized to 512), random weights in both cases (timing only).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import tempfile
 import time
@@ -31,6 +32,9 @@ from phrvla.bench.common import emit, machine
 from phrvla.bench.precompute import SIZES
 
 CAM = "observation.images.wrist"
+# the target encoder's architecture (random weights; the online variant runs it) and its (patches, dim)
+TARGET_ENCODERS = {"base": SIZES["base"], "tiny": tiny.DEMO_SIGLIP}
+TARGET_SHAPES = {"base": (196, 768), "tiny": (16, 64)}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,6 +49,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=["tiny", "real"],
         default="tiny",
         help="policy size: the tiny debug SmolVLA, or SmolVLA's real architecture (SmolVLM2-500M, random weights)",
+    )
+    p.add_argument(
+        "--target-shape",
+        choices=sorted(TARGET_SHAPES),
+        default="base",
+        help="latents in the store: SigLIP-base (196 x 768) or the demo's tiny SigLIP (16 x 64)",
     )
 
 
@@ -67,12 +77,12 @@ def _store(path: Path, src, num_patches: int = 196, dim: int = 768) -> None:
     store.mark_complete(list(range(len(src.episodes))))
 
 
-def _timed_steps(run, it, num_steps: int, step_fn) -> list[float]:
+def _timed_steps(run, it, num_steps: int, step_fn, counter) -> list[float]:
+    """Wall seconds of `num_steps` steps; `counter` numbers them (noise and time derive from the step)."""
     times = []
     for _ in range(num_steps):
         t = time.perf_counter()
-        run.start_step += 1  # the bench's step counter (noise and time are derived from the step)
-        step_fn(run, next(it), run.start_step)
+        step_fn(run, next(it), next(counter))
         times.append(time.perf_counter() - t)
     return times
 
@@ -95,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         )
         tiny.make_dataset(tmp / "data", repo_id="bench/train", spec=spec)
         src = LeRobotSource("bench/train", tmp / "data")
-        _store(tmp / "store.zarr", src)
+        _store(tmp / "store.zarr", src, *TARGET_SHAPES[args.target_shape])
         vlm = tiny.build_smolvlm(tmp / "vlm", **(tiny.SMOLVLM2_500M if real else {}))
         overrides = () if real else tuple(tiny.SMOLVLA_DEBUG.items())  # real: SmolVLA's defaults
         total_steps = args.rounds * (args.steps + 2) + 4
@@ -110,7 +120,9 @@ def run(args: argparse.Namespace) -> int:
 
         plain, phr = make(0.0), make(0.02)
         # lambda = 0 trains on lerobot's samples alone (no targets read), the same batches as PHR
-        siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **SIZES["base"])), "cpu")
+        arch = TARGET_ENCODERS[args.target_shape]
+        siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **arch)), "cpu")
+        assert (siglip.info.num_patches, siglip.info.dim) == TARGET_SHAPES[args.target_shape]
         offsets = [k / src.fps for k in range(args.horizon + 1)]
         online_ds = LeRobotDataset(
             "bench/train",
@@ -135,20 +147,21 @@ def run(args: argparse.Namespace) -> int:
 
         variants = {"plain": (plain, train_step), "phr": (phr, train_step), "online": (online, online_step)}
         iters = {name: iter(r.loader) for name, (r, _) in variants.items()}
+        counters = {name: itertools.count(1) for name in variants}
         times = {name: [] for name in variants}
         for _ in range(args.rounds):
             for name, (r, fn) in variants.items():
-                _timed_steps(r, iters[name], 1, fn)  # warm-up (workers, caches)
-                times[name] += _timed_steps(r, iters[name], args.steps, fn)
+                _timed_steps(r, iters[name], 1, fn, counters[name])  # warm-up (workers, caches)
+                times[name] += _timed_steps(r, iters[name], args.steps, fn, counters[name])
         step = {k: statistics.median(v) for k, v in times.items()}
 
         # loaders alone: lerobot samples vs samples + targets, and targets alone vs the disk
         reader = TargetReader(tmp / "store.zarr", TargetSpec(cameras=(CAM,), horizon=args.horizon))
         n_batches = 12
 
-        def loader_rate(dataset) -> float:
+        def loader_rate(dataset, collate_fn=None) -> float:
             loader = torch.utils.data.DataLoader(
-                dataset, batch_size=args.batch_size, num_workers=args.workers, shuffle=True
+                dataset, batch_size=args.batch_size, num_workers=args.workers, shuffle=True, collate_fn=collate_fn
             )
             it = iter(loader)
             next(it)
@@ -157,9 +170,13 @@ def run(args: argparse.Namespace) -> int:
                 next(it)
             return n_batches * args.batch_size / (time.perf_counter() - t)
 
-        plain_rate = loader_rate(plain.loader.dataset)
-        phr_rate = loader_rate(phr.loader.dataset)
-        targets_rate = loader_rate(_TargetsOnly(reader, src.total_frames - args.horizon))
+        # the loaders as the trainer builds them (its collate_fn), interleaved rounds, medians
+        rates = {"plain": [], "phr": [], "targets": []}
+        for _ in range(args.rounds):
+            rates["plain"].append(loader_rate(plain.loader.dataset, plain.loader.collate_fn))
+            rates["phr"].append(loader_rate(phr.loader.dataset, phr.loader.collate_fn))
+            rates["targets"].append(loader_rate(_TargetsOnly(reader, src.total_frames - args.horizon)))
+        plain_rate, phr_rate, targets_rate = (statistics.median(rates[k]) for k in ("plain", "phr", "targets"))
         # the read path itself, one process: zarr-python's Array slicing vs phrvla.shards.RowReader
         import zarr
 
@@ -189,7 +206,8 @@ def run(args: argparse.Namespace) -> int:
     result = {
         "bench": "train",
         "size": f"{'real-size (SmolVLM2-500M architecture)' if args.size == 'real' else 'tiny'} policy, random "
-        "weights, SigLIP-base-shaped targets",
+        f"weights, {'SigLIP-base' if args.target_shape == 'base' else 'tiny-SigLIP'}-shaped targets "
+        f"{TARGET_SHAPES[args.target_shape]}",
         "machine": machine(),
         "batch_size": args.batch_size,
         "horizon": args.horizon,
@@ -206,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
     }
     print(
         f"train step (median of {args.rounds} x {args.steps}): plain {step['plain']:.3f} s, PHR {step['phr']:.3f} s, "
-        f"online SigLIP-base {step['online']:.3f} s\n"
+        f"online encoder {step['online']:.3f} s\n"
         f"  aux_overhead {result['aux_overhead']}  online_overhead {result['online_overhead']}  "
         f"loader_cost {result['loader_cost']}  target_read_efficiency {result['target_read_efficiency']} "
         f"({result['target_MBps']} of {result['sequential_MBps']} MB/s)\n"

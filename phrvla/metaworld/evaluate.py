@@ -179,10 +179,13 @@ def compare_tables(results: dict[str, dict]) -> str:
 
     Returns:
         Markdown: a row per tier present in any run, the average, the episodes, then a row per task.
-        A run without a task or tier shows "–".
+        A run without a task or tier shows "–". Groups that are not Meta-World tiers (LIBERO suites,
+        from `phrvla.lerobot_eval`) follow the tiers in first-seen order, shown by their own name,
+        and so does a task's group label.
     """
     names = list(results)
-    tiers = [t for t in TIERS if any(t in r["tiers"] for r in results.values())]
+    groups = list(dict.fromkeys(g for r in results.values() for g in r["tiers"]))
+    tiers = [t for t in TIERS if t in groups] + [g for g in groups if g not in TIERS]
     tasks = list(dict.fromkeys(task for r in results.values() for task in r["tasks"]))
     lines = ["| | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names)]
 
@@ -190,13 +193,21 @@ def compare_tables(results: dict[str, dict]) -> str:
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
 
     for tier in tiers:
-        row(TIER_NAMES[tier], [_pct(r["tiers"].get(tier, {}).get("success_rate")) for r in results.values()])
+        row(TIER_NAMES.get(tier, tier), [_pct(r["tiers"].get(tier, {}).get("success_rate")) for r in results.values()])
     row("**Average**", [f"**{_pct(r['average']['success_rate'])}**" for r in results.values()])
     row("episodes", [str(r["average"]["num_episodes"]) for r in results.values()])
     for task in tasks:
         cells = [_pct(r["tasks"][task]["success_rate"]) if task in r["tasks"] else "–" for r in results.values()]
-        row(f"{task} ({TIER_NAMES[tier_of(task)]})", cells)
+        group = _group_of(task, results)
+        row(f"{task} ({TIER_NAMES.get(group, group)})" if group else task, cells)
     return "\n".join(lines) + "\n"
+
+
+def _group_of(task: str, results: dict[str, dict]) -> str | None:
+    """A Meta-World task's tier; any other task's group as the first run that has it recorded it."""
+    if any(task in tasks for tasks in TIERS.values()):
+        return tier_of(task)
+    return next((r["tasks"][task].get("tier") for r in results.values() if r["tasks"].get(task, {}).get("tier")), None)
 
 
 def write_results(results: dict, out: Path) -> None:
