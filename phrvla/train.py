@@ -7,17 +7,18 @@ The trainer never imports or loads the frozen encoder: targets come from the sto
     save(run, step)   lerobot's checkpoint layout; pretrained_model/ is a plain SmolVLA
 
 Data-parallel through `accelerate`, as lerobot's own trainer does:
-`accelerate launch --multi_gpu --num_processes W phrvla-train ...` (W processes, on CPU too with
-`--device cpu`). `--batch-size` is per process, the global batch is W times it. Each step's global
-batch, flow-matching noise and time depend only on (seed, step), and each process takes its slice
-of them, so W processes compute the same loss as one process with the global batch.
+`accelerate launch --multi_gpu --num_processes W -m phrvla.cli.train ...` (W processes, on CPU too
+with `--device cpu`), or `accelerate launch --cpu --num_processes W -m phrvla.cli.train ...`
+(`phrvla.launch` starts the W processes accelerate's CPU launcher does not). `--batch-size` is per
+process, the global batch is W times it. Each step's global batch, flow-matching noise and time
+depend only on (seed, step), and each process takes its slice of them, so W processes compute the
+same loss as one process with the global batch.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -219,21 +220,10 @@ def last_checkpoint(output_dir: Path) -> Path | None:
     return link.resolve() if link.exists() else None
 
 
-MPI_SIZE_VARS = ("WORLD_SIZE", "PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE")
-
-
 def make_accelerator(device: str):
     """lerobot's trainer settings: scheduler stepped by us, unused parameters allowed, bf16 on GPU."""
     from accelerate import Accelerator
     from accelerate.utils import DistributedDataParallelKwargs
-
-    env = os.environ
-    if env.get("ACCELERATE_USE_CPU", "").lower() in ("true", "1") and "MASTER_ADDR" in env:
-        if not any(k in env for k in MPI_SIZE_VARS):  # `accelerate launch --cpu --num_processes N>1`, no mpirun
-            raise PhrvlaError(
-                "accelerate launch --cpu starts only one process (several need --mpirun_hostfile); for N processes "
-                "on CPU run `accelerate launch --multi_gpu --num_processes N phrvla-train --device cpu ...`"
-            )
 
     return Accelerator(
         cpu=device == "cpu",

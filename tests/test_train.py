@@ -234,36 +234,46 @@ def test_two_accelerate_processes_match_one_process_at_the_same_global_batch(tmp
         env=env, capture_output=True, text=True,
     )  # fmt: skip
     assert one.returncode == 0, one.stderr[-2000:]
-    # accelerate's --cpu launcher starts one process; --multi_gpu starts W (torchrun) and runs on CPU too
-    launch = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2"]
-    launch += ["--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no"]
-    two = subprocess.run(
-        [*launch, *train_cli_module, *common, "--batch-size", "2", "--output-dir", str(tmp_path / "two")],
-        env=env, capture_output=True, text=True,
-    )  # fmt: skip
-    assert two.returncode == 0, two.stderr[-2000:]
-    assert "global batch 4 = 2 x 2 processes" in two.stderr and "global batch 4 = 4 x 1 processes" in one.stderr
-    assert two.stdout.count("phrvla-train: step 3") == 1  # one process reports
-    a, b = ([json.loads(x) for x in (tmp_path / r / "metrics.jsonl").read_text().splitlines()] for r in ("one", "two"))
-    assert [m["step"] for m in b] == [1, 2, 3]  # one metrics file, written once
-    for x, y in zip(a, b, strict=True):
-        for key in ("loss", "loss_vla", "loss_align", "grad_norm", "heldout_r2"):
-            if key in x:
-                assert y[key] == pytest.approx(x[key], rel=1e-3, abs=1e-6), (x["step"], key)
-    p1, p2 = (
-        PHRVLAPolicy.from_pretrained(tmp_path / r / "checkpoints" / "last" / "training_state" / "phrvla_policy")
-        for r in ("one", "two")
-    )
-    for (name, w1), w2 in zip(p1.state_dict().items(), p2.state_dict().values(), strict=True):
-        # bf16 weights: a one-ulp rounding difference in a few elements is within tolerance
-        torch.testing.assert_close(w2.float(), w1.float(), rtol=1e-2, atol=5e-4, msg=lambda m, n=name: f"{n}: {m}")
-    assert a[0]["loss"] != a[-1]["loss"]  # and training moved
+    a = [json.loads(x) for x in (tmp_path / "one" / "metrics.jsonl").read_text().splitlines()]
+    p1 = PHRVLAPolicy.from_pretrained(tmp_path / "one" / "checkpoints" / "last" / "training_state" / "phrvla_policy")
+    assert "global batch 4 = 4 x 1 processes" in one.stderr and a[0]["loss"] != a[-1]["loss"]  # training moved
+    # the command: accelerate's --cpu launcher starts one process, which starts the 2 (phrvla.launch);
+    # --multi_gpu starts them itself (torchrun) and runs on CPU too
+    launch = [sys.executable, "-m", "accelerate.commands.launch", "--num_processes", "2", "--num_machines", "1"]
+    launch += ["--mixed_precision", "no", "--dynamo_backend", "no"]
+    for how in ("--cpu", "--multi_gpu"):
+        out = tmp_path / how.strip("-")
+        two = subprocess.run(
+            [*launch, how, *train_cli_module, *common, "--batch-size", "2", "--output-dir", str(out)],
+            env=env, capture_output=True, text=True,
+        )  # fmt: skip
+        assert two.returncode == 0, two.stderr[-2000:]
+        assert "global batch 4 = 2 x 2 processes" in two.stderr, how
+        assert two.stdout.count("phrvla-train: step 3") == 1  # one process reports
+        b = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+        assert [m["step"] for m in b] == [1, 2, 3]  # one metrics file, written once
+        for x, y in zip(a, b, strict=True):
+            for key in ("loss", "loss_vla", "loss_align", "grad_norm", "heldout_r2"):
+                if key in x:
+                    assert y[key] == pytest.approx(x[key], rel=1e-3, abs=1e-6), (how, x["step"], key)
+        p2 = PHRVLAPolicy.from_pretrained(out / "checkpoints" / "last" / "training_state" / "phrvla_policy")
+        for (name, w1), w2 in zip(p1.state_dict().items(), p2.state_dict().values(), strict=True):
+            # bf16 weights: a one-ulp rounding difference in a few elements is within tolerance
+            torch.testing.assert_close(w2.float(), w1.float(), rtol=1e-2, atol=5e-4, msg=lambda m, n=name: f"{n}: {m}")
 
 
-def test_accelerate_cpu_launcher_asking_for_several_processes_is_refused(
+def test_the_process_count_is_read_from_the_accelerate_command_line():
+    from phrvla.launch import requested_processes
+
+    assert requested_processes(["python", "-m", "accelerate.commands.launch", "--cpu", "--num_processes", "3"]) == 3
+    assert requested_processes(["accelerate", "launch", "--num-processes=4", "--cpu", "x.py"]) == 4
+    assert requested_processes(["accelerate", "launch", "--cpu", "x.py", "--steps", "5"]) is None
+
+
+def test_accelerate_cpu_launcher_with_an_unknown_process_count_is_refused(
     tmp_path, siglip_store, vlm_dir, monkeypatch, capsys
 ):
-    # what `accelerate launch --cpu --num_processes 2` hands its single process
+    # what `accelerate launch --cpu --num_processes 2` hands its single process, here with pytest as the launcher
     monkeypatch.setenv("ACCELERATE_USE_CPU", "True")
     monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
     monkeypatch.delenv("WORLD_SIZE", raising=False)

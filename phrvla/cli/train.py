@@ -71,6 +71,11 @@ def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, object], ...]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from phrvla.launch import relaunch_if_needed
+
+    rc = relaunch_if_needed("phrvla.cli.train", None if argv is None else list(argv))
+    if rc is not None:  # `accelerate launch --cpu --num_processes N`: the N processes ran
+        return rc
     from phrvla.store import TargetStore
     from phrvla.train import TrainConfig, train
 

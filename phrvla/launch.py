@@ -1,0 +1,76 @@
+"""`accelerate launch --cpu --num_processes N phrvla-train ...` as N processes.
+
+accelerate 1.16's CPU launcher starts a single process unless it is given `--mpirun_hostfile`: it
+passes the child ACCELERATE_USE_CPU and a MASTER_ADDR, but neither the process count nor a rank.
+phrvla-train, started that way, reads N from its launcher's command line and starts N copies of
+its own command through `torch.distributed.run` (torchrun: what accelerate's `--multi_gpu` launcher
+uses), which accelerate's `Accelerator(cpu=True)` then joins as a multi-CPU (gloo) group.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+
+from phrvla.errors import PhrvlaError
+
+log = logging.getLogger(__name__)
+SIZE_VARS = ("WORLD_SIZE", "PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE")  # a rank was given
+
+
+def _lone_cpu_process() -> bool:
+    """Started by accelerate's CPU launcher for several processes, as its only process."""
+    env = os.environ
+    asked = env.get("ACCELERATE_USE_CPU", "").lower() in ("true", "1") and "MASTER_ADDR" in env
+    return asked and not any(k in env for k in SIZE_VARS)
+
+
+def requested_processes(launcher_argv: list[str]) -> int | None:
+    """`--num_processes N` (or `--num-processes`, `=N`) of an `accelerate launch` command line, else None."""
+    for i, arg in enumerate(launcher_argv):
+        for flag in ("--num_processes", "--num-processes"):
+            value = arg[len(flag) + 1 :] if arg.startswith(flag + "=") else None
+            if arg == flag and i + 1 < len(launcher_argv):
+                value = launcher_argv[i + 1]
+            if value is not None:
+                return int(value) if value.isdigit() else None
+    return None
+
+
+def _launcher_argv() -> list[str]:
+    import psutil  # accelerate's own dependency
+
+    try:
+        return psutil.Process(os.getppid()).cmdline()
+    except psutil.Error:
+        return []
+
+
+def relaunch_if_needed(module: str, argv: list[str] | None) -> int | None:
+    """Starts the N processes `accelerate launch --cpu --num_processes N` asked for; their exit code, or None.
+
+    Args:
+        module: the CLI's module (run as `python -m module argv` when `argv` is given).
+        argv: the CLI's arguments; None: this process's own command line is repeated.
+
+    Returns:
+        None when this process runs the training itself (no launcher, one process, or a rank given).
+    """
+    if not _lone_cpu_process():
+        return None
+    n = requested_processes(_launcher_argv())
+    if n is None:
+        raise PhrvlaError(
+            "accelerate launch --cpu started one process without saying how many were asked for; for N processes "
+            f"on CPU run `accelerate launch --multi_gpu --num_processes N -m {module} --device cpu ...`"
+        )
+    if n <= 1:
+        return None
+    env = os.environ
+    log.warning("accelerate launch --cpu starts one process: starting the %d asked for with torch.distributed.run", n)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(n), "--nnodes", "1"]
+    cmd += ["--master_addr", env["MASTER_ADDR"], "--master_port", env.get("MASTER_PORT", "29500"), "--no-python"]
+    own = sys.orig_argv if argv is None else [sys.executable, "-m", module, *argv]
+    return subprocess.run([*cmd, *own]).returncode
