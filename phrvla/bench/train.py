@@ -50,6 +50,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="tiny",
         help="policy size: the tiny debug SmolVLA, or SmolVLA's real architecture (SmolVLM2-500M, random weights)",
     )
+    p.add_argument("--head-width", type=int, help="the future head's width (default: the trainer's, 128)")
     p.add_argument(
         "--target-shape",
         choices=sorted(TARGET_SHAPES),
@@ -108,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
         _store(tmp / "store.zarr", src, *TARGET_SHAPES[args.target_shape])
         vlm = tiny.build_smolvlm(tmp / "vlm", **(tiny.SMOLVLM2_500M if real else {}))
         overrides = () if real else tuple(tiny.SMOLVLA_DEBUG.items())  # real: SmolVLA's defaults
+        if args.head_width:
+            overrides += (("head_width", args.head_width),)
         total_steps = args.rounds * (args.steps + 2) + 4
 
         def make(lam: float):
@@ -211,6 +214,7 @@ def run(args: argparse.Namespace) -> int:
         "machine": machine(),
         "batch_size": args.batch_size,
         "horizon": args.horizon,
+        "head_width": args.head_width or 128,
         "workers": args.workers,
         "step_s": {k: round(v, 4) for k, v in step.items()},
         "aux_overhead": round(step["phr"] / step["plain"], 3),
