@@ -51,7 +51,7 @@ class PrecomputeConfig:
     device: str = "cpu"  # "cpu" or "cuda" (bf16 autocast)
     overwrite: bool = False  # replace a store made with another dataset, encoder or camera set
     layout: StoreLayout = field(default_factory=StoreLayout)
-    piece_frames: int = 32  # frames per decode call (a small first piece starts the encoder sooner)
+    piece_frames: int = 64  # frames per decode call (one transfer from a decode worker each)
     num_prefetch: int = 8  # decoded pieces queued ahead of the encoder, over all workers
     # DataLoader decode processes per encoder (0: decode in-process); None: min(4, cores) in a single process,
     # 0 in a Dask worker (its parallelism is the cluster's)
