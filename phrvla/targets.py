@@ -50,13 +50,14 @@ class TargetReader:
         spec: what to read.
     """
 
-    def __init__(self, store_path: str | Path, spec: TargetSpec):
-        self.store_path, self.spec = Path(store_path), spec
-        store = TargetStore.open(self.store_path)  # validate now, in the parent, with clear errors
+    def __init__(self, store: str | Path | TargetStore, spec: TargetSpec):
+        if not isinstance(store, TargetStore):
+            store = TargetStore.open(store)  # validate now, in the parent, with clear errors
+        self.store_path, self.spec = Path(store.path), spec
         missing = [c for c in spec.cameras if c not in store.cameras]
         if missing:
             raise PhrvlaError(
-                f"camera '{missing[0]}' is not in target store {store_path}; it has: {', '.join(store.cameras)}"
+                f"camera '{missing[0]}' is not in target store {self.store_path}; it has: {', '.join(store.cameras)}"
             )
         self.num_tokens_per_camera = store.attrs["num_patches"] if spec.granularity == "patch" else 1
         self.dim = int(store.attrs["dim"])
@@ -66,6 +67,8 @@ class TargetReader:
         self.last_of_row = np.empty(store.num_frames, dtype=np.int64)  # (N,): last row of each row's episode
         for e in store.episodes():
             self.last_of_row[e.first : e.last + 1] = e.last
+        # episode index -> complete in the store when the reader was made
+        self.complete = {e.index: bool(ok) for e, ok in zip(store.episodes(), store.complete(), strict=True)}
         patch = spec.granularity == "patch"
         name = ("delta_patch" if patch else "delta_mean") if self._reads_deltas else ("patch" if patch else "mean")
         self.arrays = {cam: RowReader(self.store_path / cam / name) for cam in spec.cameras}  # maps open lazily
@@ -139,10 +142,8 @@ class PHRDataset(torch.utils.data.Dataset):
             rows = torch.as_tensor(np.asarray(lerobot_dataset.hf_dataset["index"]), dtype=torch.int64).flatten()
             perm = torch.randperm(len(rows), generator=torch.Generator().manual_seed(shuffle_seed))
             self.target_rows = rows[perm]
-        store = TargetStore.open(reader.store_path)
-        complete = {e.index: ok for e, ok in zip(store.episodes(), store.complete(), strict=True)}
-        episodes = lerobot_dataset.episodes or list(complete)
-        missing = [e for e in episodes if not complete.get(e, False)]
+        episodes = lerobot_dataset.episodes or list(reader.complete)
+        missing = [e for e in episodes if not reader.complete.get(e, False)]
         if missing:
             raise PhrvlaError(
                 f"episodes {missing[:5]} are not complete in target store {reader.store_path}; "

@@ -249,7 +249,7 @@ def prepare(cfg: TrainConfig) -> Run:
     src = LeRobotSource(cfg.dataset or recorded["repo_id"], cfg.root or recorded["root"])
     _check_store_matches_dataset(store, src)
     cameras = cfg.cameras or (store.cameras[0],)
-    reader = TargetReader(store.path, TargetSpec(cameras, cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride))
+    reader = TargetReader(store, TargetSpec(cameras, cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride))
     checkpoint = last_checkpoint(cfg.output_dir) if cfg.resume else None
     if cfg.resume and checkpoint is None:
         raise PhrvlaError(f"--resume: no checkpoint in {cfg.output_dir}/checkpoints; start without --resume")
