@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from phrvla import tiny
-from phrvla.bench.common import emit, machine
+from phrvla.bench.common import emit, machine, timed
 from phrvla.bench.precompute import SIZES
 
 CAM = "observation.images.wrist"
@@ -51,6 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="policy size: the tiny debug SmolVLA, or SmolVLA's real architecture (SmolVLM2-500M, random weights)",
     )
     p.add_argument("--head-width", type=int, help="the future head's width (default: the trainer's, 128)")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda (bf16)")
     p.add_argument(
         "--target-shape",
         choices=sorted(TARGET_SHAPES),
@@ -80,12 +81,7 @@ def _store(path: Path, src, num_patches: int = 196, dim: int = 768) -> None:
 
 def _timed_steps(run, it, num_steps: int, step_fn, counter) -> list[float]:
     """Wall seconds of `num_steps` steps; `counter` numbers them (noise and time derive from the step)."""
-    times = []
-    for _ in range(num_steps):
-        t = time.perf_counter()
-        step_fn(run, next(it), next(counter))
-        times.append(time.perf_counter() - t)
-    return times
+    return [timed(lambda: step_fn(run, next(it), next(counter)))[0] for _ in range(num_steps)]  # CUDA synced
 
 
 def run(args: argparse.Namespace) -> int:
@@ -117,14 +113,14 @@ def run(args: argparse.Namespace) -> int:
             cfg = TrainConfig(
                 targets=tmp / "store.zarr", output_dir=tmp / f"out{lam}", vlm_path=str(vlm), lambda_align=lam,
                 horizon=args.horizon, steps=total_steps, batch_size=args.batch_size, num_workers=args.workers,
-                holdout_episodes=0, policy_overrides=overrides, progress=False,
+                holdout_episodes=0, policy_overrides=overrides, progress=False, device=args.device,
             )  # fmt: skip
             return prepare(cfg)
 
         plain, phr = make(0.0), make(0.02)
         # lambda = 0 trains on lerobot's samples alone (no targets read), the same batches as PHR
         arch = TARGET_ENCODERS[args.target_shape]
-        siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **arch)), "cpu")
+        siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **arch)), args.device)
         assert (siglip.info.num_patches, siglip.info.dim) == TARGET_SHAPES[args.target_shape]
         offsets = [k / src.fps for k in range(args.horizon + 1)]
         online_ds = LeRobotDataset(
@@ -213,6 +209,7 @@ def run(args: argparse.Namespace) -> int:
         f"{TARGET_SHAPES[args.target_shape]}",
         "machine": machine(),
         "batch_size": args.batch_size,
+        "device": args.device,
         "horizon": args.horizon,
         "head_width": args.head_width or 128,
         "workers": args.workers,
