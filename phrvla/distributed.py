@@ -36,6 +36,7 @@ from phrvla.precompute import (
     _encoder_mismatch,
     encode_episodes,
     episodes_to_do,
+    finish_report,
     open_or_create_store,
     open_source,
 )
@@ -264,11 +265,6 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
             info = _worker_infos(client, task_cfg)
             store = open_or_create_store(cfg, src, cameras, info)
             todo = episodes_to_do(store, episodes)
-            skipped = len(episodes) - len(todo)
-            if skipped:
-                log.info(
-                    "resuming %s: %d of %d selected episodes are already complete", cfg.out, skipped, len(episodes)
-                )
             threads = max(1, _num_threads(client))
             frames = sum(e.length for e in todo)
             tasks = plan_tasks(
@@ -325,13 +321,4 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
             pipeline_seconds = time.perf_counter() - t1
     finally:
         src.close()
-    return PrecomputeReport(
-        store=Path(cfg.out),
-        episodes_total=len(episodes),
-        episodes_skipped=skipped,
-        episodes_done=num_done,
-        frames_encoded=encoded,
-        seconds=time.perf_counter() - t0,
-        pipeline_seconds=pipeline_seconds,
-        failures=failures,
-    )
+    return finish_report(cfg, episodes, todo, (encoded, failures, num_done), t0, pipeline_seconds)

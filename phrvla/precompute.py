@@ -478,10 +478,38 @@ def open_source(cfg: PrecomputeConfig) -> tuple[LeRobotSource, list[str], list[E
 
 
 def episodes_to_do(store: TargetStore, episodes: list[Episode]) -> list[Episode]:
-    """The selected episodes that are not complete in `store` yet."""
+    """The selected episodes that are not complete in `store` yet (says so when it resumes)."""
     position = {e.index: i for i, e in enumerate(store.episodes())}
     complete = store.complete()
-    return [e for e in episodes if not complete[position[e.index]]]
+    todo = [e for e in episodes if not complete[position[e.index]]]
+    if len(todo) < len(episodes):
+        log.info(
+            "resuming %s: %d of %d selected episodes are already complete",
+            store.path, len(episodes) - len(todo), len(episodes),
+        )  # fmt: skip
+    return todo
+
+
+def finish_report(
+    cfg: PrecomputeConfig,
+    episodes: list[Episode],
+    todo: list[Episode],
+    result: tuple[int, list[str], int],
+    t0: float,
+    pipeline_seconds: float,
+) -> PrecomputeReport:
+    """The report of a run that started at `t0`; `result` is (frames encoded, failures, episodes made durable)."""
+    encoded, failures, num_done = result
+    return PrecomputeReport(
+        store=Path(cfg.out),
+        episodes_total=len(episodes),
+        episodes_skipped=len(episodes) - len(todo),
+        episodes_done=num_done,
+        frames_encoded=encoded,
+        seconds=time.perf_counter() - t0,
+        pipeline_seconds=pipeline_seconds,
+        failures=failures,
+    )
 
 
 def encode_episodes(
@@ -541,21 +569,9 @@ def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None
         encoder = encoder or load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
         store = open_or_create_store(cfg, src, cameras, encoder.info.to_json())
         todo = episodes_to_do(store, episodes)
-        skipped = len(episodes) - len(todo)
-        if skipped:
-            log.info("resuming %s: %d of %d selected episodes are already complete", cfg.out, skipped, len(episodes))
         t1 = time.perf_counter()
-        encoded, failures, num_done = encode_episodes(src, encoder, store, cfg, todo)
+        result = encode_episodes(src, encoder, store, cfg, todo)
         pipeline_seconds = time.perf_counter() - t1
     finally:
         src.close()
-    return PrecomputeReport(
-        store=Path(cfg.out),
-        episodes_total=len(episodes),
-        episodes_skipped=skipped,
-        episodes_done=num_done,
-        frames_encoded=encoded,
-        seconds=time.perf_counter() - t0,
-        pipeline_seconds=pipeline_seconds,
-        failures=failures,
-    )
+    return finish_report(cfg, episodes, todo, result, t0, pipeline_seconds)
