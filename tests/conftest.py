@@ -89,3 +89,20 @@ def make_fixture_store(out: Path, dataset_root: Path, siglip_dir: Path) -> Path:
 @pytest.fixture(scope="session")
 def siglip_store(tmp_path_factory, dataset_root, siglip_dir) -> Path:
     return make_fixture_store(tmp_path_factory.mktemp("stores") / "siglip.zarr", dataset_root, siglip_dir)
+
+
+def assert_same_store(a_path, b_path) -> None:
+    """Two stores hold the same rows, flags, layout (chunks, shards, codecs) and attributes (`created` apart)."""
+    import numpy as np
+    import zarr
+
+    from phrvla.store import ARRAYS
+
+    a, b = zarr.open_group(a_path, mode="r"), zarr.open_group(b_path, mode="r")
+    for name in ("episode_index", "first_index", "last_index", "complete", "delta_valid"):
+        np.testing.assert_array_equal(a["meta"][name][:], b["meta"][name][:])
+    for name in ARRAYS:
+        np.testing.assert_allclose(a[WRIST][name][:], b[WRIST][name][:], rtol=1e-3, atol=1e-3)
+        assert a[WRIST][name].metadata.to_dict() == b[WRIST][name].metadata.to_dict()  # chunks, shards, codecs
+    strip = lambda attrs: {k: v for k, v in attrs.items() if k != "created"}  # noqa: E731
+    assert strip(dict(a.attrs)) == strip(dict(b.attrs))

@@ -10,15 +10,13 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
-import zarr
-from conftest import WRIST, precompute
+from conftest import assert_same_store, precompute
 
 from phrvla.dataset import Episode, LeRobotSource
 from phrvla.distributed import CRASH_ENV, plan_tasks
 from phrvla.inspect import check_store
-from phrvla.store import ARRAYS, TargetStore
+from phrvla.store import TargetStore
 
 LAYOUT = ["--batch-size", "4", "--chunk-rows", "4", "--shard-rows", "8"]
 LENGTHS = [9, 14, 6, 11, 8, 13]  # the split fixture: rows 0-8, 9-22, 23-28, 29-39, 40-47, 48-60
@@ -26,17 +24,6 @@ LENGTHS = [9, 14, 6, 11, 8, 13]  # the split fixture: rows 0-8, 9-22, 23-28, 29-
 
 def _args(root, model, out) -> list:
     return ["--dataset", "phrvla/split", "--root", root, "--encoder", "siglip", "--encoder-path", model, "--out", out]
-
-
-def _assert_same_store(a_path, b_path) -> None:
-    a, b = zarr.open_group(a_path, mode="r"), zarr.open_group(b_path, mode="r")
-    for name in ("episode_index", "first_index", "last_index", "complete", "delta_valid"):
-        np.testing.assert_array_equal(a["meta"][name][:], b["meta"][name][:])
-    for name in ARRAYS:
-        np.testing.assert_allclose(a[WRIST][name][:], b[WRIST][name][:], rtol=1e-3, atol=1e-3)
-        assert a[WRIST][name].metadata.to_dict() == b[WRIST][name].metadata.to_dict()  # chunks, shards, codecs
-    strip = lambda attrs: {k: v for k, v in attrs.items() if k != "created"}  # noqa: E731
-    assert strip(dict(a.attrs)) == strip(dict(b.attrs))
 
 
 def _check(root, out) -> None:
@@ -120,7 +107,7 @@ def test_local_cluster_of_two_workers_writes_the_single_process_store(
     out = tmp_path / "dask.zarr"
     assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--workers", "2") == 0
     assert _counts(capsys.readouterr().out) == (6, 0, sum(LENGTHS))
-    _assert_same_store(out, reference)
+    assert_same_store(out, reference)
     _check(split_dataset_root, out)
 
 
@@ -131,7 +118,7 @@ def test_separate_scheduler_and_workers_write_the_single_process_store(
     out = tmp_path / "dask.zarr"
     assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--scheduler", loopback_cluster) == 0
     assert _counts(capsys.readouterr().out) == (6, 0, sum(LENGTHS))
-    _assert_same_store(out, reference)
+    assert_same_store(out, reference)
     _check(split_dataset_root, out)
 
 
@@ -154,7 +141,7 @@ def test_a_killed_worker_loses_only_its_task(
     # the re-run (here on the other cluster) encodes exactly the missing 6 + 11 frames
     assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--scheduler", loopback_cluster) == 0
     assert _counts(capsys.readouterr().out) == (2, 4, 6 + 11)
-    _assert_same_store(out, reference)
+    assert_same_store(out, reference)
     _check(split_dataset_root, out)
 
 

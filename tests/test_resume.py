@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 import zarr
+from conftest import assert_same_store
 
 from phrvla.dataset import LeRobotSource
 from phrvla.inspect import check_store
@@ -29,16 +30,6 @@ def _run(root, model, out, crash_at: str | None = None) -> subprocess.CompletedP
         "--batch-size", "4", "--chunk-rows", "4", "--shard-rows", "8",
     ]  # fmt: skip
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-
-
-def _assert_same_store(a_path, b_path) -> None:
-    a, b = zarr.open_group(a_path, mode="r"), zarr.open_group(b_path, mode="r")
-    for name in ("episode_index", "first_index", "last_index", "complete", "delta_valid"):
-        np.testing.assert_array_equal(a["meta"][name][:], b["meta"][name][:])
-    for name in ARRAYS:
-        np.testing.assert_allclose(a[CAM][name][:], b[CAM][name][:], rtol=1e-3, atol=1e-3)
-    strip = lambda attrs: {k: v for k, v in attrs.items() if k != "created"}  # noqa: E731
-    assert strip(dict(a.attrs)) == strip(dict(b.attrs))
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +67,7 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path, split_dataset_root, sigl
     skipped = int(re.search(r"(\d+) already complete", r.stdout).group(1))
     written = int(re.search(r"(\d+) episodes written", r.stdout).group(1))
     assert skipped == num_done_before and written == 6 - num_done_before  # completed ones are not re-encoded
-    _assert_same_store(out, reference_store)
+    assert_same_store(out, reference_store)
     src = LeRobotSource("phrvla/split", split_dataset_root)
     assert check_store(TargetStore.open(out), src) == []
 
@@ -150,4 +141,4 @@ def test_readers_during_a_run_see_only_complete_episodes(tmp_path, split_dataset
         stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr
     assert "6 episodes written" in stdout
-    _assert_same_store(out, reference_store)
+    assert_same_store(out, reference_store)
