@@ -32,9 +32,13 @@ from phrvla.bench.common import emit, machine, timed
 from phrvla.bench.precompute import SIZES
 
 CAM = "observation.images.wrist"
-# the target encoder's architecture (random weights; the online variant runs it) and its (patches, dim)
+# the target encoder's architecture (random weights; the online variant runs it)
 TARGET_ENCODERS = {"base": SIZES["base"], "tiny": tiny.DEMO_SIGLIP}
-TARGET_SHAPES = {"base": (196, 768), "tiny": (16, 64)}
+
+
+def _target_shape(arch: dict) -> tuple[int, int]:
+    """(patches, dim) of a SigLIP architecture's latents."""
+    return (arch["image_size"] // arch["patch_size"]) ** 2, arch["hidden_size"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -54,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda (bf16)")
     p.add_argument(
         "--target-shape",
-        choices=sorted(TARGET_SHAPES),
+        choices=sorted(TARGET_ENCODERS),
         default="base",
         help="latents in the store: SigLIP-base (196 x 768) or the demo's tiny SigLIP (16 x 64)",
     )
@@ -102,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
         )
         tiny.make_dataset(tmp / "data", repo_id="bench/train", spec=spec)
         src = LeRobotSource("bench/train", tmp / "data")
-        _store(tmp / "store.zarr", src, *TARGET_SHAPES[args.target_shape])
+        arch = TARGET_ENCODERS[args.target_shape]
+        _store(tmp / "store.zarr", src, *_target_shape(arch))
         vlm = tiny.build_smolvlm(tmp / "vlm", **(tiny.SMOLVLM2_500M if real else {}))
         overrides = () if real else tuple(tiny.SMOLVLA_DEBUG.items())  # real: SmolVLA's defaults
         if args.head_width:
@@ -118,10 +123,9 @@ def run(args: argparse.Namespace) -> int:
             return prepare(cfg)
 
         plain, phr = make(0.0), make(0.02)
+        head_width = phr.policy.config.head_width
         # lambda = 0 trains on lerobot's samples alone (no targets read), the same batches as PHR
-        arch = TARGET_ENCODERS[args.target_shape]
         siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **arch)), args.device)
-        assert (siglip.info.num_patches, siglip.info.dim) == TARGET_SHAPES[args.target_shape]
         offsets = [k / src.fps for k in range(args.horizon + 1)]
         online_ds = LeRobotDataset(
             "bench/train",
@@ -206,12 +210,12 @@ def run(args: argparse.Namespace) -> int:
         "bench": "train",
         "size": f"{'real-size (SmolVLM2-500M architecture)' if args.size == 'real' else 'tiny'} policy, random "
         f"weights, {'SigLIP-base' if args.target_shape == 'base' else 'tiny-SigLIP'}-shaped targets "
-        f"{TARGET_SHAPES[args.target_shape]}",
+        f"{_target_shape(TARGET_ENCODERS[args.target_shape])}",
         "machine": machine(),
         "batch_size": args.batch_size,
         "device": args.device,
         "horizon": args.horizon,
-        "head_width": args.head_width or 128,
+        "head_width": head_width,
         "workers": args.workers,
         "step_s": {k: round(v, 4) for k, v in step.items()},
         "aux_overhead": round(step["phr"] / step["plain"], 3),
