@@ -45,7 +45,7 @@ bench: sysdeps $(STAMP)
 	$(PY) -m phrvla.bench precompute --size base --rounds 2
 	$(PY) -m phrvla.bench layout
 	$(PY) -m phrvla.bench train --steps 5 --rounds 3
-	$(PY) -m phrvla.bench train --steps 5 --rounds 3 --target-shape tiny
+	$(PY) -m phrvla.bench train --steps 5 --rounds 3 --target-shape base
 
 clean-demo:
 	rm -rf outputs/demo stores/demo-*.zarr

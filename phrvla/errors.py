@@ -46,6 +46,10 @@ def run_cli(prog: str, main: Callable[[Sequence[str] | None], int], argv: Sequen
         return main(argv)
     except PhrvlaError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
+        if argv is None:  # the process exits next: stay one line
+            # zarr writes in flight when the error struck (a full disk) fail too; asyncio would report each
+            # at exit as "Future exception was never retrieved" with a traceback
+            logging.getLogger("asyncio").disabled = True
         return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; completed work is kept, re-run the same command to resume", file=sys.stderr)

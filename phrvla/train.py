@@ -281,7 +281,7 @@ def prepare(cfg: TrainConfig) -> Run:
         )
     src.close()
     pre, post = make_smolvla_pre_post_processors(policy.config, dataset_stats=src.meta.stats)
-    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    optimizer = build_optimizer(policy, cfg.device)
     scheduler = policy.config.get_scheduler_preset().build(optimizer, cfg.steps)
     start = 0
     if checkpoint is not None:
@@ -408,6 +408,17 @@ def squared_errors(pred, target, mask, mean) -> tuple[float, float, float]:
     """Sums over valid steps of (pred - y)^2, (mean - y)^2 and y^2; pred/target (B, H, N, D), mask (B, H)."""
     y = target[mask]  # (V, N, D)
     return float((pred[mask] - y).pow(2).sum()), float((y - mean).pow(2).sum()), float(y.pow(2).sum())
+
+
+def build_optimizer(policy, device: str) -> torch.optim.Optimizer:
+    """lerobot's SmolVLA optimizer preset (AdamW, its lr, betas, eps and weight decay). On CPU its fused kernel:
+    the same update, where AdamW's CPU default loops over the parameter tensors in Python, about a dozen
+    small ops each (a third of a tiny policy's optimizer step)."""
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    if device == "cpu" and type(optimizer) is torch.optim.AdamW:
+        for group in optimizer.param_groups:  # what AdamW(..., fused=True) sets; kept in checkpoints
+            group["fused"] = True
+    return optimizer
 
 
 def train_step(run: Run, batch: dict, step: int) -> dict:

@@ -13,7 +13,7 @@ from safetensors import safe_open
 from phrvla import tiny
 from phrvla.policy import PHRVLAConfig, PHRVLAPolicy
 from phrvla.policy.export import export_smolvla
-from phrvla.policy.future_head import FutureHead, masked_mse
+from phrvla.policy.future_head import FutureHead, default_head_width, masked_mse
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
 
 B, CHUNK, H, P, D = 3, 10, 4, 6, 8
@@ -135,7 +135,46 @@ def test_config_rejects_a_horizon_longer_than_the_chunk(vlm_dir):
 
 def test_future_head_is_a_small_fraction_of_the_real_action_expert():
     # SmolVLA at the paper's size: expert width 720, chunk 50; SigLIP-base targets, 5 steps of 196 patches
+    assert default_head_width(720, 4) == 128  # the width SmolVLA's expert gets by default
     head = FutureHead(in_dim=720, horizon=5, num_tokens=196, out_dim=768, width=128, num_heads=4)
     num = sum(p.numel() for p in head.parameters())
     assert num < 0.01 * 100e6  # the trainable expert is about 100M parameters
     assert head(torch.randn(2, 50, 720)).shape == (2, 5, 196, 768)
+
+
+def _reference_head(head: FutureHead, z: torch.Tensor) -> torch.Tensor:
+    """The head written plainly, per sample, with torch's own attention: what FutureHead.forward must equal."""
+    w = head.kv_proj.out_features // 2
+    q = (head.step_emb + head.token_emb).reshape(-1, w)  # (L, w)
+    out = []
+    for zb in z:  # (C, E)
+        k, v = head.kv_proj(zb).split(w, dim=-1)
+        split = lambda t: t.reshape(t.shape[0], head.num_heads, -1).transpose(0, 1)  # noqa: E731  (h, len, w/h)
+        a = torch.nn.functional.scaled_dot_product_attention(split(q), split(k), split(v))  # (h, L, w/h)
+        x = q + head.attn_out(a.transpose(0, 1).reshape(-1, w))
+        x = x + head.mlp(head.norm_mlp(x))
+        out.append(head.out(x).reshape(head.horizon, head.num_tokens, -1))
+    return torch.stack(out)
+
+
+def test_future_head_equals_plain_per_sample_attention():
+    torch.manual_seed(0)
+    head = FutureHead(in_dim=12, horizon=3, num_tokens=5, out_dim=7, width=16, num_heads=4)
+    with torch.no_grad():  # queries of realistic size (the init's 0.02 would make the attention almost uniform)
+        head.step_emb.normal_()
+        head.token_emb.normal_()
+    z = torch.randn(4, 6, 12)
+    pred = head(z)
+    assert pred.shape == (4, 3, 5, 7)
+    torch.testing.assert_close(pred, _reference_head(head, z), rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(pred[0], pred[1])  # each sample's prediction depends on its own action tokens
+
+
+def test_head_width_default_scales_with_the_expert_and_is_saved(vlm_dir, tmp_path):
+    cfg = _phr(vlm_dir, head_width=None, head_num_heads=4)
+    policy = PHRVLAPolicy(cfg)
+    expert = policy.model.vlm_with_expert.expert_hidden_size
+    assert policy.config.head_width == default_head_width(expert, 4) == policy.future_head.kv_proj.out_features // 2
+    assert policy.config.head_width < expert  # a fraction of the tiny expert too (was 128 > 48 before)
+    policy.save_pretrained(tmp_path / "p")
+    assert json.loads((tmp_path / "p" / "config.json").read_text())["head_width"] == policy.config.head_width

@@ -316,3 +316,46 @@ def test_lambda_zero_reads_no_targets(tmp_path, siglip_store, vlm_dir):
     assert "phr.target" not in next(iter(plain.loader))  # lerobot's samples only: plain SmolVLA training
     phr = prepare(_cfg(siglip_store, tmp_path / "q", vlm_dir))
     assert "phr.target" in next(iter(phr.loader))
+
+
+def test_cpu_optimizer_is_lerobots_preset_with_the_fused_kernel(vlm_dir):
+    from phrvla import tiny
+    from phrvla.policy.configuration_phrvla import PHRVLAConfig
+    from phrvla.train import build_optimizer
+
+    torch.manual_seed(0)
+    policy = PHRVLAPolicy(PHRVLAConfig(**{**tiny.smolvla_kwargs(vlm_dir, chunk_size=10), **dict(TINY_POLICY)}))
+    fused = build_optimizer(policy, "cpu")
+    lerobots = policy.config.get_optimizer_preset().build(policy.get_optim_params())  # AdamW's Python loop
+    assert all(g["fused"] for g in fused.param_groups) and not any(g["fused"] for g in lerobots.param_groups)
+    assert fused.param_groups[0]["lr"] == lerobots.param_groups[0]["lr"] == policy.config.optimizer_lr
+    params = [p for p in policy.parameters() if p.requires_grad]
+    start = [p.detach().clone() for p in params]
+    grads = [torch.randn_like(p) for p in params]
+    after = []
+    for opt in (fused, lerobots):
+        with torch.no_grad():
+            for p, p0 in zip(params, start, strict=True):
+                p.copy_(p0)
+        for _ in range(3):
+            for p, g in zip(params, grads, strict=True):
+                p.grad = g.clone()
+            opt.step()
+        after.append([p.detach().clone() for p in params])
+    moved = max((a - p0).abs().max().item() for a, p0 in zip(after[0], start, strict=True))
+    assert moved > 1e-5  # the steps did update the weights
+    for a, b in zip(*after, strict=True):  # and both kernels made the same update
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_threads_option_sets_torch_threads_for_training_and_restores_them(tmp_path, siglip_store, vlm_dir, monkeypatch):
+    seen = []
+    monkeypatch.setattr("phrvla.train.train", lambda cfg: seen.append(torch.get_num_threads()) or [])
+    before = torch.get_num_threads()
+    argv = ["--targets", str(siglip_store), "--vlm-path", str(vlm_dir), "--output-dir", str(tmp_path)]
+    assert train_cli.main([*argv, "--threads", "1"]) == 0
+    assert train_cli.main(argv) == 0
+    assert seen == [1, before]  # the option's count while training; torch's default without it
+    assert torch.get_num_threads() == before
+    with pytest.raises(PhrvlaError, match="--threads must be positive"):
+        train_cli.main([*argv, "--threads", "0"])

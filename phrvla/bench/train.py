@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import statistics
 import tempfile
 import time
@@ -44,7 +45,7 @@ def _target_shape(arch: dict) -> tuple[int, int]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--steps", type=int, default=10, help="timed steps per variant and round")
-    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--rounds", type=int, default=9)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--horizon", type=int, default=5)
     p.add_argument("--work", type=Path, help="scratch directory (default: a temporary one)")
@@ -54,13 +55,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="tiny",
         help="policy size: the tiny debug SmolVLA, or SmolVLA's real architecture (SmolVLM2-500M, random weights)",
     )
+    p.add_argument(
+        "--threads",
+        type=int,
+        help="torch threads of the training process (default: cores - workers for the tiny policy, whose loader "
+        "workers are always busy; torch's default for the real one, whose step is compute-bound)",
+    )
     p.add_argument("--head-width", type=int, help="the future head's width (default: the trainer's, 128)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda (bf16)")
     p.add_argument(
         "--target-shape",
         choices=sorted(TARGET_ENCODERS),
-        default="base",
-        help="latents in the store: SigLIP-base (196 x 768) or the demo's tiny SigLIP (16 x 64)",
+        help="latents in the store: SigLIP-base (196 x 768) or the demo's tiny SigLIP (16 x 64); default: the "
+        "tiny ones for the tiny policy, SigLIP-base for the real one",
     )
 
 
@@ -97,12 +104,19 @@ def run(args: argparse.Namespace) -> int:
     from phrvla.targets import TargetReader, TargetSpec
     from phrvla.train import TrainConfig, prepare, train_step
 
+    real = args.size == "real"
+    total_steps = args.rounds * (args.steps + 2 * args.workers + 1) + 4  # per variant; one epoch holds them all
+    args.target_shape = args.target_shape or ("base" if real else "tiny")
+    if args.threads is None and not real and args.device == "cpu":  # the tiny policy: leave the workers their cores
+        args.threads = max(1, len(os.sched_getaffinity(0)) - args.workers)
+    if args.threads:
+        torch.set_num_threads(args.threads)  # what phrvla-train --threads does
     with tempfile.TemporaryDirectory(dir=args.work) as tmp:
         tmp = Path(tmp)
-        real = args.size == "real"
         px = 256 if real else 96  # camera frames; SmolVLA resizes them (512 px at real size)
         spec = tiny.SyntheticSpec(
-            episode_lengths=[40] * 8, cameras={CAM: (px, px), "observation.images.front": (px, px)}
+            episode_lengths=[40] * -(-total_steps * args.batch_size // 40),
+            cameras={CAM: (px, px), "observation.images.front": (px, px)},
         )
         tiny.make_dataset(tmp / "data", repo_id="bench/train", spec=spec)
         src = LeRobotSource("bench/train", tmp / "data")
@@ -112,7 +126,6 @@ def run(args: argparse.Namespace) -> int:
         overrides = () if real else tuple(tiny.SMOLVLA_DEBUG.items())  # real: SmolVLA's defaults
         if args.head_width:
             overrides += (("head_width", args.head_width),)
-        total_steps = args.rounds * (args.steps + 2) + 4
 
         def make(lam: float):
             cfg = TrainConfig(
@@ -152,11 +165,18 @@ def run(args: argparse.Namespace) -> int:
         iters = {name: iter(r.loader) for name, (r, _) in variants.items()}
         counters = {name: itertools.count(1) for name in variants}
         times = {name: [] for name in variants}
-        for _ in range(args.rounds):
-            for name, (r, fn) in variants.items():
-                _timed_steps(r, iters[name], 1, fn, counters[name])  # warm-up (workers, caches)
-                times[name] += _timed_steps(r, iters[name], args.steps, fn, counters[name])
+        # untimed first: the batches a loader prefetched while the other variants ran (free data), and one more
+        warm = args.workers * 2 + 1  # DataLoader's prefetch_factor is 2 per worker
+        names = list(variants)
+        for k in range(args.rounds):
+            for name in names[k % 3 :] + names[: k % 3]:  # the order rotates: no variant always runs first
+                r, fn = variants[name]
+                _timed_steps(r, iters[name], warm, fn, counters[name])
+                times[name].append(statistics.mean(_timed_steps(r, iters[name], args.steps, fn, counters[name])))
+        # per round: the mean step (waits for data included); figures: medians over rounds, ratios taken per
+        # round first (the rounds are interleaved, so a slow spell of the machine cancels out)
         step = {k: statistics.median(v) for k, v in times.items()}
+        ratio = {k: statistics.median(a / b for a, b in zip(times[k], times["plain"], strict=True)) for k in times}
 
         # loaders alone: lerobot samples vs samples + targets, and targets alone vs the disk
         reader = TargetReader(tmp / "store.zarr", TargetSpec(cameras=(CAM,), horizon=args.horizon))
@@ -179,7 +199,8 @@ def run(args: argparse.Namespace) -> int:
             rates["plain"].append(loader_rate(plain.loader.dataset, plain.loader.collate_fn))
             rates["phr"].append(loader_rate(phr.loader.dataset, phr.loader.collate_fn))
             rates["targets"].append(loader_rate(_TargetsOnly(reader, src.total_frames - args.horizon)))
-        plain_rate, phr_rate, targets_rate = (statistics.median(rates[k]) for k in ("plain", "phr", "targets"))
+        targets_rate = statistics.median(rates["targets"])
+        loader_cost = statistics.median(a / b for a, b in zip(rates["plain"], rates["phr"], strict=True))  # per round
         # the read path itself, one process: zarr-python's Array slicing vs phrvla.shards.RowReader
         import zarr
 
@@ -217,10 +238,11 @@ def run(args: argparse.Namespace) -> int:
         "horizon": args.horizon,
         "head_width": head_width,
         "workers": args.workers,
+        "torch_threads": torch.get_num_threads(),
         "step_s": {k: round(v, 4) for k, v in step.items()},
-        "aux_overhead": round(step["phr"] / step["plain"], 3),
-        "online_overhead": round(step["online"] / step["plain"], 3),
-        "loader_cost": round(plain_rate / phr_rate, 3),
+        "aux_overhead": round(ratio["phr"], 3),
+        "online_overhead": round(ratio["online"], 3),
+        "loader_cost": round(loader_cost, 3),
         "target_read_efficiency": round(target_bps / seq_bps, 3),
         "target_MBps": round(target_bps / 1e6, 1),
         "windows_per_s": {k: round(v, 1) for k, v in path_rate.items()},
@@ -228,7 +250,8 @@ def run(args: argparse.Namespace) -> int:
         "sequential_MBps": round(seq_bps / 1e6, 1),
     }
     print(
-        f"train step (median of {args.rounds} x {args.steps}): plain {step['plain']:.3f} s, PHR {step['phr']:.3f} s, "
+        f"train step (mean of {args.steps} steps, median of {args.rounds} rounds): plain {step['plain']:.3f} s, "
+        f"PHR {step['phr']:.3f} s, "
         f"online encoder {step['online']:.3f} s\n"
         f"  aux_overhead {result['aux_overhead']}  online_overhead {result['online_overhead']}  "
         f"loader_cost {result['loader_cost']}  target_read_efficiency {result['target_read_efficiency']} "

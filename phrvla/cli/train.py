@@ -40,6 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-every", type=int, default=0, help="checkpoint every N steps (default: at the end)")
     p.add_argument("--resume", action="store_true", help="continue from OUTPUT_DIR/checkpoints/last")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--threads",
+        type=int,
+        help="torch threads of each training process (default: torch's, one per core); on a few CPU cores with "
+        "--num-workers W, cores - W keeps the workers' cores free (docs/method.md)",
+    )
     p.add_argument("--holdout-episodes", type=int, default=1, help="last episodes kept out for the head's R²")
     p.add_argument("--eval-every", type=int, default=0, help="held-out R² every N steps (default: at the end)")
     p.add_argument("--shuffle-targets", action="store_true", help="control: train on other samples' targets")
@@ -71,6 +77,8 @@ def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, object], ...]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.threads is not None and args.threads <= 0:
+        raise PhrvlaError(f"--threads must be positive, got {args.threads}")
     from phrvla.launch import relaunch_if_needed
 
     rc = relaunch_if_needed("phrvla.cli.train", None if argv is None else list(argv))
@@ -113,9 +121,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy_overrides=parse_overrides(args.policy_set),
         progress=not args.no_progress,
     )
+    import torch
     from accelerate import PartialState
 
-    history = train(cfg)
+    default_threads = torch.get_num_threads()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        history = train(cfg)
+    finally:
+        torch.set_num_threads(default_threads)  # main() may run inside another program (the tests)
     if history and PartialState().is_main_process:
         last = history[-1]
         print(

@@ -29,7 +29,7 @@ class PHRVLAConfig(SmolVLAConfig):
     target_stride: int = 1  # S: frames between supervised steps; H * S <= chunk_size
     target_num_patches: int = 196  # P of the target store's encoder (1 is used for "mean")
     target_dim: int = 768  # D of the target store's encoder
-    head_width: int = 128  # width of the future head's query tokens and attention
+    head_width: int | None = None  # the future head's width; None: a sixth of the action expert's (128 for SmolVLA)
     head_num_heads: int = 4  # attention heads of the future head
 
     def __post_init__(self):
@@ -49,7 +49,7 @@ class PHRVLAConfig(SmolVLAConfig):
                 f"horizon x stride = {self.target_horizon * self.target_stride} frames is longer than the action "
                 f"chunk ({self.chunk_size}); lower --horizon or --stride"
             )
-        if self.head_width % self.head_num_heads:
+        if self.head_width is not None and self.head_width % self.head_num_heads:
             raise ValueError(f"head_width ({self.head_width}) must be a multiple of head_num_heads")
 
     @property
