@@ -233,6 +233,19 @@ def make_accelerator(device: str):
     )
 
 
+def _resume_policy(path: Path) -> PHRVLAPolicy:
+    """The full policy of a checkpoint, every weight loaded (lerobot's default, strict=False, would leave
+    weights the checkpoint lacks at their random init, e.g. a future head of another phrvla version)."""
+    try:
+        return PHRVLAPolicy.from_pretrained(path, strict=True)
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[0]
+        raise PhrvlaError(
+            f"--resume: the checkpoint in {path} does not match this phrvla's policy ({first}); it was written "
+            "by another phrvla version: start a new --output-dir"
+        ) from e
+
+
 def prepare(cfg: TrainConfig) -> Run:
     """Checks the store against the dataset and builds everything a run needs (or resumes one)."""
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -255,7 +268,7 @@ def prepare(cfg: TrainConfig) -> Run:
         raise PhrvlaError(f"--resume: no checkpoint in {cfg.output_dir}/checkpoints; start without --resume")
     torch.manual_seed(cfg.seed)
     if checkpoint is not None:
-        policy = PHRVLAPolicy.from_pretrained(checkpoint / "training_state" / PHR_STATE_DIR)
+        policy = _resume_policy(checkpoint / "training_state" / PHR_STATE_DIR)
     else:
         policy = PHRVLAPolicy(_policy_config(cfg, store, src.meta, cameras))
         if cfg.policy_path is not None:

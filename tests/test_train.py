@@ -217,6 +217,18 @@ def test_resume_with_other_target_settings_is_refused(tmp_path, siglip_store, vl
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, lambda_align=0.05))
 
 
+def test_resume_from_a_checkpoint_of_another_head_is_refused_not_randomly_filled(tmp_path, siglip_store, vlm_dir):
+    from safetensors.torch import load_file, save_file
+
+    train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1))
+    weights = tmp_path / "run" / "checkpoints" / "last" / "training_state" / "phrvla_policy" / "model.safetensors"
+    state = load_file(weights)
+    state["future_head.in_proj.weight"] = state.pop("future_head.kv_proj.weight")  # as an older head named it
+    save_file(state, weights)
+    with pytest.raises(PhrvlaError, match="does not match this phrvla's policy.*start a new --output-dir"):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True))
+
+
 def _policy_set(overrides) -> list[str]:
     return [a for k, v in overrides for a in ("--policy-set", f"{k}={json.dumps(v)}")]
 
