@@ -18,11 +18,11 @@ from phrvla.train import TrainConfig, train
 
 SPEC = tiny.SyntheticSpec(episode_lengths=[10] * 8, cameras={WRIST: (48, 48)}, motion="fade", signals="square")
 HELD_OUT = 2
-# the debug SmolVLA with SmolVLA's head width (the tiny policy's own default, 16, reaches 0.13; docs/method.md)
+# the debug SmolVLA with SmolVLA's head width (the tiny policy's own default, 16, reaches 0.27; docs/method.md)
 # and a learning rate for a 300-step run
 POLICY = TINY_POLICY + (("head_width", 128), ("head_num_heads", 4), ("optimizer_lr", 3e-3))
 STEPS = 300
-REAL_MIN_R2 = 0.2  # measured 0.352 (shuffled: -0.039); see docs/method.md
+REAL_MIN_R2 = 0.2  # measured 0.414 (shuffled: -0.027); see docs/method.md
 
 
 @pytest.fixture(scope="module")

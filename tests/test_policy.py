@@ -163,11 +163,17 @@ def test_future_head_equals_plain_per_sample_attention():
     with torch.no_grad():  # queries of realistic size (the init's 0.02 would make the attention almost uniform)
         head.step_emb.normal_()
         head.token_emb.normal_()
+        head.out.weight.normal_()  # initialised to 0 (the first prediction is "no change"), trained away from it
     z = torch.randn(4, 6, 12)
     pred = head(z)
     assert pred.shape == (4, 3, 5, 7)
     torch.testing.assert_close(pred, _reference_head(head, z), rtol=1e-5, atol=1e-5)
     assert not torch.allclose(pred[0], pred[1])  # each sample's prediction depends on its own action tokens
+
+
+def test_the_untrained_head_predicts_no_change():
+    head = FutureHead(in_dim=12, horizon=3, num_tokens=5, out_dim=7, width=16, num_heads=4)
+    assert torch.equal(head(torch.randn(2, 6, 12)), torch.zeros(2, 3, 5, 7))  # R² 0 against zero dynamics
 
 
 def test_head_width_default_scales_with_the_expert_and_is_saved(vlm_dir, tmp_path):

@@ -37,6 +37,8 @@ class FutureHead(nn.Module):
         self.norm_mlp = nn.LayerNorm(width)
         self.mlp = nn.Sequential(nn.Linear(width, 2 * width), nn.SiLU(), nn.Linear(2 * width, width))
         self.out = nn.Linear(width, out_dim)
+        nn.init.zeros_(self.out.weight)  # the first prediction is 0, the trivial "no change" predictor (R² = 0)
+        nn.init.zeros_(self.out.bias)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """z (B, C, E) -> predicted targets (B, H, N, D)."""
