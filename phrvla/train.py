@@ -300,7 +300,9 @@ def prepare(cfg: TrainConfig) -> Run:
     if checkpoint is not None:
         from lerobot.utils.train_utils import load_training_state
 
+        _take_saved_kernel_flags(optimizer, checkpoint)
         start, optimizer, scheduler = load_training_state(checkpoint, optimizer, scheduler)
+        _fused_on_cpu(optimizer, cfg.device)  # the saved groups replaced the built ones
     with_head = policy.future_head is not None  # lambda = 0: plain SmolVLA training, no targets read
     samples = dataset  # lerobot's samples; with the head, joined with their targets
     if with_head:
@@ -427,11 +429,27 @@ def build_optimizer(policy, device: str) -> torch.optim.Optimizer:
     """lerobot's SmolVLA optimizer preset (AdamW, its lr, betas, eps and weight decay). On CPU its fused kernel:
     the same update, where AdamW's CPU default loops over the parameter tensors in Python, about a dozen
     small ops each (a third of a tiny policy's optimizer step)."""
-    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    return _fused_on_cpu(policy.config.get_optimizer_preset().build(policy.get_optim_params()), device)
+
+
+def _fused_on_cpu(optimizer: torch.optim.Optimizer, device: str) -> torch.optim.Optimizer:
     if device == "cpu" and type(optimizer) is torch.optim.AdamW:
         for group in optimizer.param_groups:  # what AdamW(..., fused=True) sets; kept in checkpoints
             group["fused"] = True
     return optimizer
+
+
+def _take_saved_kernel_flags(optimizer: torch.optim.Optimizer, checkpoint: Path) -> None:
+    """Gives the built param groups the checkpoint's `fused`/`foreach` flags: lerobot's loader refuses saved
+    hyperparameters whose types differ from the built ones (None vs True), e.g. a checkpoint written on another
+    device, or by a phrvla before the fused kernel."""
+    from lerobot.utils.constants import OPTIMIZER_PARAM_GROUPS
+
+    saved = json.loads((checkpoint / "training_state" / OPTIMIZER_PARAM_GROUPS).read_text())
+    for group, old in zip(optimizer.param_groups, saved, strict=False):
+        for flag in ("fused", "foreach"):
+            if flag in old and flag in group:
+                group[flag] = old[flag]
 
 
 def train_step(run: Run, batch: dict, step: int) -> dict:

@@ -360,6 +360,19 @@ def test_cpu_optimizer_is_lerobots_preset_with_the_fused_kernel(vlm_dir):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
 
 
+def test_resuming_a_checkpoint_saved_without_the_fused_kernel_runs_it(tmp_path, siglip_store, vlm_dir):
+    from phrvla.train import prepare
+
+    train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1))
+    groups = tmp_path / "run" / "checkpoints" / "last" / "training_state" / "optimizer_param_groups.json"
+    saved = json.loads(groups.read_text())
+    assert all(g["fused"] for g in saved)
+    # as written on a GPU, or before phrvla used the fused kernel: lerobot's loader refused it (a TypeError)
+    groups.write_text(json.dumps([{**g, "fused": None} for g in saved]))
+    run = prepare(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True))
+    assert run.start_step == 1 and all(g["fused"] for g in run.optimizer.param_groups)
+
+
 def test_threads_option_sets_torch_threads_for_training_and_restores_them(tmp_path, siglip_store, vlm_dir, monkeypatch):
     seen = []
     monkeypatch.setattr("phrvla.train.train", lambda cfg: seen.append(torch.get_num_threads()) or [])
