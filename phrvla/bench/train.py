@@ -61,7 +61,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="torch threads of the training process (default: cores - workers for the tiny policy, whose loader "
         "workers are always busy; torch's default for the real one, whose step is compute-bound)",
     )
-    p.add_argument("--head-width", type=int, help="the future head's width (default: the trainer's, 128)")
+    p.add_argument(
+        "--head-width", type=int, help="the future head's width (default: the trainer's, a sixth of the expert's)"
+    )
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda (bf16)")
     p.add_argument(
         "--target-shape",
@@ -105,7 +107,10 @@ def run(args: argparse.Namespace) -> int:
     from phrvla.train import TrainConfig, prepare, train_step
 
     real = args.size == "real"
-    total_steps = args.rounds * (args.steps + 2 * args.workers + 1) + 4  # per variant; one epoch holds them all
+    # untimed steps of a variant per round: the batches its loader prefetched while the other variants ran
+    # (free data; DataLoader's prefetch_factor is 2 per worker), and one more
+    warm = 2 * args.workers + 1
+    total_steps = args.rounds * (args.steps + warm) + 4  # per variant; one epoch holds them all
     args.target_shape = args.target_shape or ("base" if real else "tiny")
     if args.threads is None and not real and args.device == "cpu":  # the tiny policy: leave the workers their cores
         args.threads = max(1, len(os.sched_getaffinity(0)) - args.workers)
@@ -165,11 +170,10 @@ def run(args: argparse.Namespace) -> int:
         iters = {name: iter(r.loader) for name, (r, _) in variants.items()}
         counters = {name: itertools.count(1) for name in variants}
         times = {name: [] for name in variants}
-        # untimed first: the batches a loader prefetched while the other variants ran (free data), and one more
-        warm = args.workers * 2 + 1  # DataLoader's prefetch_factor is 2 per worker
         names = list(variants)
         for k in range(args.rounds):
-            for name in names[k % 3 :] + names[: k % 3]:  # the order rotates: no variant always runs first
+            first = k % len(names)
+            for name in names[first:] + names[:first]:  # the order rotates: no variant always runs first
                 r, fn = variants[name]
                 _timed_steps(r, iters[name], warm, fn, counters[name])
                 times[name].append(statistics.mean(_timed_steps(r, iters[name], args.steps, fn, counters[name])))
@@ -229,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
 
     result = {
         "bench": "train",
-        "size": f"{'real-size (SmolVLM2-500M architecture)' if args.size == 'real' else 'tiny'} policy, random "
+        "size": f"{'real-size (SmolVLM2-500M architecture)' if real else 'tiny'} policy, random "
         f"weights, {'SigLIP-base' if args.target_shape == 'base' else 'tiny-SigLIP'}-shaped targets "
         f"{_target_shape(TARGET_ENCODERS[args.target_shape])}",
         "machine": machine(),
@@ -251,8 +255,7 @@ def run(args: argparse.Namespace) -> int:
     }
     print(
         f"train step (mean of {args.steps} steps, median of {args.rounds} rounds): plain {step['plain']:.3f} s, "
-        f"PHR {step['phr']:.3f} s, "
-        f"online encoder {step['online']:.3f} s\n"
+        f"PHR {step['phr']:.3f} s, online encoder {step['online']:.3f} s\n"
         f"  aux_overhead {result['aux_overhead']}  online_overhead {result['online_overhead']}  "
         f"loader_cost {result['loader_cost']}  target_read_efficiency {result['target_read_efficiency']} "
         f"({result['target_MBps']} of {result['sequential_MBps']} MB/s)\n"
