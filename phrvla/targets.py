@@ -96,6 +96,17 @@ class TargetReader:
         self.read_into(index, target, mask)
         return torch.from_numpy(target), torch.from_numpy(mask)
 
+    def read_batch(self, indices: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Targets of several frames, read straight into one batch tensor (shared memory in a DataLoader worker,
+        so the batch crosses to the main process without another copy): ((B, H, N, D), (B, H) bool)."""
+        h, n, d = self.shape
+        target = _batch_tensor((len(indices), h, n, d), torch.float16 if self.dtype == np.float16 else torch.float32)
+        mask = _batch_tensor((len(indices), h), torch.bool)
+        t, m = target.numpy(), mask.numpy()
+        for b, index in enumerate(indices):
+            self.read_into(index, t[b], m[b])
+        return target, mask
+
     def read_into(self, index: int, target: np.ndarray, mask: np.ndarray) -> None:
         """Fills `target` (H, N, D) and `mask` (H,) with the targets of global frame `index`; 0 where invalid."""
         h, s = self.spec.horizon, self.spec.stride
@@ -163,13 +174,8 @@ class PHRDataset(torch.utils.data.Dataset):
         """A batch's samples; their targets are read straight into one batch tensor, which `collate` passes on
         instead of stacking the samples' views of it (one 12 MB copy and its page faults less per batch)."""
         items = [self.dataset[i] for i in indices]
-        h, n, d = self.reader.shape
-        dtype = torch.float16 if self.reader.dtype == np.float16 else torch.float32
-        target = _batch_tensor((len(items), h, n, d), dtype)
-        mask = _batch_tensor((len(items), h), torch.bool)
-        t, m = target.numpy(), mask.numpy()
-        for b, (i, item) in enumerate(zip(indices, items, strict=True)):
-            self.reader.read_into(self._row(i, item), t[b], m[b])
+        target, mask = self.reader.read_batch([self._row(i, item) for i, item in zip(indices, items, strict=True)])
+        for b, item in enumerate(items):
             item[TARGET], item[TARGET_MASK] = target[b], mask[b]  # views: any collate_fn still works
         return _Samples(items, {TARGET: target, TARGET_MASK: mask})
 

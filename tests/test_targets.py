@@ -121,3 +121,15 @@ def test_batched_targets_equal_per_sample_reads_with_any_collate(siglip_store, d
             assert torch.equal(batch[TARGET][b], want) and torch.equal(batch[TARGET_MASK][b], want_mask)
         assert batch["index"].tolist() == indices
     assert not batches[0][TARGET_MASK].all() and batches[0][TARGET].abs().sum() > 0
+
+
+def test_read_batch_equals_per_sample_reads_for_computed_targets(siglip_store):
+    # stride 2 computes float32 differences; the batch must hold the same values and masks as single reads
+    reader = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=3, stride=2))
+    indices = [0, 4, 18, 22]  # 4 and 22 run past their episodes' ends
+    target, mask = reader.read_batch(indices)
+    assert target.shape == (4, 3, 16, 32) and target.dtype == torch.float32
+    for b, i in enumerate(indices):
+        want, want_mask = reader(i)
+        assert torch.equal(target[b], want) and torch.equal(mask[b], want_mask)
+    assert mask[0].all() and not mask[1].all() and mask[1, 0]

@@ -18,6 +18,7 @@ VLM (`--size real`, 256 px frames resized to 512), random weights in both cases 
 from __future__ import annotations
 
 import argparse
+import gc
 import itertools
 import os
 import statistics
@@ -46,6 +47,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--steps", type=int, default=10, help="timed steps per variant and round")
     p.add_argument("--rounds", type=int, default=9)
+    p.add_argument(
+        "--warmup",
+        type=int,
+        help="untimed steps of a variant before its timed ones in each round (default: 2 x workers + 1 for the tiny "
+        "policy, whose steps would otherwise take the batches its loader prefetched while the others ran; 1 for the "
+        "real one, whose workers make a batch in a small fraction of a step and are always ahead)",
+    )
+    p.add_argument("--loader-rounds", type=int, default=9, help="interleaved rounds of the loader-only figures")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--horizon", type=int, default=5)
     p.add_argument("--work", type=Path, help="scratch directory (default: a temporary one)")
@@ -109,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     real = args.size == "real"
     # untimed steps of a variant per round: the batches its loader prefetched while the other variants ran
     # (free data; DataLoader's prefetch_factor is 2 per worker), and one more
-    warm = 2 * args.workers + 1
+    warm = args.warmup if args.warmup is not None else (1 if real else 2 * args.workers + 1)
     total_steps = args.rounds * (args.steps + warm) + 4  # per variant; one epoch holds them all
     args.target_shape = args.target_shape or ("base" if real else "tiny")
     if args.threads is None and not real and args.device == "cpu":  # the tiny policy: leave the workers their cores
@@ -182,9 +191,23 @@ def run(args: argparse.Namespace) -> int:
         step = {k: statistics.median(v) for k, v in times.items()}
         ratio = {k: statistics.median(a / b for a, b in zip(times[k], times["plain"], strict=True)) for k in times}
 
-        # loaders alone: lerobot samples vs samples + targets, and targets alone vs the disk
+        # loaders alone: lerobot samples vs samples + targets, and targets alone vs the disk; the models, their
+        # optimizers and the step loaders' workers go first (at real size they fill much of the memory)
+        loaders = {
+            name: (variants[name][0].loader.dataset, variants[name][0].loader.collate_fn) for name in ("plain", "phr")
+        }
+        del variants, iters, plain, phr, online, online_step
+        siglip = None  # the online variant's encoder
+        gc.collect()
         reader = TargetReader(tmp / "store.zarr", TargetSpec(cameras=(CAM,), horizon=args.horizon))
+        loaders["targets"] = (_TargetsOnly(reader, src.total_frames - args.horizon), _as_is)
         n_batches = 12
+        files = [f for f in (tmp / "store.zarr" / CAM / "delta_patch").rglob("*") if f.is_file()]
+
+        def sequential_bps() -> float:  # the store's files read start to end, page cache warm
+            t = time.perf_counter()
+            n = sum(len(f.read_bytes()) for f in files)
+            return n / (time.perf_counter() - t)
 
         def loader_rate(dataset, collate_fn=None) -> float:
             loader = torch.utils.data.DataLoader(
@@ -197,14 +220,20 @@ def run(args: argparse.Namespace) -> int:
                 next(it)
             return n_batches * args.batch_size / (time.perf_counter() - t)
 
-        # the loaders as the trainer builds them (its collate_fn), interleaved rounds, medians
-        rates = {"plain": [], "phr": [], "targets": []}
-        for _ in range(args.rounds):
-            rates["plain"].append(loader_rate(plain.loader.dataset, plain.loader.collate_fn))
-            rates["phr"].append(loader_rate(phr.loader.dataset, phr.loader.collate_fn))
-            rates["targets"].append(loader_rate(_TargetsOnly(reader, src.total_frames - args.horizon)))
-        targets_rate = statistics.median(rates["targets"])
-        loader_cost = statistics.median(a / b for a, b in zip(rates["plain"], rates["phr"], strict=True))  # per round
+        # the loaders as the trainer builds them (its collate_fn; the targets alone read as PHRDataset reads a batch's),
+        # interleaved rounds with the sequential read, ratios per round, medians
+        sequential_bps()  # the page cache warm
+        rates = {"plain": [], "phr": [], "targets": [], "sequential": []}
+        for _ in range(args.loader_rounds):
+            for name, (dataset, collate_fn) in loaders.items():
+                rates[name].append(loader_rate(dataset, collate_fn))
+            rates["sequential"].append(sequential_bps())
+        loader_cost = statistics.median(a / b for a, b in zip(rates["plain"], rates["phr"], strict=True))
+        bps = reader.bytes_per_sample()
+        read_efficiency = statistics.median(
+            a * bps / b for a, b in zip(rates["targets"], rates["sequential"], strict=True)
+        )
+        target_bps, seq_bps = statistics.median(rates["targets"]) * bps, statistics.median(rates["sequential"])
         # the read path itself, one process: zarr-python's Array slicing vs phrvla.shards.RowReader
         import zarr
 
@@ -223,13 +252,6 @@ def run(args: argparse.Namespace) -> int:
             for a in starts:
                 read(int(a))
             path_rate[name] = len(starts) / (time.perf_counter() - t)
-        files = [f for f in (tmp / "store.zarr" / CAM / "delta_patch").rglob("*") if f.is_file()]
-        for f in files:
-            f.read_bytes()
-        t = time.perf_counter()
-        disk = sum(len(f.read_bytes()) for f in files)
-        seq_bps = disk / (time.perf_counter() - t)
-        target_bps = targets_rate * reader.bytes_per_sample()
 
     result = {
         "bench": "train",
@@ -247,7 +269,7 @@ def run(args: argparse.Namespace) -> int:
         "aux_overhead": round(ratio["phr"], 3),
         "online_overhead": round(ratio["online"], 3),
         "loader_cost": round(loader_cost, 3),
-        "target_read_efficiency": round(target_bps / seq_bps, 3),
+        "target_read_efficiency": round(read_efficiency, 3),
         "target_MBps": round(target_bps / 1e6, 1),
         "windows_per_s": {k: round(v, 1) for k, v in path_rate.items()},
         "direct_vs_zarr": round(path_rate["direct"] / path_rate["zarr"], 2),
@@ -267,6 +289,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 class _TargetsOnly(torch.utils.data.Dataset):
+    """The targets of frames 0 .. n-1 alone, a batch read at once as `PHRDataset` reads it."""
+
     def __init__(self, reader, n: int):
         self.reader, self.n = reader, n
 
@@ -275,3 +299,11 @@ class _TargetsOnly(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int):
         return self.reader(i)
+
+    def __getitems__(self, indices: list[int]):
+        return self.reader.read_batch(indices)
+
+
+def _as_is(batch):
+    """The collate_fn of a dataset whose `__getitems__` returns the batch itself."""
+    return batch
