@@ -34,6 +34,7 @@ from phrvla.store import TargetStore
 from phrvla.targets import PHRDataset, TargetReader, TargetSpec, collate
 
 log = logging.getLogger(__name__)
+MIXED_PRECISION = ("bf16", "no")  # accelerate's names; fp16 would need a loss scaler
 PHR_STATE_DIR = "phrvla_policy"  # inside training_state/: the full policy, head included, for --resume
 
 
@@ -58,6 +59,7 @@ class TrainConfig:
     batch_size: int = 8
     num_workers: int = 2
     device: str = "cpu"
+    mixed_precision: str | None = None  # "bf16" or "no"; None: bf16 autocast on CUDA, none on CPU
     seed: int = 0
     save_every: int = 0  # checkpoint every N steps (0: only at the end)
     log_every: int = 1
@@ -75,6 +77,13 @@ class TrainConfig:
             raise PhrvlaError(f"--lambda must be >= 0, got {self.lambda_align}")
         if (self.vlm_path is None) == (self.policy_path is None):
             raise PhrvlaError("pass exactly one of --policy-path (a pretrained SmolVLA) and --vlm-path (a SmolVLM)")
+        if self.mixed_precision not in (None, *MIXED_PRECISION):
+            raise PhrvlaError(f"--mixed-precision must be {' or '.join(MIXED_PRECISION)}, got '{self.mixed_precision}'")
+
+    @property
+    def precision(self) -> str:
+        """The autocast the steps run under: the one asked for, else bf16 on CUDA and none on CPU."""
+        return self.mixed_precision or ("bf16" if self.device.startswith("cuda") else "no")
 
 
 @dataclass
@@ -220,14 +229,21 @@ def last_checkpoint(output_dir: Path) -> Path | None:
     return link.resolve() if link.exists() else None
 
 
-def make_accelerator(device: str):
-    """lerobot's trainer settings: scheduler stepped by us, unused parameters allowed, bf16 on GPU."""
+def make_accelerator(device: str, mixed_precision: str = "no"):
+    """lerobot's trainer settings: scheduler stepped by us, unused parameters allowed, bf16 autocast on GPU."""
     from accelerate import Accelerator
+    from accelerate.state import AcceleratorState
     from accelerate.utils import DistributedDataParallelKwargs
 
+    state = AcceleratorState._shared_state  # accelerate keeps one state per process, fixed by its first Accelerator
+    if state and state.get("_mixed_precision", mixed_precision) != mixed_precision:
+        raise PhrvlaError(
+            f"--mixed-precision {mixed_precision}: this process already trained with {state['_mixed_precision']} "
+            "(accelerate fixes it per process); run this training in its own process"
+        )
     return Accelerator(
         cpu=device == "cpu",
-        mixed_precision="bf16" if device.startswith("cuda") else "no",
+        mixed_precision=mixed_precision,
         step_scheduler_with_optimizer=False,
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
     )
@@ -254,7 +270,7 @@ def prepare(cfg: TrainConfig) -> Run:
 
     from phrvla.dataset import LeRobotSource
 
-    accelerator = make_accelerator(cfg.device)
+    accelerator = make_accelerator(cfg.device, cfg.precision)
     if not accelerator.is_main_process:  # one process reports
         logging.getLogger("phrvla").setLevel(logging.WARNING)
     store = TargetStore.open(cfg.targets)
@@ -330,8 +346,8 @@ def prepare(cfg: TrainConfig) -> Run:
         else "lambda = 0: plain SmolVLA training, no future head, no targets read"
     )
     log.info(
-        "%s; global batch %d = %d x %d processes",
-        what, cfg.batch_size * accelerator.num_processes, cfg.batch_size, accelerator.num_processes,
+        "%s; global batch %d = %d x %d processes; mixed precision: %s",
+        what, cfg.batch_size * accelerator.num_processes, cfg.batch_size, accelerator.num_processes, cfg.precision,
     )  # fmt: skip
     target_mean = torch.zeros(reader.shape[1:])
     if heldout is not None and with_head:

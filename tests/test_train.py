@@ -130,6 +130,8 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "'chunk_sise' is not a SmolVLA/PHR config field" in err
     rc, err = _cli(capsys, *base, "--policy-set", "chunk_size")
     assert rc == 2 and "--policy-set expects FIELD=VALUE" in err
+    rc, err = _cli(capsys, *base, "--mixed-precision", "fp8")
+    assert rc == 2 and "--mixed-precision must be bf16 or no, got 'fp8'" in err
 
 
 def test_policy_set_values_are_json_or_strings():
@@ -384,3 +386,31 @@ def test_threads_option_sets_torch_threads_for_training_and_restores_them(tmp_pa
     assert torch.get_num_threads() == before
     with pytest.raises(PhrvlaError, match="--threads must be positive"):
         train_cli.main([*argv, "--threads", "0"])
+
+
+def test_bf16_autocast_trains_near_the_float32_losses(tmp_path, siglip_store, vlm_dir):
+    # the GPU's default (bf16 autocast) asked for on CPU: it must engage (other rounding than float32) and
+    # stay close to float32; its own process, as accelerate fixes the precision per process
+    fp32 = train(_cfg(siglip_store, tmp_path / "fp32", vlm_dir, steps=2, horizon=3))
+    argv = [
+        "--targets", str(siglip_store), "--vlm-path", str(vlm_dir), "--steps", "2", "--horizon", "3",
+        "--batch-size", "4", "--num-workers", "0", "--no-progress", *_policy_set(TINY_POLICY),
+        "--mixed-precision", "bf16", "--output-dir", str(tmp_path / "bf16"),
+    ]  # fmt: skip
+    run = subprocess.run([sys.executable, "-m", "phrvla.cli.train", *argv], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "mixed precision: bf16" in run.stderr
+    bf16 = [json.loads(x) for x in (tmp_path / "bf16" / "metrics.jsonl").read_text().splitlines()]
+    a, b = fp32[0]["loss_vla"], bf16[0]["loss_vla"]  # step 1: the same weights and batch, only the arithmetic differs
+    assert b != a and b == pytest.approx(a, rel=0.01)
+    # the untrained head predicts zeros (its step-1 alignment loss is the same in any precision); step 2's is not
+    assert bf16[1]["loss_align"] == pytest.approx(fp32[1]["loss_align"], rel=0.01)
+    assert all(torch.isfinite(torch.tensor(m["loss"])) for m in bf16) and bf16[1]["loss"] != bf16[0]["loss"]
+
+
+def test_another_precision_in_the_same_process_is_refused_in_one_line():
+    from phrvla.train import make_accelerator
+
+    make_accelerator("cpu", "no")  # what every in-process run of the tests uses
+    with pytest.raises(PhrvlaError, match="already trained with no .* run this training in its own process"):
+        make_accelerator("cpu", "bf16")

@@ -274,6 +274,13 @@ def run(args: argparse.Namespace) -> int:
         "windows_per_s": {k: round(v, 1) for k, v in path_rate.items()},
         "direct_vs_zarr": round(path_rate["direct"] / path_rate["zarr"], 2),
         "sequential_MBps": round(seq_bps / 1e6, 1),
+        "per_round": {  # the ratios the medians are taken over
+            "aux_overhead": [round(a / b, 3) for a, b in zip(times["phr"], times["plain"], strict=True)],
+            "loader_cost": [round(a / b, 3) for a, b in zip(rates["plain"], rates["phr"], strict=True)],
+            "target_read_efficiency": [
+                round(a * bps / b, 3) for a, b in zip(rates["targets"], rates["sequential"], strict=True)
+            ],
+        },
     }
     print(
         f"train step (mean of {args.steps} steps, median of {args.rounds} rounds): plain {step['plain']:.3f} s, "

@@ -36,6 +36,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--num-workers", type=int, default=2)
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--mixed-precision",
+        help="bf16 (autocast) or no (default: bf16 on cuda, no on cpu; 'no' for GPUs without bf16)",
+    )
     p.add_argument("--output-dir", type=Path, default=Path("outputs/train"))
     p.add_argument("--save-every", type=int, default=0, help="checkpoint every N steps (default: at the end)")
     p.add_argument("--resume", action="store_true", help="continue from OUTPUT_DIR/checkpoints/last")
@@ -112,6 +116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         batch_size=args.batch_size,
         num_workers=args.num_workers,
         device=args.device,
+        mixed_precision=args.mixed_precision,
         seed=args.seed,
         save_every=args.save_every,
         resume=args.resume,
