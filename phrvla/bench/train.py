@@ -55,6 +55,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "real one, whose workers make a batch in a small fraction of a step and are always ahead)",
     )
     p.add_argument("--loader-rounds", type=int, default=9, help="interleaved rounds of the loader-only figures")
+    p.add_argument(
+        "--no-online",
+        action="store_true",
+        help="leave out the online-encoder variant (its step is the longest: more rounds of the other two fit)",
+    )
+    p.add_argument(
+        "--loader-batches", type=int, default=48, help="timed batches per loader and round (after one untimed)"
+    )
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--horizon", type=int, default=5)
     p.add_argument("--work", type=Path, help="scratch directory (default: a temporary one)")
@@ -152,30 +160,33 @@ def run(args: argparse.Namespace) -> int:
         plain, phr = make(0.0), make(0.02)
         head_width = phr.policy.config.head_width
         # lambda = 0 trains on lerobot's samples alone (no targets read), the same batches as PHR
-        siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **arch)), args.device)
-        offsets = [k / src.fps for k in range(args.horizon + 1)]
-        online_ds = LeRobotDataset(
-            "bench/train",
-            root=tmp / "data",
-            delta_timestamps={**plain.loader.dataset.delta_timestamps, CAM: offsets},
-        )
-        online = make(0.02)
-        online.loader = torch.utils.data.DataLoader(
-            online_ds, batch_size=args.batch_size, num_workers=args.workers, shuffle=True, drop_last=True
-        )
-        preprocess = siglip.preprocessor()
+        variants = {"plain": (plain, train_step), "phr": (phr, train_step)}
+        online = online_step = siglip = None
+        if not args.no_online:
+            siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **arch)), args.device)
+            offsets = [k / src.fps for k in range(args.horizon + 1)]
+            online_ds = LeRobotDataset(
+                "bench/train",
+                root=tmp / "data",
+                delta_timestamps={**plain.loader.dataset.delta_timestamps, CAM: offsets},
+            )
+            online = make(0.02)
+            online.loader = torch.utils.data.DataLoader(
+                online_ds, batch_size=args.batch_size, num_workers=args.workers, shuffle=True, drop_last=True
+            )
+            preprocess = siglip.preprocessor()
 
-        def online_step(run, batch, step):  # encode the H+1 future frames now, then train on their dynamics
-            frames = batch[CAM]  # (B, H+1, 3, h, w) float in [0, 1]
-            b = frames.shape[0]
-            flat = (frames.flatten(0, 1) * 255).round().to(torch.uint8)
-            s = siglip.encode(preprocess(flat)).reshape(b, args.horizon + 1, -1, siglip.info.dim)  # (B, H+1, P, D)
-            batch[CAM] = frames[:, 0]
-            batch[TARGET] = s[:, 1:] - s[:, :-1]
-            batch[TARGET_MASK] = ~batch[f"{CAM}_is_pad"][:, 1:]
-            return train_step(run, batch, step)
+            def online_step(run, batch, step):  # encode the H+1 future frames now, then train on their dynamics
+                frames = batch[CAM]  # (B, H+1, 3, h, w) float in [0, 1]
+                b = frames.shape[0]
+                flat = (frames.flatten(0, 1) * 255).round().to(torch.uint8)
+                s = siglip.encode(preprocess(flat)).reshape(b, args.horizon + 1, -1, siglip.info.dim)  # (B, H+1, P, D)
+                batch[CAM] = frames[:, 0]
+                batch[TARGET] = s[:, 1:] - s[:, :-1]
+                batch[TARGET_MASK] = ~batch[f"{CAM}_is_pad"][:, 1:]
+                return train_step(run, batch, step)
 
-        variants = {"plain": (plain, train_step), "phr": (phr, train_step), "online": (online, online_step)}
+            variants["online"] = (online, online_step)
         iters = {name: iter(r.loader) for name, (r, _) in variants.items()}
         counters = {name: itertools.count(1) for name in variants}
         times = {name: [] for name in variants}
@@ -201,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
         gc.collect()
         reader = TargetReader(tmp / "store.zarr", TargetSpec(cameras=(CAM,), horizon=args.horizon))
         loaders["targets"] = (_TargetsOnly(reader, src.total_frames - args.horizon), _as_is)
-        n_batches = 12
+        n_batches = args.loader_batches
         files = [f for f in (tmp / "store.zarr" / CAM / "delta_patch").rglob("*") if f.is_file()]
 
         def sequential_bps() -> float:  # the store's files read start to end, page cache warm
@@ -210,8 +221,12 @@ def run(args: argparse.Namespace) -> int:
             return n / (time.perf_counter() - t)
 
         def loader_rate(dataset, collate_fn=None) -> float:
+            # random samples with replacement: as many batches as asked for, whatever the dataset's size
+            sampler = torch.utils.data.RandomSampler(
+                dataset, replacement=True, num_samples=(n_batches + 1) * args.batch_size
+            )
             loader = torch.utils.data.DataLoader(
-                dataset, batch_size=args.batch_size, num_workers=args.workers, shuffle=True, collate_fn=collate_fn
+                dataset, batch_size=args.batch_size, num_workers=args.workers, sampler=sampler, collate_fn=collate_fn
             )
             it = iter(loader)
             next(it)
@@ -267,7 +282,7 @@ def run(args: argparse.Namespace) -> int:
         "torch_threads": torch.get_num_threads(),
         "step_s": {k: round(v, 4) for k, v in step.items()},
         "aux_overhead": round(ratio["phr"], 3),
-        "online_overhead": round(ratio["online"], 3),
+        "online_overhead": round(ratio["online"], 3) if "online" in ratio else None,
         "loader_cost": round(loader_cost, 3),
         "target_read_efficiency": round(read_efficiency, 3),
         "target_MBps": round(target_bps / 1e6, 1),
@@ -282,9 +297,10 @@ def run(args: argparse.Namespace) -> int:
             ],
         },
     }
+    online = f", online encoder {step['online']:.3f} s" if "online" in step else ""
     print(
         f"train step (mean of {args.steps} steps, median of {args.rounds} rounds): plain {step['plain']:.3f} s, "
-        f"PHR {step['phr']:.3f} s, online encoder {step['online']:.3f} s\n"
+        f"PHR {step['phr']:.3f} s{online}\n"
         f"  aux_overhead {result['aux_overhead']}  online_overhead {result['online_overhead']}  "
         f"loader_cost {result['loader_cost']}  target_read_efficiency {result['target_read_efficiency']} "
         f"({result['target_MBps']} of {result['sequential_MBps']} MB/s)\n"
