@@ -80,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         encoder = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **SIZES[args.size])), args.device)
         src = LeRobotSource("bench/precompute", tmp / "data")
 
-        pieces = [(ep, s, min(s + 64, ep.length)) for ep in src.episodes for s in range(0, ep.length, 64)]
+        n = PrecomputeConfig.piece_frames  # the pipeline's own decode calls: its default pieces
+        pieces = [(ep, s, min(s + n, ep.length)) for ep in src.episodes for s in range(0, ep.length, n)]
         cam = "observation.images.cam"
 
         def decode_all() -> list[torch.Tensor]:  # the pipeline's own decode call, one thread
