@@ -100,7 +100,7 @@ class TargetReader:
         """Targets of several frames, read straight into one batch tensor (shared memory in a DataLoader worker,
         so the batch crosses to the main process without another copy): ((B, H, N, D), (B, H) bool)."""
         h, n, d = self.shape
-        target = _batch_tensor((len(indices), h, n, d), torch.float16 if self.dtype == np.float16 else torch.float32)
+        target = _batch_tensor((len(indices), h, n, d), torch.from_numpy(np.empty(0, self.dtype)).dtype)
         mask = _batch_tensor((len(indices), h), torch.bool)
         t, m = target.numpy(), mask.numpy()
         for b, index in enumerate(indices):

@@ -229,8 +229,10 @@ def last_checkpoint(output_dir: Path) -> Path | None:
     return link.resolve() if link.exists() else None
 
 
-def make_accelerator(device: str, mixed_precision: str = "no"):
-    """lerobot's trainer settings: scheduler stepped by us, unused parameters allowed, bf16 autocast on GPU."""
+def make_accelerator(device: str, mixed_precision: str):
+    """lerobot's trainer settings: scheduler stepped by us, unused parameters allowed; `mixed_precision` is
+    accelerate's ("bf16" or "no", `TrainConfig.precision`; an `accelerate launch --mixed_precision` flag does not
+    override it)."""
     from accelerate import Accelerator
     from accelerate.state import AcceleratorState
     from accelerate.utils import DistributedDataParallelKwargs
@@ -238,15 +240,23 @@ def make_accelerator(device: str, mixed_precision: str = "no"):
     state = AcceleratorState._shared_state  # accelerate keeps one state per process, fixed by its first Accelerator
     if state and state.get("_mixed_precision", mixed_precision) != mixed_precision:
         raise PhrvlaError(
-            f"--mixed-precision {mixed_precision}: this process already trained with {state['_mixed_precision']} "
-            "(accelerate fixes it per process); run this training in its own process"
+            f"mixed precision '{mixed_precision}' asked for, but an earlier training in this process set accelerate to "
+            f"'{state['_mixed_precision']}', which accelerate fixes per process; run this training in its own process"
         )
-    return Accelerator(
-        cpu=device == "cpu",
-        mixed_precision=mixed_precision,
-        step_scheduler_with_optimizer=False,
-        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
-    )
+    try:
+        return Accelerator(
+            cpu=device == "cpu",
+            mixed_precision=mixed_precision,
+            step_scheduler_with_optimizer=False,
+            kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
+        )
+    except ValueError as e:  # e.g. "bf16 mixed precision requires ... a supported device"
+        if mixed_precision not in str(e):
+            raise
+        raise PhrvlaError(
+            f"mixed precision '{mixed_precision}' is not available here ({str(e).splitlines()[0]}); "
+            "pass --mixed-precision no"
+        ) from e
 
 
 def _resume_policy(path: Path) -> PHRVLAPolicy:
@@ -347,7 +357,8 @@ def prepare(cfg: TrainConfig) -> Run:
     )
     log.info(
         "%s; global batch %d = %d x %d processes; mixed precision: %s",
-        what, cfg.batch_size * accelerator.num_processes, cfg.batch_size, accelerator.num_processes, cfg.precision,
+        what, cfg.batch_size * accelerator.num_processes, cfg.batch_size, accelerator.num_processes,
+        accelerator.mixed_precision,
     )  # fmt: skip
     target_mean = torch.zeros(reader.shape[1:])
     if heldout is not None and with_head:

@@ -402,7 +402,7 @@ def test_bf16_autocast_trains_near_the_float32_losses(tmp_path, siglip_store, vl
     assert "mixed precision: bf16" in run.stderr
     bf16 = [json.loads(x) for x in (tmp_path / "bf16" / "metrics.jsonl").read_text().splitlines()]
     a, b = fp32[0]["loss_vla"], bf16[0]["loss_vla"]  # step 1: the same weights and batch, only the arithmetic differs
-    assert b != a and b == pytest.approx(a, rel=0.01)
+    assert abs(b - a) > 1e-6 * a and b == pytest.approx(a, rel=0.01)  # float32's reorderings differ by ~1e-7
     # the untrained head predicts zeros (its step-1 alignment loss is the same in any precision); step 2's is not
     assert bf16[1]["loss_align"] == pytest.approx(fp32[1]["loss_align"], rel=0.01)
     assert all(torch.isfinite(torch.tensor(m["loss"])) for m in bf16) and bf16[1]["loss"] != bf16[0]["loss"]
@@ -412,5 +412,19 @@ def test_another_precision_in_the_same_process_is_refused_in_one_line():
     from phrvla.train import make_accelerator
 
     make_accelerator("cpu", "no")  # what every in-process run of the tests uses
-    with pytest.raises(PhrvlaError, match="already trained with no .* run this training in its own process"):
+    with pytest.raises(PhrvlaError, match="'bf16' asked for, but an earlier training in this process set accelerate"):
         make_accelerator("cpu", "bf16")
+
+
+def test_a_precision_the_device_lacks_is_refused_in_one_line(monkeypatch):
+    import accelerate
+
+    from phrvla.train import make_accelerator
+
+    def no_bf16(**kwargs):  # what accelerate says on a GPU without bf16
+        raise ValueError("bf16 mixed precision requires PyTorch >= 1.10 and a supported device.")
+
+    monkeypatch.setattr(accelerate, "Accelerator", no_bf16)
+    monkeypatch.setattr(accelerate.state.AcceleratorState, "_shared_state", {})  # as in a fresh process
+    with pytest.raises(PhrvlaError, match="'bf16' is not available here .*; pass --mixed-precision no"):
+        make_accelerator("cuda", "bf16")

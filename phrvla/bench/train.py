@@ -9,6 +9,10 @@
                             sequential read of the store's files with a warm page cache
     direct_vs_zarr          random H-row window reads in one process: phrvla.shards / zarr-python
 
+The ratios are medians of per-round ratios (`per_round` in the JSON line lists them), so they need not equal
+the ratio of the median step times or rates printed beside them. `--no-online` leaves out the online variant
+(`online_overhead` null), for long runs of the other figures.
+
 The store has SigLIP-base-shaped latents (196 x 768, float16; `--target-shape tiny`: the demo's tiny
 SigLIP, 16 x 64) filled with synthetic values (no encoder needed for timing); the policy is the tiny
 debug SmolVLA (`--size tiny`, 96 px frames) or SmolVLA's real architecture around a SmolVLM2-500M-shaped
@@ -30,7 +34,7 @@ import numpy as np
 import torch
 
 from phrvla import tiny
-from phrvla.bench.common import emit, machine, timed
+from phrvla.bench.common import emit, machine, positive_int, timed
 from phrvla.bench.precompute import SIZES
 
 CAM = "observation.images.wrist"
@@ -54,14 +58,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "policy, whose steps would otherwise take the batches its loader prefetched while the others ran; 1 for the "
         "real one, whose workers make a batch in a small fraction of a step and are always ahead)",
     )
-    p.add_argument("--loader-rounds", type=int, default=9, help="interleaved rounds of the loader-only figures")
+    p.add_argument(
+        "--loader-rounds", type=positive_int, default=9, help="interleaved rounds of the loader-only figures"
+    )
     p.add_argument(
         "--no-online",
         action="store_true",
         help="leave out the online-encoder variant (its step is the longest: more rounds of the other two fit)",
     )
     p.add_argument(
-        "--loader-batches", type=int, default=48, help="timed batches per loader and round (after one untimed)"
+        "--loader-batches", type=positive_int, default=48, help="timed batches per loader and round (after one untimed)"
     )
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--horizon", type=int, default=5)
@@ -197,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
                 r, fn = variants[name]
                 _timed_steps(r, iters[name], warm, fn, counters[name])
                 times[name].append(statistics.mean(_timed_steps(r, iters[name], args.steps, fn, counters[name])))
+                del r, fn  # no run outlives the loop (they are freed below)
         # per round: the mean step (waits for data included); figures: medians over rounds, ratios taken per
         # round first (the rounds are interleaved, so a slow spell of the machine cancels out)
         step = {k: statistics.median(v) for k, v in times.items()}
@@ -208,7 +215,7 @@ def run(args: argparse.Namespace) -> int:
             name: (variants[name][0].loader.dataset, variants[name][0].loader.collate_fn) for name in ("plain", "phr")
         }
         del variants, iters, plain, phr, online, online_step
-        siglip = None  # the online variant's encoder
+        siglip = preprocess = online_ds = None  # the online variant's encoder and samples
         gc.collect()
         reader = TargetReader(tmp / "store.zarr", TargetSpec(cameras=(CAM,), horizon=args.horizon))
         loaders["targets"] = (_TargetsOnly(reader, src.total_frames - args.horizon), _as_is)
@@ -298,10 +305,11 @@ def run(args: argparse.Namespace) -> int:
         },
     }
     online = f", online encoder {step['online']:.3f} s" if "online" in step else ""
+    online_ratio = f"online_overhead {result['online_overhead']}  " if "online" in step else ""
     print(
         f"train step (mean of {args.steps} steps, median of {args.rounds} rounds): plain {step['plain']:.3f} s, "
         f"PHR {step['phr']:.3f} s{online}\n"
-        f"  aux_overhead {result['aux_overhead']}  online_overhead {result['online_overhead']}  "
+        f"  aux_overhead {result['aux_overhead']}  {online_ratio}"
         f"loader_cost {result['loader_cost']}  target_read_efficiency {result['target_read_efficiency']} "
         f"({result['target_MBps']} of {result['sequential_MBps']} MB/s)\n"
         f"  one-process window reads: zarr {path_rate['zarr']:.0f}/s, phrvla.shards {path_rate['direct']:.0f}/s "
