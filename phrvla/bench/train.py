@@ -207,13 +207,11 @@ def run(args: argparse.Namespace) -> int:
         # per round: the mean step (waits for data included); figures: medians over rounds, ratios taken per
         # round first (the rounds are interleaved, so a slow spell of the machine cancels out)
         step = {k: statistics.median(v) for k, v in times.items()}
-        ratio = {k: statistics.median(a / b for a, b in zip(times[k], times["plain"], strict=True)) for k in times}
+        per_round = {k: [a / b for a, b in zip(times[k], times["plain"], strict=True)] for k in times if k != "plain"}
 
         # loaders alone: lerobot samples vs samples + targets, and targets alone vs the disk; the models, their
         # optimizers and the step loaders' workers go first (at real size they fill much of the memory)
-        loaders = {
-            name: (variants[name][0].loader.dataset, variants[name][0].loader.collate_fn) for name in ("plain", "phr")
-        }
+        loaders = {name: (r.loader.dataset, r.loader.collate_fn) for name, r in (("plain", plain), ("phr", phr))}
         del variants, iters, plain, phr, online, online_step
         siglip = preprocess = online_ds = None  # the online variant's encoder and samples
         gc.collect()
@@ -250,11 +248,10 @@ def run(args: argparse.Namespace) -> int:
             for name, (dataset, collate_fn) in loaders.items():
                 rates[name].append(loader_rate(dataset, collate_fn))
             rates["sequential"].append(sequential_bps())
-        loader_cost = statistics.median(a / b for a, b in zip(rates["plain"], rates["phr"], strict=True))
         bps = reader.bytes_per_sample()
-        read_efficiency = statistics.median(
-            a * bps / b for a, b in zip(rates["targets"], rates["sequential"], strict=True)
-        )
+        per_round["loader"] = [a / b for a, b in zip(rates["plain"], rates["phr"], strict=True)]
+        per_round["read"] = [a * bps / b for a, b in zip(rates["targets"], rates["sequential"], strict=True)]
+        ratio = {k: statistics.median(v) for k, v in per_round.items()}
         target_bps, seq_bps = statistics.median(rates["targets"]) * bps, statistics.median(rates["sequential"])
         # the read path itself, one process: zarr-python's Array slicing vs phrvla.shards.RowReader
         import zarr
@@ -290,18 +287,15 @@ def run(args: argparse.Namespace) -> int:
         "step_s": {k: round(v, 4) for k, v in step.items()},
         "aux_overhead": round(ratio["phr"], 3),
         "online_overhead": round(ratio["online"], 3) if "online" in ratio else None,
-        "loader_cost": round(loader_cost, 3),
-        "target_read_efficiency": round(read_efficiency, 3),
+        "loader_cost": round(ratio["loader"], 3),
+        "target_read_efficiency": round(ratio["read"], 3),
         "target_MBps": round(target_bps / 1e6, 1),
         "windows_per_s": {k: round(v, 1) for k, v in path_rate.items()},
         "direct_vs_zarr": round(path_rate["direct"] / path_rate["zarr"], 2),
         "sequential_MBps": round(seq_bps / 1e6, 1),
         "per_round": {  # the ratios the medians are taken over
-            "aux_overhead": [round(a / b, 3) for a, b in zip(times["phr"], times["plain"], strict=True)],
-            "loader_cost": [round(a / b, 3) for a, b in zip(rates["plain"], rates["phr"], strict=True)],
-            "target_read_efficiency": [
-                round(a * bps / b, 3) for a, b in zip(rates["targets"], rates["sequential"], strict=True)
-            ],
+            name: [round(x, 3) for x in per_round[k]]
+            for name, k in (("aux_overhead", "phr"), ("loader_cost", "loader"), ("target_read_efficiency", "read"))
         },
     }
     online = f", online encoder {step['online']:.3f} s" if "online" in step else ""
