@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from phrvla.buffers import BUFFER, BufferPool, batch_tensor
 from phrvla.errors import PhrvlaError
 from phrvla.policy.configuration_phrvla import GRANULARITIES, TARGET_TYPES
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
@@ -96,16 +97,17 @@ class TargetReader:
         self.read_into(index, target, mask)
         return torch.from_numpy(target), torch.from_numpy(mask)
 
-    def read_batch(self, indices: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    def read_batch(self, indices: list[int], buffers: BufferPool | None = None) -> dict[str, torch.Tensor]:
         """Targets of several frames, read straight into one batch tensor (shared memory in a DataLoader worker,
-        so the batch crosses to the main process without another copy): ((B, H, N, D), (B, H) bool)."""
-        h, n, d = self.shape
-        target = _batch_tensor((len(indices), h, n, d), torch.from_numpy(np.empty(0, self.dtype)).dtype)
-        mask = _batch_tensor((len(indices), h), torch.bool)
+        so the batch crosses to the main process without another copy; a buffer the trainer released when
+        `buffers` is given): {TARGET: (B, H, N, D), TARGET_MASK: (B, H) bool}, plus the pool's `BUFFER` tag."""
+        (h, n, d), b = self.shape, len(indices)
+        specs = [((b, h, n, d), torch.from_numpy(np.empty(0, self.dtype)).dtype), ((b, h), torch.bool)]
+        tag, (target, mask) = buffers.take(specs) if buffers is not None else (None, [batch_tensor(*s) for s in specs])
         t, m = target.numpy(), mask.numpy()
-        for b, index in enumerate(indices):
-            self.read_into(index, t[b], m[b])
-        return target, mask
+        for k, index in enumerate(indices):
+            self.read_into(index, t[k], m[k])
+        return {TARGET: target, TARGET_MASK: mask} | ({BUFFER: tag} if tag is not None else {})
 
     def read_into(self, index: int, target: np.ndarray, mask: np.ndarray) -> None:
         """Fills `target` (H, N, D) and `mask` (H,) with the targets of global frame `index`; 0 where invalid."""
@@ -144,10 +146,18 @@ class PHRDataset(torch.utils.data.Dataset):
         reader: the target reader.
         shuffle_seed: when given, sample i gets the targets of another sample (a fixed random
             permutation): the `--shuffle-targets` control, which must not beat a trivial predictor.
+        buffers: DataLoader workers write the batches' targets into these recycled buffers; the
+            consumer must then release each batch (`BufferPool.release(batch[BUFFER])`) for reuse.
     """
 
-    def __init__(self, lerobot_dataset, reader: TargetReader, shuffle_seed: int | None = None):
-        self.dataset, self.reader = lerobot_dataset, reader
+    def __init__(
+        self,
+        lerobot_dataset,
+        reader: TargetReader,
+        shuffle_seed: int | None = None,
+        buffers: BufferPool | None = None,
+    ):
+        self.dataset, self.reader, self.buffers = lerobot_dataset, reader, buffers
         self.target_rows = None  # (len,) global row whose targets sample i gets, when shuffled
         if shuffle_seed is not None:
             rows = torch.as_tensor(np.asarray(lerobot_dataset.hf_dataset["index"]), dtype=torch.int64).flatten()
@@ -174,10 +184,11 @@ class PHRDataset(torch.utils.data.Dataset):
         """A batch's samples; their targets are read straight into one batch tensor, which `collate` passes on
         instead of stacking the samples' views of it (one 12 MB copy and its page faults less per batch)."""
         items = [self.dataset[i] for i in indices]
-        target, mask = self.reader.read_batch([self._row(i, item) for i, item in zip(indices, items, strict=True)])
-        for b, item in enumerate(items):
-            item[TARGET], item[TARGET_MASK] = target[b], mask[b]  # views: any collate_fn still works
-        return _Samples(items, {TARGET: target, TARGET_MASK: mask})
+        rows = [self._row(i, item) for i, item in zip(indices, items, strict=True)]
+        batched = self.reader.read_batch(rows, self.buffers)
+        for b, item in enumerate(items):  # views: any collate_fn still works (it copies them, so no release is due)
+            item[TARGET], item[TARGET_MASK] = batched[TARGET][b], batched[TARGET_MASK][b]
+        return _Samples(items, batched)
 
     def _row(self, i: int, item: dict) -> int:
         """The global row whose targets sample i gets (its own, or another's with --shuffle-targets)."""
@@ -190,15 +201,6 @@ class _Samples(list):
     def __init__(self, items: list[dict], batched: dict[str, torch.Tensor]):
         super().__init__(items)
         self.batched = batched
-
-
-def _batch_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """An uninitialised tensor, in shared memory inside a DataLoader worker (as `default_collate` allocates)."""
-    if torch.utils.data.get_worker_info() is None:
-        return torch.empty(shape, dtype=dtype)
-    numel = int(np.prod(shape))
-    storage = torch.empty(0, dtype=dtype)._typed_storage()._new_shared(numel)
-    return torch.empty(0, dtype=dtype).new(storage).resize_(shape)
 
 
 def collate(batch: list[dict]) -> dict:

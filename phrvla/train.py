@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from phrvla.buffers import BUFFER, BufferPool
 from phrvla.errors import PhrvlaError
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
@@ -100,6 +101,7 @@ class Run:
     start_step: int
     heldout: torch.utils.data.DataLoader | None  # held-out episodes, for the head's R²
     target_mean: torch.Tensor  # (N, D) mean training target: the trivial predictor of the R²
+    buffers: BufferPool | None = None  # the loader workers' recycled target buffers; `train_step` releases them
 
 
 class StepBatches(torch.utils.data.Sampler):
@@ -238,11 +240,14 @@ def make_accelerator(device: str, mixed_precision: str):
     from accelerate.utils import DistributedDataParallelKwargs
 
     state = AcceleratorState._shared_state  # accelerate keeps one state per process, fixed by its first Accelerator
-    if state and state.get("_mixed_precision", mixed_precision) != mixed_precision:
-        raise PhrvlaError(
-            f"mixed precision '{mixed_precision}' asked for, but an earlier training in this process set accelerate to "
-            f"'{state['_mixed_precision']}', which accelerate fixes per process; run this training in its own process"
-        )
+    if state:
+        fixed = {"mixed precision": state.get("_mixed_precision"), "device": getattr(state.get("device"), "type", None)}
+        for what, wanted in (("mixed precision", mixed_precision), ("device", torch.device(device).type)):
+            if fixed[what] not in (None, wanted):
+                raise PhrvlaError(
+                    f"{what} '{wanted}' asked for, but an earlier training in this process set accelerate to "
+                    f"'{fixed[what]}', which accelerate fixes per process; run this training in its own process"
+                )
     try:
         return Accelerator(
             cpu=device == "cpu",
@@ -251,7 +256,7 @@ def make_accelerator(device: str, mixed_precision: str):
             kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
         )
     except ValueError as e:  # e.g. "bf16 mixed precision requires ... a supported device"
-        if mixed_precision not in str(e):
+        if f"{mixed_precision} mixed precision" not in str(e):
             raise
         raise PhrvlaError(
             f"mixed precision '{mixed_precision}' is not available here ({str(e).splitlines()[0]}); "
@@ -331,8 +336,10 @@ def prepare(cfg: TrainConfig) -> Run:
         _fused_on_cpu(optimizer, cfg.device)  # the saved groups replaced the built ones
     with_head = policy.future_head is not None  # lambda = 0: plain SmolVLA training, no targets read
     samples = dataset  # lerobot's samples; with the head, joined with their targets
+    buffers = BufferPool(cfg.num_workers) if with_head and cfg.num_workers > 0 else None
     if with_head:
-        samples = PHRDataset(dataset, reader, shuffle_seed=cfg.seed + 1 if cfg.shuffle_targets else None)
+        shuffle_seed = cfg.seed + 1 if cfg.shuffle_targets else None
+        samples = PHRDataset(dataset, reader, shuffle_seed=shuffle_seed, buffers=buffers)
     loader = torch.utils.data.DataLoader(
         samples,
         batch_sampler=StepBatches(
@@ -364,7 +371,9 @@ def prepare(cfg: TrainConfig) -> Run:
     if heldout is not None and with_head:
         target_mean = _mean_target(dataset, reader)
     model, optimizer = accelerator.prepare(policy, optimizer)
-    return Run(cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean)
+    return Run(
+        cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean, buffers
+    )
 
 
 def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, cameras: tuple[str, ...]) -> None:
@@ -480,8 +489,11 @@ def _take_saved_kernel_flags(optimizer: torch.optim.Optimizer, checkpoint: Path)
 
 
 def train_step(run: Run, batch: dict, step: int) -> dict:
-    """Optimisation step `step` (1-based) on a raw batch; returns its metrics (averaged over processes)."""
+    """Optimisation step `step` (1-based) on a raw batch; returns its metrics (averaged over processes).
+
+    Releases the batch's recycled target buffers when it is done: do not read the batch after the step."""
     acc, config, cfg = run.accelerator, run.policy.config, run.cfg
+    pooled = batch.pop(BUFFER, None)
     batch, targets = _split_targets(run, batch)
     batch.update(targets)
     world, rank, b = acc.num_processes, acc.process_index, cfg.batch_size
@@ -499,6 +511,9 @@ def train_step(run: Run, batch: dict, step: int) -> dict:
     run.optimizer.step()
     if run.scheduler is not None:
         run.scheduler.step()
+    del batch, targets
+    if pooled is not None:
+        run.buffers.release(pooled)  # nothing reads the batch's targets any more
     parts = torch.tensor([info["loss"], info["loss_vla"], info["loss_align"]], device=acc.device)
     loss, loss_vla, loss_align = (float(x) for x in (acc.reduce(parts, "mean") if world > 1 else parts))
     return {

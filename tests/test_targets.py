@@ -127,7 +127,8 @@ def test_read_batch_equals_per_sample_reads_for_computed_targets(siglip_store):
     # stride 2 computes float32 differences; the batch must hold the same values and masks as single reads
     reader = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=3, stride=2))
     indices = [0, 4, 18, 22]  # 4 and 22 run past their episodes' ends
-    target, mask = reader.read_batch(indices)
+    batch = reader.read_batch(indices)
+    target, mask = batch[TARGET], batch[TARGET_MASK]
     assert target.shape == (4, 3, 16, 32) and target.dtype == torch.float32
     for b, i in enumerate(indices):
         want, want_mask = reader(i)

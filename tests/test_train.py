@@ -416,6 +416,20 @@ def test_another_precision_in_the_same_process_is_refused_in_one_line():
         make_accelerator("cpu", "bf16")
 
 
+def test_another_device_in_the_same_process_is_refused_in_one_line(monkeypatch):
+    import accelerate.state
+
+    from phrvla.train import make_accelerator
+
+    # accelerate would keep a CPU state on the CPU silently when asked for the GPU (it checks only cpu=True)
+    for first, then in (("cpu", "cuda"), ("cuda", "cpu")):
+        fixed = {"_mixed_precision": "no", "device": torch.device(first)}  # an earlier training's state
+        monkeypatch.setattr(accelerate.state.AcceleratorState, "_shared_state", fixed)
+        match = f"device '{then}' asked for, but an earlier training in this process set accelerate to '{first}'"
+        with pytest.raises(PhrvlaError, match=match):
+            make_accelerator(then, "no")
+
+
 def test_a_precision_the_device_lacks_is_refused_in_one_line(monkeypatch):
     import accelerate
 
@@ -428,3 +442,10 @@ def test_a_precision_the_device_lacks_is_refused_in_one_line(monkeypatch):
     monkeypatch.setattr(accelerate.state.AcceleratorState, "_shared_state", {})  # as in a fresh process
     with pytest.raises(PhrvlaError, match="'bf16' is not available here .*; pass --mixed-precision no"):
         make_accelerator("cuda", "bf16")
+
+
+def test_loader_workers_and_their_recycled_buffers_train_exactly_as_in_process_reads(tmp_path, siglip_store, vlm_dir):
+    # the workers write targets into buffers that each step releases: one refilled too early changes a loss
+    runs = [train(_cfg(siglip_store, tmp_path / f"w{w}", vlm_dir, steps=10, num_workers=w)) for w in (0, 2)]
+    losses = [[(m["loss_vla"], m["loss_align"]) for m in history] for history in runs]
+    assert losses[0] == losses[1] and len(set(losses[0])) == 10

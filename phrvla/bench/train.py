@@ -5,8 +5,10 @@
     online_overhead         the naive alternative (decode the supervised future frames through lerobot's
                             delta_timestamps and run the target encoder's architecture on them in the step) / plain
     loader_cost             samples/s of the plain lerobot DataLoader / samples/s of the one with targets
-    target_read_efficiency  target bytes/s delivered by a targets-only DataLoader (same workers) / a
-                            sequential read of the store's files with a warm page cache
+                            (the trainer's: recycled target buffers, each batch released once taken)
+    target_read_efficiency  target bytes/s delivered by a targets-only DataLoader (same workers, recycled
+                            buffers) / a sequential read of the store's files with a warm page cache into
+                            memory in use (no fresh pages on either side)
     direct_vs_zarr          random H-row window reads in one process: phrvla.shards / zarr-python
 
 The ratios are medians of per-round ratios (`per_round` in the JSON line lists them), so they need not equal
@@ -36,6 +38,7 @@ import torch
 from phrvla import tiny
 from phrvla.bench.common import emit, machine, positive_int, timed
 from phrvla.bench.precompute import SIZES
+from phrvla.buffers import BUFFER, BufferPool
 
 CAM = "observation.images.wrist"
 # the target encoder's architecture (random weights; the online variant runs it)
@@ -216,13 +219,22 @@ def run(args: argparse.Namespace) -> int:
         siglip = preprocess = online_ds = None  # the online variant's encoder and samples
         gc.collect()
         reader = TargetReader(tmp / "store.zarr", TargetSpec(cameras=(CAM,), horizon=args.horizon))
-        loaders["targets"] = (_TargetsOnly(reader, src.total_frames - args.horizon), _as_is)
+        pool = BufferPool(args.workers)  # the trainer's recycled target buffers
+        loaders["targets"] = (_TargetsOnly(reader, src.total_frames - args.horizon, pool), _as_is)
         n_batches = args.loader_batches
         files = [f for f in (tmp / "store.zarr" / CAM / "delta_patch").rglob("*") if f.is_file()]
 
-        def sequential_bps() -> float:  # the store's files read start to end, page cache warm
+        scratch = memoryview(bytearray(max(f.stat().st_size for f in files)))
+
+        def sequential_bps() -> float:  # the store's files read start to end, page cache warm, into memory in use
             t = time.perf_counter()
-            n = sum(len(f.read_bytes()) for f in files)
+            n = 0
+            for f in files:
+                with f.open("rb", buffering=0) as fh:
+                    got = 0
+                    while k := fh.readinto(scratch[got:]):
+                        got += k
+                n += got
             return n / (time.perf_counter() - t)
 
         def loader_rate(dataset, collate_fn=None) -> float:
@@ -233,11 +245,13 @@ def run(args: argparse.Namespace) -> int:
             loader = torch.utils.data.DataLoader(
                 dataset, batch_size=args.batch_size, num_workers=args.workers, sampler=sampler, collate_fn=collate_fn
             )
+            release = getattr(dataset, "buffers", None)  # done with each batch at once, as a step is at its end
+            release = release.release if release is not None else lambda tag: None
             it = iter(loader)
-            next(it)
+            release(next(it).get(BUFFER))
             t = time.perf_counter()
             for _ in range(n_batches):
-                next(it)
+                release(next(it).get(BUFFER))
             return n_batches * args.batch_size / (time.perf_counter() - t)
 
         # the loaders as the trainer builds them (its collate_fn; the targets alone read as PHRDataset reads a batch's),
@@ -314,10 +328,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 class _TargetsOnly(torch.utils.data.Dataset):
-    """The targets of frames 0 .. n-1 alone, a batch read at once as `PHRDataset` reads it."""
+    """The targets of frames 0 .. n-1 alone, a batch read at once (into recycled buffers) as `PHRDataset` reads it."""
 
-    def __init__(self, reader, n: int):
-        self.reader, self.n = reader, n
+    def __init__(self, reader, n: int, buffers):
+        self.reader, self.n, self.buffers = reader, n, buffers
 
     def __len__(self) -> int:
         return self.n
@@ -326,7 +340,7 @@ class _TargetsOnly(torch.utils.data.Dataset):
         return self.reader(i)
 
     def __getitems__(self, indices: list[int]):
-        return self.reader.read_batch(indices)
+        return self.reader.read_batch(indices, self.buffers)
 
 
 def _as_is(batch):
