@@ -85,7 +85,9 @@ class BufferPool:
         refill the buffers. Release a batch only when nothing reads its tensors any more."""
         if tag is not None:
             worker, i, batch_id = (int(x) for x in tag)
-            self.released.numpy()[worker, i] = batch_id  # one 8-byte store
+            # one aligned 8-byte store, after the step's last read of the batch: x86 keeps it behind those reads;
+            # elsewhere the step's many lock operations and syncs since then order it
+            self.released.numpy()[worker, i] = batch_id
 
 
 class _WorkerBuffers:

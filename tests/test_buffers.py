@@ -86,3 +86,26 @@ def test_batches_the_consumer_holds_are_never_overwritten(siglip_store, dataset_
     for batch in held:
         _check(batch, reader)
     assert sum(BUFFER in b for b in held) == 2 * 2  # the pooled ones; the rest went to fresh memory
+
+
+def test_spawned_workers_reuse_released_buffers_over_two_epochs(siglip_store):
+    # spawn pickles the pool into each worker (fork copies it); a second epoch's new workers must not take
+    # the first epoch's buffers or ids for their own
+    from phrvla.bench.train import _as_is, _TargetsOnly
+
+    pool = BufferPool(num_workers=2, max_buffers=4)
+    reader = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=3))
+    ds = _TargetsOnly(reader, 24, pool)
+    loader = torch.utils.data.DataLoader(
+        ds, batch_sampler=BATCHES, num_workers=2, collate_fn=_as_is, multiprocessing_context="spawn"
+    )
+    for _ in range(2):
+        ids = {}
+        for indices, batch in zip(BATCHES, loader, strict=True):
+            for b, index in enumerate(indices):
+                want, want_mask = reader(index)
+                assert torch.equal(batch[TARGET][b], want) and torch.equal(batch[TARGET_MASK][b], want_mask)
+            worker, i, batch_id = batch[BUFFER]
+            ids.setdefault((worker, i), []).append(batch_id)
+            pool.release(batch[BUFFER])
+        assert sum(map(len, ids.values())) == len(BATCHES) and max(map(len, ids.values())) >= 2

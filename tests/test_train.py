@@ -132,6 +132,11 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "--policy-set expects FIELD=VALUE" in err
     rc, err = _cli(capsys, *base, "--mixed-precision", "fp8")
     assert rc == 2 and "--mixed-precision must be bf16 or no, got 'fp8'" in err
+    rc, err = _cli(capsys, *base, "--device", "gpu")
+    assert rc == 2 and "--device must be cpu, cuda or cuda:N, got 'gpu'" in err
+    if not torch.cuda.is_available():  # CI: a machine without a GPU
+        rc, err = _cli(capsys, *base, "--device", "cuda")
+        assert rc == 2 and "--device cuda was given but no CUDA device is available" in err
 
 
 def test_policy_set_values_are_json_or_strings():
@@ -446,6 +451,11 @@ def test_a_precision_the_device_lacks_is_refused_in_one_line(monkeypatch):
 
 def test_loader_workers_and_their_recycled_buffers_train_exactly_as_in_process_reads(tmp_path, siglip_store, vlm_dir):
     # the workers write targets into buffers that each step releases: one refilled too early changes a loss
-    runs = [train(_cfg(siglip_store, tmp_path / f"w{w}", vlm_dir, steps=10, num_workers=w)) for w in (0, 2)]
-    losses = [[(m["loss_vla"], m["loss_align"]) for m in history] for history in runs]
-    assert losses[0] == losses[1] and len(set(losses[0])) == 10
+    # stride 2: float32 differences, which the step reads in the buffer itself (float16 ones it copies to float32)
+    for stride in (1, 2):
+        runs = [
+            train(_cfg(siglip_store, tmp_path / f"s{stride}w{w}", vlm_dir, steps=10, num_workers=w, stride=stride))
+            for w in (0, 2)
+        ]
+        losses = [[(m["loss_vla"], m["loss_align"]) for m in history] for history in runs]
+        assert losses[0] == losses[1] and len(set(losses[0])) == 10
