@@ -8,7 +8,8 @@
                             (the trainer's: recycled target buffers, each batch released once taken)
     target_read_efficiency  target bytes/s delivered by a targets-only DataLoader (same workers, recycled
                             buffers) / a sequential read of the store's files with a warm page cache into
-                            memory in use (no fresh pages on either side)
+                            memory in use (no fresh or copy-on-write pages on either side: the loaders'
+                            workers live across rounds, as a trainer's live across its run)
     direct_vs_zarr          random H-row window reads in one process: phrvla.shards / zarr-python
 
 The ratios are medians of per-round ratios (`per_round` in the JSON line lists them), so they need not equal
@@ -237,16 +238,20 @@ def run(args: argparse.Namespace) -> int:
                 n += got
             return n / (time.perf_counter() - t)
 
-        def loader_rate(dataset, collate_fn=None) -> float:
-            # random samples with replacement: as many batches as asked for, whatever the dataset's size
+        def make_loader(dataset, collate_fn=None):
+            # random samples with replacement: as many batches as asked for, whatever the dataset's size; workers
+            # that live across rounds, as the trainer's live across a run (their buffers and decoders warm)
             sampler = torch.utils.data.RandomSampler(
                 dataset, replacement=True, num_samples=(n_batches + 1) * args.batch_size
             )
             loader = torch.utils.data.DataLoader(
-                dataset, batch_size=args.batch_size, num_workers=args.workers, sampler=sampler, collate_fn=collate_fn
-            )
-            release = getattr(dataset, "buffers", None)  # done with each batch at once, as a step is at its end
-            release = release.release if release is not None else lambda tag: None
+                dataset, batch_size=args.batch_size, num_workers=args.workers, sampler=sampler,
+                collate_fn=collate_fn, persistent_workers=args.workers > 0,
+            )  # fmt: skip
+            pool = getattr(dataset, "buffers", None)  # done with each batch at once, as a step is at its end
+            return loader, (pool.release if pool is not None else lambda tag: None)
+
+        def loader_rate(loader, release) -> float:
             it = iter(loader)
             release(next(it).get(BUFFER))
             t = time.perf_counter()
@@ -256,12 +261,15 @@ def run(args: argparse.Namespace) -> int:
 
         # the loaders as the trainer builds them (its collate_fn; the targets alone read as PHRDataset reads a batch's),
         # interleaved rounds with the sequential read, ratios per round, medians
+        built = {name: make_loader(*v) for name, v in loaders.items()}
         sequential_bps()  # the page cache warm
         rates = {"plain": [], "phr": [], "targets": [], "sequential": []}
         for _ in range(args.loader_rounds):
-            for name, (dataset, collate_fn) in loaders.items():
-                rates[name].append(loader_rate(dataset, collate_fn))
+            for name, (loader, release) in built.items():
+                rates[name].append(loader_rate(loader, release))
             rates["sequential"].append(sequential_bps())
+        del built  # their workers stop
+        gc.collect()
         bps = reader.bytes_per_sample()
         per_round["loader"] = [a / b for a, b in zip(rates["plain"], rates["phr"], strict=True)]
         per_round["read"] = [a * bps / b for a, b in zip(rates["targets"], rates["sequential"], strict=True)]
