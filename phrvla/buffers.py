@@ -1,100 +1,145 @@
-"""Shared-memory batch buffers that DataLoader workers refill once the trainer has released them.
+"""Shared-memory target buffers that DataLoader workers refill once the trainer has released them.
 
-A DataLoader worker hands each batch to the main process in shared memory. Written into new shared
-memory, every batch pays for fresh pages that the kernel must allocate and zero; on a VM that costs
-more than reading SigLIP-base targets from the store (docs/performance.md). With a `BufferPool`, a
-worker writes a batch's targets into a buffer it filled before, once the consumer has released that
-buffer (`release`, which `phrvla.train.train_step` calls after the optimizer step).
+Handed over the usual way, every batch's targets cost the workers fresh shared memory (pages the
+kernel must allocate and zero) and both processes a file descriptor passed through a socket per
+tensor; on a VM that is more than reading SigLIP-base targets from the store (docs/performance.md).
+A `BufferPool` is allocated once, in the main process, before the workers start: a few buffers per
+worker. A worker writes a batch's targets and mask into one of its buffers and sends only the
+buffer's id; the main process unpickles that id into its own view of the buffer (`_InPool`). The
+trainer releases the batch after its step (`release`, called by `phrvla.train.train_step`).
 
 The rule that keeps data intact: a buffer is refilled only after the consumer has released the very
-batch it last carried. Each batch sent in a pooled buffer gets a random 62-bit id. `release` writes that id
-into a small shared table, and the worker reuses the buffer only when the table holds the id it sent.
-Workers that have no released buffer of the right shape take a new one (up to `max_buffers`, then plain
-shared memory, as torch's `default_collate` does). A consumer that never releases therefore gets correct
-batches, only without the saving. A release that comes too late, from an earlier epoch's worker or twice,
-can only make a buffer look busy, never free.
+batch it last carried. Each batch gets a random 62-bit id; `release` writes it into a shared table,
+and the worker reuses the buffer only when the table holds the id it sent. A worker with no free
+buffer, or a batch of another shape, gets plain shared memory as torch's collate gives, so a
+consumer that never releases still gets correct batches. A pool belongs to one set of workers: the
+loader that `pooled_loader` builds keeps its workers for its lifetime (`persistent_workers`) and hands them
+the pool through `worker_init_fn`, so workers of different loaders or epochs never share a buffer.
 """
 
 from __future__ import annotations
 
-import os
 import secrets
+import weakref
 
 import numpy as np
 import torch
 
-BUFFER = "phr.buffer"  # batch key: (worker, buffer, id) of the pooled buffers the batch's targets are in
+BUFFER = "phr.buffer"  # batch key: (pool, worker, buffer, id) of the pooled buffer the batch's targets are in
+
+_POOLS: weakref.WeakValueDictionary[int, BufferPool] = weakref.WeakValueDictionary()  # main process: token -> pool
+_worker_pool: BufferPool | None = None  # in a worker: the pool its loader handed it
 
 
 def batch_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
     """An uninitialised tensor, in shared memory inside a DataLoader worker (as `default_collate` allocates)."""
     if torch.utils.data.get_worker_info() is None:
         return torch.empty(shape, dtype=dtype)
+    return _shared((int(np.prod(shape)),), dtype).view(shape)
+
+
+def _shared(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised tensor in new shared memory (its pages are allocated when first written)."""
     numel = int(np.prod(shape))
-    storage = torch.empty(0, dtype=dtype)._typed_storage()._new_shared(numel)
-    return torch.empty(0, dtype=dtype).new(storage).resize_(shape)
+    storage = torch.UntypedStorage._new_shared(numel * torch.empty(0, dtype=dtype).element_size())
+    return torch.empty(0, dtype=dtype).set_(storage).view(shape)
 
 
 class BufferPool:
     """Reusable shared-memory buffers for the batches of one DataLoader's workers.
 
-    Create it in the main process before the DataLoader starts its workers, and attach it to the
-    dataset, which calls `take` in the workers. The consumer calls `release` on each batch's
-    `BUFFER` entry once nothing reads the batch any more.
-
     Args:
-        num_workers: the DataLoader's workers (a worker with a higher id gets no pooled buffers).
-        max_buffers: pooled buffers per worker; a DataLoader keeps 2 batches per worker in flight
+        num_workers: the loader's workers.
+        specs: (shape, dtype) of each tensor of a batch (the targets', the mask's).
+        max_buffers: buffers per worker; a DataLoader keeps 2 batches per worker in flight
             (`prefetch_factor`), so a few more than that let a worker always find a released one.
     """
 
-    def __init__(self, num_workers: int, max_buffers: int = 6):
+    def __init__(self, num_workers: int, specs: list[tuple[tuple[int, ...], torch.dtype]], max_buffers: int = 4):
         self.num_workers, self.max_buffers = num_workers, max_buffers
-        # (worker, buffer) -> id of the last batch released from it; shared with the workers
-        self.released = torch.zeros(max(num_workers, 1), max_buffers, dtype=torch.int64).share_memory_()
-        self._worker: _WorkerBuffers | None = None  # the buffers of the worker process holding this copy
+        self.specs = [(tuple(shape), dtype) for shape, dtype in specs]
+        # per spec: (workers, buffers, *shape), mapped by the workers (fork, or pickled for spawn) and by this process
+        self.tensors = [_shared((num_workers, max_buffers, *shape), dtype) for shape, dtype in self.specs]
+        self.released = torch.zeros(num_workers, max_buffers, dtype=torch.int64).share_memory_()  # last id released
+        self.token = secrets.randbits(62)
+        self._sent: list[int] | None = None  # in a worker: the id each of its buffers last went out with
+        _POOLS[self.token] = self
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_worker": None}  # a worker's buffers stay in that worker
+        return {**self.__dict__, "_sent": None}
 
-    def take(self, specs: list[tuple[tuple[int, ...], torch.dtype]]) -> tuple[tuple[int, int, int] | None, list]:
-        """Tensors of the given (shape, dtype)s for a batch to be written into, and the tag that releases them
-        (None: not pooled, fresh memory). Call it in a DataLoader worker; elsewhere the tensors are fresh."""
-        info = torch.utils.data.get_worker_info()
-        if info is None or info.id >= self.num_workers:
+    def install(self, worker_id: int) -> None:
+        """`worker_init_fn` of the pool's loader: this worker writes its batches into the pool."""
+        global _worker_pool
+        _worker_pool, self._sent = self, [0] * self.max_buffers
+
+    def take(self, specs: list[tuple[tuple[int, ...], torch.dtype]]) -> tuple[tuple | None, list[torch.Tensor]]:
+        """In a worker: tensors of the given (shape, dtype)s to write a batch into, and the tag that releases them
+        (None: not pooled, plain shared memory)."""
+        w = torch.utils.data.get_worker_info().id
+        released = self.released[w].numpy()
+        free = [i for i in range(self.max_buffers) if released[i] == self._sent[i]]
+        if not free or [(tuple(s), d) for s, d in specs] != self.specs:
             return None, [batch_tensor(shape, dtype) for shape, dtype in specs]
-        if self._worker is None or self._worker.pid != os.getpid():
-            self._worker = _WorkerBuffers()
-        w, key = self._worker, tuple(specs)
-        released = self.released[info.id].numpy()
-        free = [i for i, k in enumerate(w.keys) if k == key and released[i] == w.sent[i]]
-        if free:
-            i = free[0]
-        elif len(w.buffers) < self.max_buffers:
-            i = len(w.buffers)
-            w.buffers.append([batch_tensor(shape, dtype) for shape, dtype in specs])
-            w.keys.append(key)
-            w.sent.append(0)
-        else:
-            return None, [batch_tensor(shape, dtype) for shape, dtype in specs]
-        w.sent[i] = secrets.randbits(62) + 1  # never 0, the table's initial value
-        return (info.id, i, w.sent[i]), w.buffers[i]
+        i = free[0]
+        self._sent[i] = secrets.randbits(62) + 1  # never 0, the table's initial value
+        return (self.token, w, i, self._sent[i]), [t[w, i] for t in self.tensors]
 
     def release(self, tag) -> None:
         """The batch tagged `tag` (its `BUFFER` entry; None: not pooled) is no longer read: its worker may
-        refill the buffers. Release a batch only when nothing reads its tensors any more."""
-        if tag is not None:
-            worker, i, batch_id = (int(x) for x in tag)
+        refill the buffer. Release a batch only when nothing reads its tensors any more."""
+        if tag is None:
+            return
+        token, w, i, batch_id = (int(x) for x in tag)
+        if token == self.token:
             # one aligned 8-byte store, after the step's last read of the batch: x86 keeps it behind those reads;
             # elsewhere the step's many lock operations and syncs since then order it
-            self.released.numpy()[worker, i] = batch_id
+            self.released.numpy()[w, i] = batch_id
 
 
-class _WorkerBuffers:
-    """One worker process's pooled buffers: their tensors, (shape, dtype)s and the id each last went out with."""
+def worker_pool() -> BufferPool | None:
+    """The pool of the loader whose worker this is (None in the main process, or for a loader without one)."""
+    return _worker_pool if torch.utils.data.get_worker_info() is not None else None
 
-    def __init__(self):
-        self.pid = os.getpid()
-        self.buffers: list[list[torch.Tensor]] = []
-        self.keys: list[tuple] = []
-        self.sent: list[int] = []
+
+def for_transport(batched: dict) -> dict:
+    """A batch's pooled tensors replaced by their buffer's id, which unpickles into the main process's view."""
+    tag = batched.get(BUFFER)
+    if tag is None:
+        return batched
+    token, w, i, _ = tag
+    tensors = [k for k, v in batched.items() if isinstance(v, torch.Tensor)]  # in the order of the pool's specs
+    return {**batched, **{k: _InPool(token, n, w, i) for n, k in enumerate(tensors)}}
+
+
+class _InPool:
+    """Tensor n of a pooled batch on its way to the main process: buffer (w, i) of pool `token`."""
+
+    def __init__(self, token: int, n: int, w: int, i: int):
+        self.args = (token, n, w, i)
+
+    def __reduce__(self):
+        return _pool_view, self.args
+
+
+def _pool_view(token: int, n: int, w: int, i: int) -> torch.Tensor:
+    pool = _POOLS.get(token)
+    if pool is None:
+        raise RuntimeError("a pooled batch reached a process without its BufferPool (pickle pooled batches only "
+                           "from a loader's workers to the process that made the loader)")  # fmt: skip
+    return pool.tensors[n][w, i]
+
+
+def pooled_loader(
+    dataset, specs=None, max_buffers: int = 4, **kwargs
+) -> tuple[torch.utils.data.DataLoader, BufferPool | None]:
+    """A DataLoader whose workers write each batch's targets into a new `BufferPool` (when `specs` are given and
+    it has workers), with persistent workers bound to that pool; returns (loader, pool)."""
+    workers = kwargs.get("num_workers", 0)
+    if not specs or workers == 0:
+        return torch.utils.data.DataLoader(dataset, **kwargs), None
+    pool = BufferPool(workers, specs, max_buffers)
+    if kwargs.get("worker_init_fn") is not None:
+        raise ValueError("a pooled loader's worker_init_fn is the pool's")
+    kwargs.update(persistent_workers=True, worker_init_fn=pool.install)
+    return torch.utils.data.DataLoader(dataset, **kwargs), pool

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from phrvla.buffers import BUFFER, BufferPool, batch_tensor
+from phrvla.buffers import BUFFER, batch_tensor, for_transport, worker_pool
 from phrvla.errors import PhrvlaError
 from phrvla.policy.configuration_phrvla import GRANULARITIES, TARGET_TYPES
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
@@ -97,13 +97,19 @@ class TargetReader:
         self.read_into(index, target, mask)
         return torch.from_numpy(target), torch.from_numpy(mask)
 
-    def read_batch(self, indices: list[int], buffers: BufferPool | None = None) -> dict[str, torch.Tensor]:
-        """Targets of several frames, read straight into one batch tensor (shared memory in a DataLoader worker,
-        so the batch crosses to the main process without another copy; a buffer the trainer released when
-        `buffers` is given): {TARGET: (B, H, N, D), TARGET_MASK: (B, H) bool}, plus the pool's `BUFFER` tag."""
-        (h, n, d), b = self.shape, len(indices)
-        specs = [((b, h, n, d), torch.from_numpy(np.empty(0, self.dtype)).dtype), ((b, h), torch.bool)]
-        tag, (target, mask) = buffers.take(specs) if buffers is not None else (None, [batch_tensor(*s) for s in specs])
+    def batch_specs(self, batch_size: int) -> list[tuple[tuple[int, ...], torch.dtype]]:
+        """(shape, dtype) of a batch's targets (B, H, N, D) and mask (B, H), as `read_batch` returns them."""
+        h, n, d = self.shape
+        dtype = torch.from_numpy(np.empty(0, self.dtype)).dtype
+        return [((batch_size, h, n, d), dtype), ((batch_size, h), torch.bool)]
+
+    def read_batch(self, indices: list[int]) -> dict[str, torch.Tensor]:
+        """Targets of several frames, read straight into one batch tensor (in a DataLoader worker: a buffer of its
+        loader's `BufferPool`, or new shared memory): {TARGET: (B, H, N, D), TARGET_MASK: (B, H) bool}, plus the
+        pooled buffer's `BUFFER` tag."""
+        specs = self.batch_specs(len(indices))
+        pool = worker_pool()
+        tag, (target, mask) = pool.take(specs) if pool is not None else (None, [batch_tensor(*s) for s in specs])
         t, m = target.numpy(), mask.numpy()
         for k, index in enumerate(indices):
             self.read_into(index, t[k], m[k])
@@ -146,18 +152,10 @@ class PHRDataset(torch.utils.data.Dataset):
         reader: the target reader.
         shuffle_seed: when given, sample i gets the targets of another sample (a fixed random
             permutation): the `--shuffle-targets` control, which must not beat a trivial predictor.
-        buffers: DataLoader workers write the batches' targets into these recycled buffers; the
-            consumer must then release each batch (`BufferPool.release(batch[BUFFER])`) for reuse.
     """
 
-    def __init__(
-        self,
-        lerobot_dataset,
-        reader: TargetReader,
-        shuffle_seed: int | None = None,
-        buffers: BufferPool | None = None,
-    ):
-        self.dataset, self.reader, self.buffers = lerobot_dataset, reader, buffers
+    def __init__(self, lerobot_dataset, reader: TargetReader, shuffle_seed: int | None = None):
+        self.dataset, self.reader = lerobot_dataset, reader
         self.target_rows = None  # (len,) global row whose targets sample i gets, when shuffled
         if shuffle_seed is not None:
             rows = torch.as_tensor(np.asarray(lerobot_dataset.hf_dataset["index"]), dtype=torch.int64).flatten()
@@ -185,7 +183,7 @@ class PHRDataset(torch.utils.data.Dataset):
         instead of stacking the samples' views of it (one 12 MB copy and its page faults less per batch)."""
         items = [self.dataset[i] for i in indices]
         rows = [self._row(i, item) for i, item in zip(indices, items, strict=True)]
-        batched = self.reader.read_batch(rows, self.buffers)
+        batched = self.reader.read_batch(rows)
         for b, item in enumerate(items):  # views: any collate_fn still works (it copies them, so no release is due)
             item[TARGET], item[TARGET_MASK] = batched[TARGET][b], batched[TARGET_MASK][b]
         return _Samples(items, batched)
@@ -203,10 +201,13 @@ class _Samples(list):
         self.batched = batched
 
 
-def collate(batch: list[dict]) -> dict:
-    """`default_collate`, plus the targets `PHRDataset.__getitems__` batched already (no second copy)."""
+def collate(batch) -> dict:
+    """`default_collate`, plus the targets that `PHRDataset.__getitems__` (or `TargetReader.read_batch` alone)
+    batched already (no second copy); pooled ones travel to the main process as their buffer's id."""
     from torch.utils.data import default_collate
 
+    if isinstance(batch, dict):  # a batch of targets alone, as read_batch returns it
+        return for_transport(batch)
     batched = getattr(batch, "batched", {})
     out = default_collate([{k: v for k, v in item.items() if k not in batched} for item in batch])
-    return {**out, **batched}
+    return {**out, **for_transport(batched)}

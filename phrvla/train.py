@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from phrvla.buffers import BUFFER, BufferPool
+from phrvla.buffers import BUFFER, BufferPool, pooled_loader
 from phrvla.errors import PhrvlaError
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
@@ -341,12 +341,12 @@ def prepare(cfg: TrainConfig) -> Run:
         _fused_on_cpu(optimizer, cfg.device)  # the saved groups replaced the built ones
     with_head = policy.future_head is not None  # lambda = 0: plain SmolVLA training, no targets read
     samples = dataset  # lerobot's samples; with the head, joined with their targets
-    buffers = BufferPool(cfg.num_workers) if with_head and cfg.num_workers > 0 else None
     if with_head:
         shuffle_seed = cfg.seed + 1 if cfg.shuffle_targets else None
-        samples = PHRDataset(dataset, reader, shuffle_seed=shuffle_seed, buffers=buffers)
-    loader = torch.utils.data.DataLoader(
+        samples = PHRDataset(dataset, reader, shuffle_seed=shuffle_seed)
+    loader, buffers = pooled_loader(  # with the head and workers: targets in recycled buffers, released by train_step
         samples,
+        reader.batch_specs(cfg.batch_size) if with_head else None,
         batch_sampler=StepBatches(
             len(dataset),
             cfg.batch_size,

@@ -39,7 +39,7 @@ import torch
 from phrvla import tiny
 from phrvla.bench.common import emit, machine, positive_int, timed
 from phrvla.bench.precompute import SIZES
-from phrvla.buffers import BUFFER, BufferPool
+from phrvla.buffers import BUFFER, pooled_loader
 
 CAM = "observation.images.wrist"
 # the target encoder's architecture (random weights; the online variant runs it)
@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     from phrvla.dataset import LeRobotSource
     from phrvla.encoders import load_encoder
     from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
-    from phrvla.targets import TargetReader, TargetSpec
+    from phrvla.targets import TargetReader, TargetSpec, collate
     from phrvla.train import TrainConfig, prepare, train_step
 
     real = args.size == "real"
@@ -220,8 +220,7 @@ def run(args: argparse.Namespace) -> int:
         siglip = preprocess = online_ds = None  # the online variant's encoder and samples
         gc.collect()
         reader = TargetReader(tmp / "store.zarr", TargetSpec(cameras=(CAM,), horizon=args.horizon))
-        pool = BufferPool(args.workers)  # the trainer's recycled target buffers
-        loaders["targets"] = (_TargetsOnly(reader, src.total_frames - args.horizon, pool), _as_is)
+        loaders["targets"] = (_TargetsOnly(reader, src.total_frames - args.horizon), collate)
         n_batches = args.loader_batches
         files = [f for f in (tmp / "store.zarr" / CAM / "delta_patch").rglob("*") if f.is_file()]
 
@@ -244,12 +243,13 @@ def run(args: argparse.Namespace) -> int:
             sampler = torch.utils.data.RandomSampler(
                 dataset, replacement=True, num_samples=(n_batches + 1) * args.batch_size
             )
-            loader = torch.utils.data.DataLoader(
-                dataset, batch_size=args.batch_size, num_workers=args.workers, sampler=sampler,
-                collate_fn=collate_fn, persistent_workers=args.workers > 0,
+            targets = getattr(dataset, "reader", None)  # PHR and targets alone: the trainer's recycled buffers
+            loader, pool = pooled_loader(
+                dataset, targets.batch_specs(args.batch_size) if targets is not None else None,
+                batch_size=args.batch_size, num_workers=args.workers, sampler=sampler, collate_fn=collate_fn,
+                persistent_workers=args.workers > 0,
             )  # fmt: skip
-            pool = getattr(dataset, "buffers", None)  # done with each batch at once, as a step is at its end
-            return loader, (pool.release if pool is not None else lambda tag: None)
+            return loader, (pool.release if pool is not None else lambda tag: None)  # released once taken
 
         def loader_rate(loader, release) -> float:
             it = iter(loader)
@@ -336,10 +336,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 class _TargetsOnly(torch.utils.data.Dataset):
-    """The targets of frames 0 .. n-1 alone, a batch read at once (into recycled buffers) as `PHRDataset` reads it."""
+    """The targets of frames 0 .. n-1 alone, a batch read at once as `PHRDataset` reads it."""
 
-    def __init__(self, reader, n: int, buffers):
-        self.reader, self.n, self.buffers = reader, n, buffers
+    def __init__(self, reader, n: int):
+        self.reader, self.n = reader, n
 
     def __len__(self) -> int:
         return self.n
@@ -348,9 +348,4 @@ class _TargetsOnly(torch.utils.data.Dataset):
         return self.reader(i)
 
     def __getitems__(self, indices: list[int]):
-        return self.reader.read_batch(indices, self.buffers)
-
-
-def _as_is(batch):
-    """The collate_fn of a dataset whose `__getitems__` returns the batch itself."""
-    return batch
+        return self.reader.read_batch(indices)
