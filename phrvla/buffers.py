@@ -19,11 +19,14 @@ the pool through `worker_init_fn`, so workers of different loaders or epochs nev
 
 from __future__ import annotations
 
+import logging
 import secrets
 import weakref
 
 import numpy as np
 import torch
+
+from phrvla.errors import PhrvlaError
 
 BUFFER = "phr.buffer"  # batch key: (pool, worker, buffer, id) of the pooled buffer the batch's targets are in
 
@@ -39,7 +42,7 @@ def batch_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
 
 
 def _shared(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """An uninitialised tensor in new shared memory (its pages are allocated when first written)."""
+    """An uninitialised tensor in new shared memory (torch reserves all of it in /dev/shm at once)."""
     numel = int(np.prod(shape))
     storage = torch.UntypedStorage._new_shared(numel * torch.empty(0, dtype=dtype).element_size())
     return torch.empty(0, dtype=dtype).set_(storage).view(shape)
@@ -58,8 +61,17 @@ class BufferPool:
     def __init__(self, num_workers: int, specs: list[tuple[tuple[int, ...], torch.dtype]], max_buffers: int = 4):
         self.num_workers, self.max_buffers = num_workers, max_buffers
         self.specs = [(tuple(shape), dtype) for shape, dtype in specs]
-        # per spec: (workers, buffers, *shape), mapped by the workers (fork, or pickled for spawn) and by this process
-        self.tensors = [_shared((num_workers, max_buffers, *shape), dtype) for shape, dtype in self.specs]
+        # per spec: (workers, buffers, *shape), mapped by the workers (fork, or pickled for spawn) and by this process;
+        # all of it reserved in /dev/shm now, so a too small /dev/shm stops here rather than with a SIGBUS later
+        nbytes = sum(num_workers * max_buffers * int(np.prod(s)) * torch.empty(0, dtype=d).element_size()
+                     for s, d in self.specs)  # fmt: skip
+        try:
+            self.tensors = [_shared((num_workers, max_buffers, *shape), dtype) for shape, dtype in self.specs]
+        except RuntimeError as e:
+            raise PhrvlaError(
+                f"the loader's target buffers need {nbytes / 1e6:.0f} MB of shared memory (/dev/shm) and could not "
+                f"get it ({str(e).splitlines()[0]})"
+            ) from e
         self.released = torch.zeros(num_workers, max_buffers, dtype=torch.int64).share_memory_()  # last id released
         self.token = secrets.randbits(62)
         self._sent: list[int] | None = None  # in a worker: the id each of its buffers last went out with
@@ -85,6 +97,12 @@ class BufferPool:
         self._sent[i] = secrets.randbits(62) + 1  # never 0, the table's initial value
         return (self.token, w, i, self._sent[i]), [t[w, i] for t in self.tensors]
 
+    def give_back(self, tag) -> None:
+        """In the worker: the batch tagged `tag` was never sent (its read failed); the buffer is free again."""
+        if tag is not None:
+            _, w, i, batch_id = tag
+            self.released.numpy()[w, i] = batch_id  # this id never reached the main process: no release can race it
+
     def release(self, tag) -> None:
         """The batch tagged `tag` (its `BUFFER` entry; None: not pooled) is no longer read: its worker may
         refill the buffer. Release a batch only when nothing reads its tensors any more."""
@@ -103,13 +121,21 @@ def worker_pool() -> BufferPool | None:
 
 
 def for_transport(batched: dict) -> dict:
-    """A batch's pooled tensors replaced by their buffer's id, which unpickles into the main process's view."""
-    tag = batched.get(BUFFER)
-    if tag is None:
+    """A batch's pooled tensors (those that are its buffer) replaced by the buffer's id, which unpickles into the
+    main process's own view of it; every other value as it is."""
+    tag, pool = batched.get(BUFFER), worker_pool()
+    if tag is None or pool is None:
         return batched
-    token, w, i, _ = tag
-    tensors = [k for k, v in batched.items() if isinstance(v, torch.Tensor)]  # in the order of the pool's specs
-    return {**batched, **{k: _InPool(token, n, w, i) for n, k in enumerate(tensors)}}
+    _, w, i, _ = tag
+    views = {pool.tensors[n][w, i].data_ptr(): n for n in range(len(pool.tensors))}
+    out = dict(batched)
+    for k, v in batched.items():
+        if isinstance(v, torch.Tensor) and v.data_ptr() in views:
+            n = views[v.data_ptr()]
+            if v.shape != pool.tensors[n].shape[2:] or v.dtype != pool.tensors[n].dtype:
+                continue  # a view into the buffer, not the buffer: sent as it is
+            out[k] = _InPool(pool.token, n, w, i)
+    return out
 
 
 class _InPool:
@@ -124,9 +150,11 @@ class _InPool:
 
 def _pool_view(token: int, n: int, w: int, i: int) -> torch.Tensor:
     pool = _POOLS.get(token)
-    if pool is None:
-        raise RuntimeError("a pooled batch reached a process without its BufferPool (pickle pooled batches only "
-                           "from a loader's workers to the process that made the loader)")  # fmt: skip
+    if pool is None:  # unpickled in torch's pin-memory thread, a raise would surface as "thread exited": log it too
+        message = ("a pooled batch reached a process without its BufferPool (pooled batches go only from a "
+                   "loader's workers to the process that made the loader)")  # fmt: skip
+        logging.getLogger("phrvla").error(message)
+        raise RuntimeError(message)
     return pool.tensors[n][w, i]
 
 
@@ -134,12 +162,20 @@ def pooled_loader(
     dataset, specs=None, max_buffers: int = 4, **kwargs
 ) -> tuple[torch.utils.data.DataLoader, BufferPool | None]:
     """A DataLoader whose workers write each batch's targets into a new `BufferPool` (when `specs` are given and
-    it has workers), with persistent workers bound to that pool; returns (loader, pool)."""
+    it has workers), with persistent workers bound to that pool; returns (loader, pool). Without the shared
+    memory for the pool, a warning and a plain DataLoader (pool None)."""
     workers = kwargs.get("num_workers", 0)
     if not specs or workers == 0:
         return torch.utils.data.DataLoader(dataset, **kwargs), None
-    pool = BufferPool(workers, specs, max_buffers)
     if kwargs.get("worker_init_fn") is not None:
         raise ValueError("a pooled loader's worker_init_fn is the pool's")
+    try:
+        pool = BufferPool(workers, specs, max_buffers)
+    except PhrvlaError as e:  # the run still works without the pool, as torch's DataLoader sends batches
+        logging.getLogger("phrvla").warning(
+            "WARNING: %s; targets travel without recycled buffers (slower). More /dev/shm, fewer --num-workers "
+            "or a smaller --batch-size bring them back", e
+        )  # fmt: skip
+        return torch.utils.data.DataLoader(dataset, **kwargs), None
     kwargs.update(persistent_workers=True, worker_init_fn=pool.install)
     return torch.utils.data.DataLoader(dataset, **kwargs), pool

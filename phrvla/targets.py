@@ -111,8 +111,12 @@ class TargetReader:
         pool = worker_pool()
         tag, (target, mask) = pool.take(specs) if pool is not None else (None, [batch_tensor(*s) for s in specs])
         t, m = target.numpy(), mask.numpy()
-        for k, index in enumerate(indices):
-            self.read_into(index, t[k], m[k])
+        try:
+            for k, index in enumerate(indices):
+                self.read_into(index, t[k], m[k])
+        except BaseException:
+            pool.give_back(tag) if pool is not None else None  # the batch is never sent: its buffer stays usable
+            raise
         return {TARGET: target, TARGET_MASK: mask} | ({BUFFER: tag} if tag is not None else {})
 
     def read_into(self, index: int, target: np.ndarray, mask: np.ndarray) -> None:

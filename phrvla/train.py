@@ -421,7 +421,8 @@ def _mean_target(dataset, reader: TargetReader, max_samples: int = 512) -> torch
 def _split_targets(run: Run, batch: dict) -> tuple[dict, dict]:
     targets = {k: batch.pop(k) for k in (TARGET, TARGET_MASK) if k in batch}  # lerobot's processors drop them
     batch = run.preprocessor(batch)
-    targets = {k: v.to(run.accelerator.device, non_blocking=True) for k, v in targets.items()}
+    # non-blocking only from pinned memory: a pooled buffer may be refilled once the step has released it
+    targets = {k: v.to(run.accelerator.device, non_blocking=v.is_pinned()) for k, v in targets.items()}
     if TARGET in targets:
         targets[TARGET] = targets[TARGET].float()  # stored as float16; the loss is taken in float32
     return batch, targets

@@ -10,6 +10,7 @@ import torch
 from conftest import REPO_ID, WRIST
 
 from phrvla.buffers import BUFFER, BufferPool, for_transport, pooled_loader
+from phrvla.errors import PhrvlaError
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
 from phrvla.targets import PHRDataset, TargetReader, TargetSpec, collate
 
@@ -52,11 +53,47 @@ def test_a_pooled_batch_travels_as_its_buffers_id(in_worker):
     tag, (t, m) = pool.take(SPEC)
     t.copy_(torch.arange(6.0).view(2, 3))
     m.copy_(torch.tensor([True, False]))
-    sent = pickle.dumps(for_transport({TARGET: t, TARGET_MASK: m, BUFFER: tag}))
+    sent = pickle.dumps(for_transport({TARGET_MASK: m, TARGET: t, BUFFER: tag}))  # any order of the keys
     assert len(sent) < 300  # no tensor data and no storage inside
     got = pickle.loads(sent)  # in the process that made the pool: views of its own buffers
     assert torch.equal(got[TARGET], torch.arange(6.0).view(2, 3).half()) and got[TARGET_MASK].tolist() == [True, False]
     assert got[TARGET].data_ptr() == t.data_ptr() and got[BUFFER] == tag
+    other = torch.ones(2, 3, dtype=torch.float16)  # not the buffer: sent as a tensor, whatever its shape
+    got = pickle.loads(pickle.dumps(for_transport({TARGET: t, "row": t[0], "other": other, BUFFER: tag})))
+    assert torch.equal(got["other"], other) and got["other"].data_ptr() != t.data_ptr()
+    assert torch.equal(got["row"], t[0]) and got[TARGET].data_ptr() == t.data_ptr()
+
+
+def test_a_buffer_whose_read_failed_is_free_again(in_worker, siglip_store, monkeypatch):
+    reader = _reader(siglip_store)
+    pool = BufferPool(num_workers=1, specs=reader.batch_specs(2), max_buffers=1)
+    pool.install(0)
+
+    def broken(*args):
+        raise OSError("disk gone")
+
+    with monkeypatch.context() as m:
+        m.setattr(reader, "read_into", broken)
+        with pytest.raises(OSError):
+            reader.read_batch([0, 1])
+    batch = reader.read_batch([0, 1])  # the only buffer again, not plain memory
+    assert BUFFER in batch and batch[BUFFER][1:3] == (0, 0)
+
+
+def test_too_little_shared_memory_for_the_pool_warns_and_trains_without_it(monkeypatch, caplog, siglip_store):
+    import phrvla.buffers
+
+    def no_shm(*args):
+        raise RuntimeError("unable to allocate shared memory(shm) for file </torch_1_2>: No space left on device (28)")
+
+    monkeypatch.setattr(phrvla.buffers, "_shared", no_shm)
+    with pytest.raises(PhrvlaError, match=r"need 2 MB of shared memory \(/dev/shm\) and could not get it \(unable"):
+        BufferPool(num_workers=2, specs=[((1000, 250), torch.float16)], max_buffers=2)  # 2 x 2 x 500 kB
+    reader = _reader(siglip_store)
+    with caplog.at_level("WARNING", logger="phrvla"):
+        loader, pool = pooled_loader(reader, reader.batch_specs(4), num_workers=2, batch_size=4)
+    assert pool is None and loader.num_workers == 2 and loader.worker_init_fn is None
+    assert "targets travel without recycled buffers" in caplog.text and "No space left on device" in caplog.text
 
 
 def _reader(siglip_store):
