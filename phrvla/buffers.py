@@ -34,11 +34,12 @@ _POOLS: weakref.WeakValueDictionary[int, BufferPool] = weakref.WeakValueDictiona
 _worker_pool: BufferPool | None = None  # in a worker: the pool its loader handed it
 
 
-def batch_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """An uninitialised tensor, in shared memory inside a DataLoader worker (as `default_collate` allocates)."""
+def batch_tensors(specs: list[tuple[tuple[int, ...], torch.dtype]]) -> list[torch.Tensor]:
+    """Uninitialised tensors of these (shape, dtype)s, in shared memory inside a DataLoader worker (as
+    `default_collate` allocates)."""
     if torch.utils.data.get_worker_info() is None:
-        return torch.empty(shape, dtype=dtype)
-    return _shared((int(np.prod(shape)),), dtype).view(shape)
+        return [torch.empty(shape, dtype=dtype) for shape, dtype in specs]
+    return [_shared(shape, dtype) for shape, dtype in specs]
 
 
 def _shared(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
@@ -59,7 +60,7 @@ class BufferPool:
     """
 
     def __init__(self, num_workers: int, specs: list[tuple[tuple[int, ...], torch.dtype]], max_buffers: int = 4):
-        self.num_workers, self.max_buffers = num_workers, max_buffers
+        self.max_buffers = max_buffers
         self.specs = [(tuple(shape), dtype) for shape, dtype in specs]
         # per spec: (workers, buffers, *shape), mapped by the workers (fork, or pickled for spawn) and by this process;
         # all of it reserved in /dev/shm now, so a too small /dev/shm stops here rather than with a SIGBUS later
@@ -90,9 +91,10 @@ class BufferPool:
         (None: not pooled, plain shared memory)."""
         w = torch.utils.data.get_worker_info().id
         released = self.released[w].numpy()
-        free = [i for i in range(self.max_buffers) if released[i] == self._sent[i]]
-        if not free or [(tuple(s), d) for s, d in specs] != self.specs:
-            return None, [batch_tensor(shape, dtype) for shape, dtype in specs]
+        same_shape = [(tuple(s), d) for s, d in specs] == self.specs
+        free = [i for i in range(self.max_buffers) if released[i] == self._sent[i]] if same_shape else []
+        if not free:
+            return None, batch_tensors(specs)
         i = free[0]
         self._sent[i] = secrets.randbits(62) + 1  # never 0, the table's initial value
         return (self.token, w, i, self._sent[i]), [t[w, i] for t in self.tensors]

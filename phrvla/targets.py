@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from phrvla.buffers import BUFFER, batch_tensor, for_transport, worker_pool
+from phrvla.buffers import BUFFER, batch_tensors, for_transport, worker_pool
 from phrvla.errors import PhrvlaError
 from phrvla.policy.configuration_phrvla import GRANULARITIES, TARGET_TYPES
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
@@ -109,13 +109,14 @@ class TargetReader:
         pooled buffer's `BUFFER` tag."""
         specs = self.batch_specs(len(indices))
         pool = worker_pool()
-        tag, (target, mask) = pool.take(specs) if pool is not None else (None, [batch_tensor(*s) for s in specs])
+        tag, (target, mask) = pool.take(specs) if pool is not None else (None, batch_tensors(specs))
         t, m = target.numpy(), mask.numpy()
         try:
             for k, index in enumerate(indices):
                 self.read_into(index, t[k], m[k])
         except BaseException:
-            pool.give_back(tag) if pool is not None else None  # the batch is never sent: its buffer stays usable
+            if pool is not None:
+                pool.give_back(tag)  # the batch is never sent: its buffer stays usable
             raise
         return {TARGET: target, TARGET_MASK: mask} | ({BUFFER: tag} if tag is not None else {})
 

@@ -222,7 +222,8 @@ def run(args: argparse.Namespace) -> int:
         reader = TargetReader(tmp / "store.zarr", TargetSpec(cameras=(CAM,), horizon=args.horizon))
         loaders["targets"] = (_TargetsOnly(reader, src.total_frames - args.horizon), collate)
         n_batches = args.loader_batches
-        files = [f for f in (tmp / "store.zarr" / CAM / "delta_patch").rglob("*") if f.is_file()]
+        arr_dir = tmp / "store.zarr" / CAM / "delta_patch"  # the array the targets are read from
+        files = [f for f in arr_dir.rglob("*") if f.is_file()]
 
         scratch = memoryview(bytearray(max(f.stat().st_size for f in files)))
 
@@ -280,7 +281,6 @@ def run(args: argparse.Namespace) -> int:
 
         from phrvla.shards import RowReader
 
-        arr_dir = tmp / "store.zarr" / CAM / "delta_patch"
         starts = np.random.default_rng(0).integers(0, src.total_frames - args.horizon, 200)
         z, direct = zarr.open_array(arr_dir, mode="r"), RowReader(arr_dir)
         path_rate = {}
