@@ -322,6 +322,13 @@ def prepare(cfg: TrainConfig) -> Run:
     train_eps, held_eps = episodes[: len(episodes) - num_held], episodes[len(episodes) - num_held :]
     delta_timestamps = resolve_delta_timestamps(policy.config, src.meta)
     dataset = LeRobotDataset(src.repo_id, root=src.root, episodes=train_eps, delta_timestamps=delta_timestamps)
+    global_batch = cfg.batch_size * accelerator.num_processes
+    if len(dataset) < global_batch:  # a step's batch could not be filled (the sampler never repeats a frame in one)
+        raise PhrvlaError(
+            f"the training episodes hold {len(dataset)} frames, fewer than the global batch of {global_batch} "
+            f"(--batch-size {cfg.batch_size} x {accelerator.num_processes} processes); lower --batch-size"
+            + (f" or hold out fewer than {num_held} episodes (--holdout-episodes)" if num_held else "")
+        )
     heldout = None
     if held_eps:
         held = LeRobotDataset(src.repo_id, root=src.root, episodes=held_eps, delta_timestamps=delta_timestamps)

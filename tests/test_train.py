@@ -132,6 +132,8 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "--policy-set expects FIELD=VALUE" in err
     rc, err = _cli(capsys, *base, "--mixed-precision", "fp8")
     assert rc == 2 and "--mixed-precision must be bf16 or no, got 'fp8'" in err
+    rc, err = _cli(capsys, *base, "--batch-size", 1000)
+    assert rc == 2 and "fewer than the global batch of 1000 (--batch-size 1000 x 1 processes)" in err
     rc, err = _cli(capsys, *base, "--device", "gpu")
     assert rc == 2 and "--device must be cpu, cuda or cuda:N, got 'gpu'" in err
     if not torch.cuda.is_available():  # CI: a machine without a GPU

@@ -10,6 +10,7 @@ every query to a latent. Parameters grow with w^2 and w x D, not with H x N x D.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -80,8 +81,9 @@ def masked_mse(
     Returns:
         Scalar: mean over valid (b, h) of the mean over (N, D) of the squared error; 0 if none is valid.
     """
-    target = torch.where(mask[:, :, None, None], target, pred.detach())  # invalid steps carry no gradient
-    se = (pred.float() - target.float()).pow(2).mean(dim=(2, 3))  # (B, H)
-    m = mask.to(se.dtype)
-    count = m.sum().clamp(min=1.0) if denominator is None else denominator
-    return (se * m).sum() / count
+    pred = pred.float()  # (B, H, N, D); a no-op in float32, the loss of bf16 autocast predictions in float32
+    # invalid steps take the prediction itself as target: a squared error of exactly 0 and no gradient (whatever the
+    # target holds there, NaN included); one fused mse_loss instead of sub, pow, mean and their backward passes
+    target = torch.where(mask[:, :, None, None], target.float(), pred.detach())
+    count = mask.sum().clamp(min=1) if denominator is None else denominator
+    return F.mse_loss(pred, target, reduction="sum") / (count * (pred.shape[2] * pred.shape[3]))
