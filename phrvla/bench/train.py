@@ -54,7 +54,12 @@ def _target_shape(arch: dict) -> tuple[int, int]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--steps", type=int, default=10, help="timed steps per variant and round")
-    p.add_argument("--rounds", type=int, default=9)
+    p.add_argument(
+        "--rounds",
+        type=positive_int,
+        help="interleaved rounds of the step variants (default: 40 for the tiny policy, whose per-round ratios "
+        "spread over 0.7-1.4 on 2 cores, so that 9 rounds leave the median uncertain by +-0.1; 9 for the real one)",
+    )
     p.add_argument(
         "--warmup",
         type=int,
@@ -137,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
     # untimed steps of a variant per round: the batches its loader prefetched while the other variants ran
     # (free data; DataLoader's prefetch_factor is 2 per worker), and one more
     warm = args.warmup if args.warmup is not None else (1 if real else 2 * args.workers + 1)
+    args.rounds = args.rounds or (9 if real else 40)
     total_steps = args.rounds * (args.steps + warm) + 4  # per variant; one epoch holds them all
     args.target_shape = args.target_shape or ("base" if real else "tiny")
     if args.threads is None and not real and args.device == "cpu":  # the tiny policy: leave the workers their cores
