@@ -85,9 +85,10 @@ class TargetReader:
         return self.spec.horizon, self.num_tokens_per_camera * len(self.spec.cameras), self.dim
 
     def bytes_per_sample(self, itemsize: int = 2) -> int:
-        """Bytes read from the store for one sample (stride-1 dynamics read H rows per camera)."""
+        """Bytes read from the store for one sample: H stored delta rows per camera for stride-1 dynamics, else
+        the window of absolute rows t .. t + H*S (`_camera` reads it whole and subsamples it)."""
         h, n, d = self.shape
-        rows = h if self._reads_deltas else h + 1
+        rows = h if self._reads_deltas else h * self.spec.stride + 1
         return rows * n * d * itemsize
 
     def __call__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -37,6 +37,7 @@ from phrvla.targets import PHRDataset, TargetReader, TargetSpec, collate
 log = logging.getLogger(__name__)
 MIXED_PRECISION = ("bf16", "no")  # accelerate's names; fp16 would need a loss scaler
 PHR_STATE_DIR = "phrvla_policy"  # inside training_state/: the full policy, head included, for --resume
+RUN_SETTINGS = "phrvla_run.json"  # inside training_state/: what a resumed run must repeat to reproduce the batches
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,12 @@ class TrainConfig:
             raise PhrvlaError("--steps and --batch-size must be positive, --num-workers at least 0")
         if self.lambda_align < 0:
             raise PhrvlaError(f"--lambda must be >= 0, got {self.lambda_align}")
+        for flag, value in (("--save-every", self.save_every), ("--eval-every", self.eval_every),
+                            ("--holdout-episodes", self.holdout_episodes)):  # fmt: skip
+            if value < 0:
+                raise PhrvlaError(f"{flag} must be >= 0, got {value}")
+        if self.shuffle_targets and self.lambda_align == 0:
+            raise PhrvlaError("--shuffle-targets is a control of the future head; it needs --lambda > 0")
         if (self.vlm_path is None) == (self.policy_path is None):
             raise PhrvlaError("pass exactly one of --policy-path (a pretrained SmolVLA) and --vlm-path (a SmolVLM)")
         kind, _, index = self.device.partition(":")
@@ -165,6 +172,18 @@ def _check_store_matches_dataset(store: TargetStore, src) -> None:
         )
 
 
+WRIST_LIKE = ("wrist", "gripper", "hand", "eye_in_hand")  # camera key parts of a wrist-mounted camera
+
+
+def default_target_camera(cameras: list[str]) -> str:
+    """The paper's reference target camera: the first wrist-like key of the store, else its first camera."""
+    wrist = [c for c in cameras if any(w in c.lower() for w in WRIST_LIKE)]
+    choice = (wrist or cameras)[0]
+    if not wrist and len(cameras) > 1:
+        log.warning("no wrist-like camera among the store's %s; targets from %s (--camera)", cameras, choice)
+    return choice
+
+
 def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str, ...]) -> PHRVLAConfig:
     from lerobot.configs.types import FeatureType
     from lerobot.datasets.utils import dataset_to_policy_features
@@ -181,15 +200,9 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
     inputs = {k: f for k, f in features.items() if f.type is not FeatureType.ACTION}
     outputs = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
     kwargs = {}
-    if cfg.policy_path is not None:  # start from a pretrained SmolVLA: its own settings, checked against the data
+    if cfg.policy_path is not None:  # start from a pretrained SmolVLA: its own settings, fitted to the data
         base = _pretrained_config(cfg.policy_path)
-        theirs = {k: tuple(f.shape) for k, f in {**base.input_features, **base.output_features}.items()}
-        ours = {k: tuple(f.shape) for k, f in {**inputs, **outputs}.items()}
-        if theirs != ours:
-            raise PhrvlaError(
-                f"pretrained policy {cfg.policy_path} expects features {theirs}, the dataset has {ours}; "
-                "use --vlm-path to train from the VLM, or a policy trained on data like this"
-            )
+        _check_pretrained_fits(cfg.policy_path, base, inputs, outputs)
         kwargs = {f.name: getattr(base, f.name) for f in fields(base) if f.init}
     kwargs.update(
         vlm_model_name=kwargs.get("vlm_model_name", cfg.vlm_path),
@@ -217,6 +230,41 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
         return PHRVLAConfig(**kwargs)
     except ValueError as e:
         raise PhrvlaError(str(e)) from e
+
+
+def _check_pretrained_fits(path: str, base, inputs: dict, outputs: dict) -> None:
+    """What lerobot's `make_policy` allows when it fine-tunes a pretrained SmolVLA on a dataset: the dataset's own
+    features (states and actions are zero-padded to the checkpoint's max_state_dim / max_action_dim, frames
+    resized to its resize_imgs_with_padding), so only larger states or actions, or no camera at all, cannot fit."""
+    from lerobot.configs.types import FeatureType
+
+    state = max((f.shape[0] for f in inputs.values() if f.type is FeatureType.STATE), default=0)
+    action = max((f.shape[0] for f in outputs.values()), default=0)
+    if state > base.max_state_dim or action > base.max_action_dim:
+        raise PhrvlaError(
+            f"pretrained policy {path} expects features of states up to {base.max_state_dim} and actions up to "
+            f"{base.max_action_dim} dimensions, the dataset has {state} and {action}; use --vlm-path to train from "
+            "the VLM, or a policy with larger max_state_dim / max_action_dim"
+        )
+    ours = [k for k, f in inputs.items() if f.type is FeatureType.VISUAL]
+    theirs = [k for k, f in base.input_features.items() if f.type is FeatureType.VISUAL]
+    if not ours:
+        raise PhrvlaError(f"pretrained policy {path} expects features with camera images; the dataset has none")
+    if ours != theirs:
+        log.info("pretrained policy %s saw cameras %s; it is fine-tuned on the dataset's %s", path, theirs, ours)
+
+
+def _check_vlm(name: str, what: str) -> None:
+    """The VLM's config loads (SmolVLA builds its architecture from it), else one line instead of a traceback."""
+    from transformers import AutoConfig
+
+    try:
+        AutoConfig.from_pretrained(name)
+    except (OSError, ValueError) as e:  # no such directory, no such hub id, no network (huggingface_hub errors)
+        raise PhrvlaError(
+            f"{what} {name}: cannot load a VLM config ({type(e).__name__}); give a SmolVLM directory, or a hub id "
+            "that is cached or reachable from here"
+        ) from e
 
 
 def _pretrained_config(path: str):
@@ -297,21 +345,38 @@ def prepare(cfg: TrainConfig) -> Run:
     recorded = store.attrs["dataset"]
     src = LeRobotSource(cfg.dataset or recorded["repo_id"], cfg.root or recorded["root"])
     _check_store_matches_dataset(store, src)
-    cameras = cfg.cameras or (store.cameras[0],)
+    cameras = cfg.cameras or (default_target_camera(store.cameras),)
     reader = TargetReader(store, TargetSpec(cameras, cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride))
     checkpoint = last_checkpoint(cfg.output_dir) if cfg.resume else None
     if cfg.resume and checkpoint is None:
         raise PhrvlaError(f"--resume: no checkpoint in {cfg.output_dir}/checkpoints; start without --resume")
+    saved = checkpoint / "training_state" / RUN_SETTINGS if checkpoint is not None else None
+    if saved is not None and saved.is_file():  # checkpoints before session 7 lack it
+        theirs, ours = json.loads(saved.read_text()), _run_settings(cfg, accelerator)
+        if theirs != ours:
+            raise PhrvlaError(
+                f"--resume: the checkpoint was trained with {theirs}, this command asks for {ours}; a resumed run "
+                "must repeat them to see the same batches (or start a new --output-dir)"
+            )
     torch.manual_seed(cfg.seed)
     if checkpoint is not None:
         policy = _resume_policy(checkpoint / "training_state" / PHR_STATE_DIR)
     else:
-        policy = PHRVLAPolicy(_policy_config(cfg, store, src.meta, cameras))
+        config = _policy_config(cfg, store, src.meta, cameras)
+        _check_vlm(config.vlm_model_name, "--vlm-path" if cfg.policy_path is None else f"{cfg.policy_path}'s VLM")
+        policy = PHRVLAPolicy(config)
         if cfg.policy_path is not None:
             from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-            base = SmolVLAPolicy.from_pretrained(cfg.policy_path)
-            missing, unexpected = policy.load_state_dict(base.state_dict(), strict=False)
+            try:
+                base = SmolVLAPolicy.from_pretrained(cfg.policy_path)
+            except (OSError, ValueError) as e:  # e.g. a directory without model.safetensors
+                raise PhrvlaError(f"cannot load the weights of pretrained policy {cfg.policy_path} ({e})") from e
+            try:
+                missing, unexpected = policy.load_state_dict(base.state_dict(), strict=False)
+            except RuntimeError as e:  # tensor sizes: a --policy-set that changed the architecture
+                first = str(e).split("\n\t")[1] if "\n\t" in str(e) else str(e)
+                raise PhrvlaError(f"weights of {cfg.policy_path} do not fit this SmolVLA config ({first})") from e
             if unexpected or any(not k.startswith("future_head.") for k in missing):
                 raise PhrvlaError(f"weights of {cfg.policy_path} do not fit SmolVLA ({(unexpected or missing)[0]})")
     _check_resumed_settings(cfg, policy.config, cameras) if checkpoint is not None else None
@@ -319,6 +384,11 @@ def prepare(cfg: TrainConfig) -> Run:
     policy.to(accelerator.device)
     episodes = [e.index for e, ok in zip(store.episodes(), store.complete(), strict=True) if ok]
     num_held = cfg.holdout_episodes if len(episodes) > cfg.holdout_episodes else 0
+    if cfg.holdout_episodes and not num_held:
+        log.warning(
+            "no held-out R² of the head: %d complete episodes, --holdout-episodes %d leaves none to train on",
+            len(episodes), cfg.holdout_episodes,
+        )  # fmt: skip
     train_eps, held_eps = episodes[: len(episodes) - num_held], episodes[len(episodes) - num_held :]
     delta_timestamps = resolve_delta_timestamps(policy.config, src.meta)
     dataset = LeRobotDataset(src.repo_id, root=src.root, episodes=train_eps, delta_timestamps=delta_timestamps)
@@ -346,6 +416,8 @@ def prepare(cfg: TrainConfig) -> Run:
         _take_saved_kernel_flags(optimizer, checkpoint)
         start, optimizer, scheduler = load_training_state(checkpoint, optimizer, scheduler)
         _fused_on_cpu(optimizer, cfg.device)  # the saved groups replaced the built ones
+        if start >= cfg.steps:
+            raise PhrvlaError(f"--resume: the checkpoint is at step {start}, --steps {cfg.steps} leaves nothing to run")
     with_head = policy.future_head is not None  # lambda = 0: plain SmolVLA training, no targets read
     samples = dataset  # lerobot's samples; with the head, joined with their targets
     if with_head:
@@ -386,6 +458,11 @@ def prepare(cfg: TrainConfig) -> Run:
     return Run(
         cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean, buffers
     )
+
+
+def _run_settings(cfg: TrainConfig, accelerator) -> dict:
+    """The settings that decide a run's batches and noise, step by step (`StepBatches`, `step_noise`)."""
+    return {"batch_size": cfg.batch_size, "processes": accelerator.num_processes, "seed": cfg.seed}
 
 
 def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, cameras: tuple[str, ...]) -> None:
@@ -549,6 +626,7 @@ def save(run: Run, step: int) -> Path:
     run.postprocessor.save_pretrained(pretrained)
     save_training_state(ckpt, step, run.optimizer, run.scheduler)
     run.policy.save_pretrained(ckpt / "training_state" / PHR_STATE_DIR)
+    (ckpt / "training_state" / RUN_SETTINGS).write_text(json.dumps(_run_settings(run.cfg, run.accelerator)) + "\n")
     update_last_checkpoint(ckpt)
     return ckpt
 

@@ -60,6 +60,13 @@ def test_bytes_per_sample(siglip_store):
     assert dyn.bytes_per_sample() == 5 * 16 * 32 * 2  # five stored delta rows of float16
     both = TargetReader(siglip_store, TargetSpec(cameras=(WRIST, FRONT), target_type="absolute", horizon=5))
     assert both.bytes_per_sample() == 6 * 32 * 32 * 2  # rows t..t+5 of two cameras' patches
+    strided = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=3, stride=3))
+    assert strided.bytes_per_sample() == 10 * 16 * 32 * 2  # the window t..t+9, subsampled to t, t+3, t+6, t+9
+    read = []
+    real = strided.arrays[WRIST].read
+    strided.arrays[WRIST].read = lambda a, b, **kw: read.append(b - a) or real(a, b, **kw)
+    strided(7)  # episode 1 (rows 7-18) holds the whole window
+    assert read == [10]  # what the reader really reads
 
 
 def test_dataset_join_adds_the_targets_of_each_sample(siglip_store, dataset_root):

@@ -101,7 +101,10 @@ def test_training_needs_no_encoder(tmp_path, dataset_root, siglip_dir, vlm_dir):
         == 0
     )
     shutil.rmtree(encoder)  # the encoder's weights are gone
-    assert len(train(_cfg(store, tmp_path / "run", vlm_dir, steps=2))) == 2
+    history = train(_cfg(store, tmp_path / "run", vlm_dir, steps=2))
+    assert [m["step"] for m in history] == [1, 2]
+    assert all(torch.isfinite(torch.tensor([m["loss_vla"], m["loss_align"]])).all() for m in history)
+    assert all(m["loss_align"] > 0 for m in history)  # the head was trained on the store's targets
     code = "import sys, phrvla.train; print(sorted(m for m in sys.modules if m.startswith('phrvla.encoders')))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"  # the trainer does not even import an encoder
@@ -132,6 +135,13 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "--policy-set expects FIELD=VALUE" in err
     rc, err = _cli(capsys, *base, "--mixed-precision", "fp8")
     assert rc == 2 and "--mixed-precision must be bf16 or no, got 'fp8'" in err
+    for flag in ("--save-every", "--eval-every", "--holdout-episodes"):
+        rc, err = _cli(capsys, *base, flag, -1)
+        assert rc == 2 and f"{flag} must be >= 0, got -1" in err
+    rc, err = _cli(capsys, *base, "--shuffle-targets", "--lambda", 0)
+    assert rc == 2 and "--shuffle-targets is a control of the future head; it needs --lambda > 0" in err
+    rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", tmp_path / "nope", "--output-dir", tmp_path / "o")
+    assert rc == 2 and f"--vlm-path {tmp_path / 'nope'}: cannot load a VLM config" in err
     rc, err = _cli(capsys, *base, "--batch-size", 1000)
     assert rc == 2 and "fewer than the global batch of 1000 (--batch-size 1000 x 1 processes)" in err
     rc, err = _cli(capsys, *base, "--device", "gpu")
@@ -147,25 +157,44 @@ def test_policy_set_values_are_json_or_strings():
     )  # fmt: skip
 
 
-def test_pretrained_policy_with_other_features_is_refused(tmp_path, siglip_store, vlm_dir, capsys):
+def _pretrained(vlm_dir, path, **kw):
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+
     from phrvla import tiny
 
-    kw = tiny.smolvla_kwargs(vlm_dir, state_dim=6, cameras=(WRIST,))
-    SmolVLAPolicy(
-        __import__("lerobot.policies.smolvla.configuration_smolvla", fromlist=["x"]).SmolVLAConfig(**kw)
-    ).save_pretrained(tmp_path / "other")
-    rc, err = _cli(
-        capsys,
-        "--targets",
-        siglip_store,
-        "--policy-path",
-        tmp_path / "other",
-        "--output-dir",
-        tmp_path / "o",
-        "--steps",
-        1,
-    )
-    assert rc == 2 and "expects features" in err
+    torch.manual_seed(1)
+    policy = SmolVLAPolicy(SmolVLAConfig(**{**tiny.smolvla_kwargs(vlm_dir, state_dim=6, cameras=(WRIST,)), **kw}))
+    policy.save_pretrained(path)
+    return policy
+
+
+def test_pretrained_policy_is_fine_tuned_on_the_datasets_own_features(tmp_path, siglip_store, vlm_dir):
+    from phrvla.train import prepare, train_step
+
+    # trained on other data: state 6, one camera at 64 px; the fixture dataset has state 4 and two cameras
+    base = _pretrained(vlm_dir, tmp_path / "other")
+    run = prepare(_cfg(siglip_store, tmp_path / "o", None, vlm_path=None, policy_path=str(tmp_path / "other")))
+    features = run.policy.config.input_features
+    assert sorted(features) == sorted([WRIST, "observation.images.front", "observation.state"])
+    assert features["observation.state"].shape == (4,)  # zero-padded to max_state_dim, as lerobot does
+    theirs = base.state_dict()
+    assert all(torch.equal(v, theirs[k]) for k, v in run.policy.state_dict().items() if not k.startswith("future_"))
+    m = train_step(run, next(iter(run.loader)), 1)
+    assert torch.isfinite(torch.tensor([m["loss_vla"], m["loss_align"]])).all()
+
+
+def test_pretrained_policy_that_cannot_fit_the_dataset_is_refused(tmp_path, siglip_store, vlm_dir, capsys):
+    _pretrained(vlm_dir, tmp_path / "small", max_state_dim=3)  # the dataset's states have 4 dimensions
+    base = ["--targets", siglip_store, "--output-dir", tmp_path / "o", "--steps", 1]
+    rc, err = _cli(capsys, *base, "--policy-path", tmp_path / "small")
+    assert rc == 2 and "expects features of states up to 3 and actions up to 8 dimensions, the dataset has 4" in err
+    _pretrained(vlm_dir, tmp_path / "fits")
+    rc, err = _cli(capsys, *base, "--policy-path", tmp_path / "fits", "--policy-set", "max_state_dim=16")
+    assert rc == 2 and f"weights of {tmp_path / 'fits'} do not fit this SmolVLA config (size mismatch" in err
+    shutil.copytree(tmp_path / "fits", tmp_path / "no-weights")  # fits, but its weights are gone
+    (tmp_path / "no-weights" / "model.safetensors").unlink()
+    rc, err = _cli(capsys, *base, "--policy-path", tmp_path / "no-weights")
+    assert rc == 2 and f"cannot load the weights of pretrained policy {tmp_path / 'no-weights'}" in err
     with pytest.raises(PhrvlaError, match="exactly one of --policy-path"):
         TrainConfig(targets=siglip_store, output_dir=tmp_path, vlm_path="a", policy_path="b")
 
@@ -224,6 +253,13 @@ def test_resume_with_other_target_settings_is_refused(tmp_path, siglip_store, vl
     train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1))
     with pytest.raises(PhrvlaError, match="--resume: the checkpoint was trained with"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, lambda_align=0.05))
+    with pytest.raises(PhrvlaError, match=r"trained with \{'batch_size': 4, 'processes': 1, 'seed': 0\}, .* asks for "
+                       r"\{'batch_size': 2, 'processes': 1, 'seed': 0\}; a resumed run must repeat them"):  # fmt: skip
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, batch_size=2))
+    with pytest.raises(PhrvlaError, match="'seed': 3"):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, seed=3))
+    with pytest.raises(PhrvlaError, match="the checkpoint is at step 1, --steps 1 leaves nothing to run"):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, resume=True))
 
 
 def test_resume_from_a_checkpoint_of_another_head_is_refused_not_randomly_filled(tmp_path, siglip_store, vlm_dir):
@@ -461,3 +497,24 @@ def test_loader_workers_and_their_recycled_buffers_train_exactly_as_in_process_r
         ]
         losses = [[(m["loss_vla"], m["loss_align"]) for m in history] for history in runs]
         assert losses[0] == losses[1] and len(set(losses[0])) == 10
+
+
+def test_default_target_camera_is_the_wrist_like_one(caplog):
+    from phrvla.train import default_target_camera
+
+    assert default_target_camera(["observation.images.front", "observation.images.wrist"]) == "observation.images.wrist"
+    assert default_target_camera(["observation.images.top", "observation.images.Gripper"]) == (
+        "observation.images.Gripper"
+    )
+    assert default_target_camera(["observation.images.image", "observation.images.wrist_image"]).endswith("wrist_image")
+    assert default_target_camera(["observation.images.top"]) == "observation.images.top" and not caplog.records
+    assert default_target_camera(["observation.images.top", "observation.images.side"]) == "observation.images.top"
+    assert "no wrist-like camera" in caplog.text and "--camera" in caplog.text
+
+
+def test_too_few_episodes_to_hold_out_is_said(tmp_path, siglip_store, vlm_dir, caplog):
+    from phrvla.train import prepare
+
+    run = prepare(_cfg(siglip_store, tmp_path / "r", vlm_dir, holdout_episodes=3))  # the store has 3 episodes
+    assert run.heldout is None and len(run.loader.batch_sampler) == 4
+    assert "no held-out R² of the head: 3 complete episodes, --holdout-episodes 3 leaves none" in caplog.text
