@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import torch
@@ -237,9 +237,11 @@ def _check_pretrained_fits(path: str, base, inputs: dict, outputs: dict) -> None
     features (states and actions are zero-padded to the checkpoint's max_state_dim / max_action_dim, frames
     resized to its resize_imgs_with_padding), so only larger states or actions, or no camera at all, cannot fit."""
     from lerobot.configs.types import FeatureType
+    from lerobot.utils.constants import ACTION, OBS_STATE
 
-    state = max((f.shape[0] for f in inputs.values() if f.type is FeatureType.STATE), default=0)
-    action = max((f.shape[0] for f in outputs.values()), default=0)
+    if OBS_STATE not in inputs or ACTION not in outputs:
+        raise PhrvlaError(f"SmolVLA needs '{OBS_STATE}' and '{ACTION}' features; the dataset has {sorted(inputs)}")
+    state, action = inputs[OBS_STATE].shape[0], outputs[ACTION].shape[0]  # what SmolVLA pads and projects
     if state > base.max_state_dim or action > base.max_action_dim:
         raise PhrvlaError(
             f"pretrained policy {path} expects features of states up to {base.max_state_dim} and actions up to "
@@ -259,12 +261,14 @@ def _check_vlm(name: str, what: str) -> None:
     from transformers import AutoConfig
 
     try:
-        AutoConfig.from_pretrained(name)
+        kind = AutoConfig.from_pretrained(name).model_type
     except (OSError, ValueError) as e:  # no such directory, no such hub id, no network (huggingface_hub errors)
+        kind = f"none ({type(e).__name__})"
+    if kind not in ("smolvlm", "idefics3"):  # AutoConfig also guesses a type from the name of an empty directory
         raise PhrvlaError(
-            f"{what} {name}: cannot load a VLM config ({type(e).__name__}); give a SmolVLM directory, or a hub id "
+            f"{what} {name}: cannot load a SmolVLM config (model type {kind}); give a SmolVLM directory, or a hub id "
             "that is cached or reachable from here"
-        ) from e
+        )
 
 
 def _pretrained_config(path: str):
@@ -345,19 +349,16 @@ def prepare(cfg: TrainConfig) -> Run:
     recorded = store.attrs["dataset"]
     src = LeRobotSource(cfg.dataset or recorded["repo_id"], cfg.root or recorded["root"])
     _check_store_matches_dataset(store, src)
-    cameras = cfg.cameras or (default_target_camera(store.cameras),)
-    reader = TargetReader(store, TargetSpec(cameras, cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride))
     checkpoint = last_checkpoint(cfg.output_dir) if cfg.resume else None
     if cfg.resume and checkpoint is None:
         raise PhrvlaError(f"--resume: no checkpoint in {cfg.output_dir}/checkpoints; start without --resume")
-    saved = checkpoint / "training_state" / RUN_SETTINGS if checkpoint is not None else None
-    if saved is not None and saved.is_file():  # checkpoints before session 7 lack it
-        theirs, ours = json.loads(saved.read_text()), _run_settings(cfg, accelerator)
-        if theirs != ours:
-            raise PhrvlaError(
-                f"--resume: the checkpoint was trained with {theirs}, this command asks for {ours}; a resumed run "
-                "must repeat them to see the same batches (or start a new --output-dir)"
-            )
+    cameras = cfg.cameras or (default_target_camera(store.cameras),)
+    if checkpoint is not None:
+        state = checkpoint / "training_state"
+        _check_resumable(cfg, accelerator, state)
+        if cfg.cameras is None:  # the cameras the run was trained on (the default was another before session 7)
+            cameras = tuple(json.loads((state / PHR_STATE_DIR / "config.json").read_text())["target_cameras"])
+    reader = TargetReader(store, TargetSpec(cameras, cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride))
     torch.manual_seed(cfg.seed)
     if checkpoint is not None:
         policy = _resume_policy(checkpoint / "training_state" / PHR_STATE_DIR)
@@ -368,10 +369,13 @@ def prepare(cfg: TrainConfig) -> Run:
         if cfg.policy_path is not None:
             from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
+            # its own architecture on the CPU, without loading its VLM's weights: the checkpoint holds all of them
+            shell = replace(_pretrained_config(cfg.policy_path), load_vlm_weights=False, device="cpu")
             try:
-                base = SmolVLAPolicy.from_pretrained(cfg.policy_path)
+                base = SmolVLAPolicy.from_pretrained(cfg.policy_path, config=shell)
             except (OSError, ValueError) as e:  # e.g. a directory without model.safetensors
-                raise PhrvlaError(f"cannot load the weights of pretrained policy {cfg.policy_path} ({e})") from e
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                raise PhrvlaError(f"cannot load the weights of pretrained policy {cfg.policy_path} ({first})") from e
             try:
                 missing, unexpected = policy.load_state_dict(base.state_dict(), strict=False)
             except RuntimeError as e:  # tensor sizes: a --policy-set that changed the architecture
@@ -416,8 +420,6 @@ def prepare(cfg: TrainConfig) -> Run:
         _take_saved_kernel_flags(optimizer, checkpoint)
         start, optimizer, scheduler = load_training_state(checkpoint, optimizer, scheduler)
         _fused_on_cpu(optimizer, cfg.device)  # the saved groups replaced the built ones
-        if start >= cfg.steps:
-            raise PhrvlaError(f"--resume: the checkpoint is at step {start}, --steps {cfg.steps} leaves nothing to run")
     with_head = policy.future_head is not None  # lambda = 0: plain SmolVLA training, no targets read
     samples = dataset  # lerobot's samples; with the head, joined with their targets
     if with_head:
@@ -461,8 +463,30 @@ def prepare(cfg: TrainConfig) -> Run:
 
 
 def _run_settings(cfg: TrainConfig, accelerator) -> dict:
-    """The settings that decide a run's batches and noise, step by step (`StepBatches`, `step_noise`)."""
-    return {"batch_size": cfg.batch_size, "processes": accelerator.num_processes, "seed": cfg.seed}
+    """The settings that decide a run's samples, batches and noise, step by step (`StepBatches`, `step_noise`)."""
+    return {
+        "global_batch": cfg.batch_size * accelerator.num_processes, "seed": cfg.seed,
+        "holdout_episodes": cfg.holdout_episodes, "shuffle_targets": cfg.shuffle_targets,
+    }  # fmt: skip
+
+
+def _check_resumable(cfg: TrainConfig, accelerator, state: Path) -> None:
+    """Before anything is built: the checkpoint has steps left, and this command repeats its run's settings."""
+    from lerobot.utils.train_utils import load_training_step
+
+    step = load_training_step(state)
+    if step >= cfg.steps:
+        raise PhrvlaError(f"--resume: the checkpoint is at step {step}, --steps {cfg.steps} leaves nothing to run")
+    saved = state / RUN_SETTINGS
+    if not saved.is_file():
+        log.warning("the checkpoint predates %s: its batch, seed and held-out episodes are not checked", saved.name)
+        return
+    theirs, ours = json.loads(saved.read_text()), _run_settings(cfg, accelerator)
+    if theirs != ours:
+        raise PhrvlaError(
+            f"--resume: the checkpoint was trained with {theirs}, this command asks for {ours}; a resumed run "
+            "must repeat them to see the same samples and batches (or start a new --output-dir)"
+        )
 
 
 def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, cameras: tuple[str, ...]) -> None:

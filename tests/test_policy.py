@@ -80,6 +80,12 @@ def test_head_does_not_change_smolvla_or_its_loss(vlm_dir):
     loss_plain, _ = plain.forward(dict(batch), noise=noise, time=time)
     loss, info = phr.forward(dict(batch), noise=noise, time=time)
     assert info["loss_vla"] == loss_plain.item()
+    seen = []  # an independent capture of what action_out_proj receives
+    handle = phr.model.action_out_proj.register_forward_hook(lambda _m, args, _out: seen.append(args[0]))
+    z = phr._vla_forward(dict(batch), noise, time)[2]
+    handle.remove()
+    assert len(seen) == 1 and z is seen[0]
+    assert z.shape == (B, CHUNK, phr.model.vlm_with_expert.expert_hidden_size)  # z_t: (B, chunk, expert width)
     pred = phr.predict_future(dict(batch), noise=noise, time=time)  # (B, H, N, D)
     assert pred.shape == (B, H, P, D)
     # independent reference: squared error of the valid (b, h) steps, averaged

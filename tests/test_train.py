@@ -141,7 +141,11 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     rc, err = _cli(capsys, *base, "--shuffle-targets", "--lambda", 0)
     assert rc == 2 and "--shuffle-targets is a control of the future head; it needs --lambda > 0" in err
     rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", tmp_path / "nope", "--output-dir", tmp_path / "o")
-    assert rc == 2 and f"--vlm-path {tmp_path / 'nope'}: cannot load a VLM config" in err
+    assert rc == 2 and f"--vlm-path {tmp_path / 'nope'}: cannot load a SmolVLM config (model type none" in err
+    (tmp_path / "opt-350m").mkdir()  # empty: AutoConfig would guess a model type from the name
+    opt = tmp_path / "opt-350m"
+    rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", opt, "--output-dir", tmp_path / "o")
+    assert rc == 2 and "cannot load a SmolVLM config" in err
     rc, err = _cli(capsys, *base, "--batch-size", 1000)
     assert rc == 2 and "fewer than the global batch of 1000 (--batch-size 1000 x 1 processes)" in err
     rc, err = _cli(capsys, *base, "--device", "gpu")
@@ -253,9 +257,11 @@ def test_resume_with_other_target_settings_is_refused(tmp_path, siglip_store, vl
     train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1))
     with pytest.raises(PhrvlaError, match="--resume: the checkpoint was trained with"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, lambda_align=0.05))
-    with pytest.raises(PhrvlaError, match=r"trained with \{'batch_size': 4, 'processes': 1, 'seed': 0\}, .* asks for "
-                       r"\{'batch_size': 2, 'processes': 1, 'seed': 0\}; a resumed run must repeat them"):  # fmt: skip
+    with pytest.raises(PhrvlaError, match=r"trained with \{'global_batch': 4, 'seed': 0, 'holdout_episodes': 1, .*"
+                       r"asks for \{'global_batch': 2, .* a resumed run must repeat them"):  # fmt: skip
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, batch_size=2))
+    with pytest.raises(PhrvlaError, match="'holdout_episodes': 0"):  # held-out episodes would become training ones
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, holdout_episodes=0))
     with pytest.raises(PhrvlaError, match="'seed': 3"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, seed=3))
     with pytest.raises(PhrvlaError, match="the checkpoint is at step 1, --steps 1 leaves nothing to run"):
@@ -518,3 +524,22 @@ def test_too_few_episodes_to_hold_out_is_said(tmp_path, siglip_store, vlm_dir, c
     run = prepare(_cfg(siglip_store, tmp_path / "r", vlm_dir, holdout_episodes=3))  # the store has 3 episodes
     assert run.heldout is None and len(run.loader.batch_sampler) == 4
     assert "no held-out R² of the head: 3 complete episodes, --holdout-episodes 3 leaves none" in caplog.text
+
+
+def test_a_target_array_the_store_lacks_is_refused(tmp_path, siglip_store, vlm_dir, capsys):
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    shutil.rmtree(store / WRIST / "delta_mean")  # e.g. a store written without mean latents
+    base = ["--targets", store, "--vlm-path", vlm_dir, "--output-dir", tmp_path / "o", "--steps", 1]
+    rc, err = _cli(capsys, *base, "--camera", WRIST, "--granularity", "mean")
+    assert rc == 2 and f"target store {store} is incomplete: missing 'delta_mean'; recreate it with --overwrite" in err
+    assert (store / WRIST / "patch").is_dir()  # nothing else was touched
+
+
+def test_resume_keeps_the_checkpoints_target_camera(tmp_path, siglip_store, vlm_dir):
+    from conftest import FRONT
+
+    train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, cameras=(FRONT,)))  # not the default camera
+    resumed = train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True))  # no camera given
+    assert [m["step"] for m in resumed] == [2]
+    saved = json.loads((tmp_path / "run/checkpoints/last/training_state/phrvla_policy/config.json").read_text())
+    assert saved["target_cameras"] == [FRONT]
