@@ -543,3 +543,27 @@ def test_resume_keeps_the_checkpoints_target_camera(tmp_path, siglip_store, vlm_
     assert [m["step"] for m in resumed] == [2]
     saved = json.loads((tmp_path / "run/checkpoints/last/training_state/phrvla_policy/config.json").read_text())
     assert saved["target_cameras"] == [FRONT]
+
+
+def test_absolute_targets_are_scored_against_the_mean_training_target(tmp_path, siglip_store, vlm_dir, monkeypatch):
+    import numpy as np
+    import zarr
+
+    from phrvla.policy.modeling_phrvla import TARGET as T
+    from phrvla.train import heldout_r2, prepare
+
+    run = prepare(_cfg(siglip_store, tmp_path / "abs", vlm_dir, target_type="absolute", cameras=(WRIST,)))
+    # independent mean: the stored latents s_{t+k} of every training frame t (episodes 0-1: rows 0-6, 7-18), k = 1..3
+    patch = zarr.open_group(siglip_store, mode="r")[WRIST]["patch"][:].astype(np.float64)
+    episodes = ((0, 6), (7, 18))
+    rows = [t + k for first, last in episodes for t in range(first, last + 1) for k in (1, 2, 3) if t + k <= last]
+    np.testing.assert_allclose(run.target_mean.numpy(), patch[rows].mean(0), rtol=0, atol=1e-5)
+    batches = [b[T] for b in run.heldout]
+    answers = iter([])
+    monkeypatch.setattr(run.policy, "predict_future", lambda batch, noise=None, time=None: next(answers))
+    answers = iter([run.target_mean.expand_as(b).clone() for b in batches])  # the trivial predictor of absolutes
+    r = heldout_r2(run)
+    assert r["heldout_r2"] == r["heldout_r2_vs_mean"] == pytest.approx(0.0, abs=1e-6)
+    assert r["heldout_r2_vs_zero"] > 0.5  # the mean latent is far better than predicting zeros
+    answers = iter(batches)
+    assert heldout_r2(run)["heldout_r2"] == pytest.approx(1.0)
