@@ -567,3 +567,30 @@ def test_absolute_targets_are_scored_against_the_mean_training_target(tmp_path, 
     assert r["heldout_r2_vs_zero"] > 0.5  # the mean latent is far better than predicting zeros
     answers = iter(batches)
     assert heldout_r2(run)["heldout_r2"] == pytest.approx(1.0)
+
+
+def test_the_export_with_its_saved_processors_acts_as_the_trained_policy(tmp_path, siglip_store, vlm_dir):
+    # as lerobot-eval loads a checkpoint: the policy and its processors from pretrained_model/ alone
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from phrvla.policy.modeling_phrvla import TARGET as T
+    from phrvla.policy.modeling_phrvla import TARGET_MASK as M
+    from phrvla.train import prepare, save, train_step
+
+    run = prepare(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2))
+    for step, batch in enumerate(run.loader, start=1):
+        train_step(run, batch, step)
+    out = save(run, 2) / "pretrained_model"
+    config = PreTrainedConfig.from_pretrained(out)
+    loaded = SmolVLAPolicy.from_pretrained(out, config=config)
+    pre, post = make_pre_post_processors(policy_cfg=config, pretrained_path=str(out))
+    lerobot_samples = run.loader.dataset.dataset  # raw samples: unnormalised state, task strings
+    raw = torch.utils.data.default_collate([lerobot_samples[i] for i in (0, 9)])
+    assert T not in raw and M not in raw
+    noise = torch.randn(2, 10, 8)
+    run.policy.eval()
+    want = run.postprocessor(run.policy.predict_action_chunk(run.preprocessor(dict(raw)), noise=noise))
+    got = post(loaded.predict_action_chunk(pre(dict(raw)), noise=noise))
+    assert want.shape == (2, 10, 4) and torch.equal(want, got)
+    assert not torch.equal(got, loaded.predict_action_chunk(pre(dict(raw)), noise=noise))  # the stats were applied
