@@ -184,7 +184,8 @@ def default_target_camera(cameras: list[str]) -> str:
     return choice
 
 
-def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str, ...]) -> PHRVLAConfig:
+def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str, ...], base=None) -> PHRVLAConfig:
+    """The run's policy config; `base`: the config of the pretrained SmolVLA it starts from (`--policy-path`)."""
     from lerobot.configs.types import FeatureType
     from lerobot.datasets.utils import dataset_to_policy_features
 
@@ -200,8 +201,7 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
     inputs = {k: f for k, f in features.items() if f.type is not FeatureType.ACTION}
     outputs = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
     kwargs = {}
-    if cfg.policy_path is not None:  # start from a pretrained SmolVLA: its own settings, fitted to the data
-        base = _pretrained_config(cfg.policy_path)
+    if base is not None:  # start from a pretrained SmolVLA: its own settings, fitted to the data
         _check_pretrained_fits(cfg.policy_path, base, inputs, outputs)
         kwargs = {f.name: getattr(base, f.name) for f in fields(base) if f.init}
     kwargs.update(
@@ -352,32 +352,35 @@ def prepare(cfg: TrainConfig) -> Run:
     checkpoint = last_checkpoint(cfg.output_dir) if cfg.resume else None
     if cfg.resume and checkpoint is None:
         raise PhrvlaError(f"--resume: no checkpoint in {cfg.output_dir}/checkpoints; start without --resume")
-    cameras = cfg.cameras or (default_target_camera(store.cameras),)
     if checkpoint is not None:
-        state = checkpoint / "training_state"
-        _check_resumable(cfg, accelerator, state)
-        if cfg.cameras is None:  # the cameras the run was trained on (the default was another before session 7)
-            cameras = tuple(json.loads((state / PHR_STATE_DIR / "config.json").read_text())["target_cameras"])
+        _check_resumable(cfg, accelerator, checkpoint / "training_state")
+    cameras = cfg.cameras
+    if cameras is None and checkpoint is not None:  # the run's own cameras (the default was another before session 7)
+        saved = checkpoint / "training_state" / PHR_STATE_DIR / "config.json"
+        cameras = tuple(json.loads(saved.read_text())["target_cameras"])
+    elif cameras is None:
+        cameras = (default_target_camera(store.cameras),)
     reader = TargetReader(store, TargetSpec(cameras, cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride))
     torch.manual_seed(cfg.seed)
     if checkpoint is not None:
         policy = _resume_policy(checkpoint / "training_state" / PHR_STATE_DIR)
     else:
-        config = _policy_config(cfg, store, src.meta, cameras)
+        base = _pretrained_config(cfg.policy_path) if cfg.policy_path is not None else None
+        config = _policy_config(cfg, store, src.meta, cameras, base)
         _check_vlm(config.vlm_model_name, "--vlm-path" if cfg.policy_path is None else f"{cfg.policy_path}'s VLM")
         policy = PHRVLAPolicy(config)
         if cfg.policy_path is not None:
             from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
             # its own architecture on the CPU, without loading its VLM's weights: the checkpoint holds all of them
-            shell = replace(_pretrained_config(cfg.policy_path), load_vlm_weights=False, device="cpu")
+            shell = replace(base, load_vlm_weights=False, device="cpu")
             try:
-                base = SmolVLAPolicy.from_pretrained(cfg.policy_path, config=shell)
+                pretrained = SmolVLAPolicy.from_pretrained(cfg.policy_path, config=shell)
             except (OSError, ValueError) as e:  # e.g. a directory without model.safetensors
                 first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
                 raise PhrvlaError(f"cannot load the weights of pretrained policy {cfg.policy_path} ({first})") from e
             try:
-                missing, unexpected = policy.load_state_dict(base.state_dict(), strict=False)
+                missing, unexpected = policy.load_state_dict(pretrained.state_dict(), strict=False)
             except RuntimeError as e:  # tensor sizes: a --policy-set that changed the architecture
                 first = str(e).split("\n\t")[1] if "\n\t" in str(e) else str(e)
                 raise PhrvlaError(f"weights of {cfg.policy_path} do not fit this SmolVLA config ({first})") from e
