@@ -135,6 +135,9 @@ def test_config_rejects_a_horizon_longer_than_the_chunk(vlm_dir):
         _phr(vlm_dir, target_horizon=4, target_stride=3)
     with pytest.raises(ValueError, match="target_granularity"):
         _phr(vlm_dir, target_granularity="pixel")
+    with pytest.raises(ValueError, match="compile_model compiles SmolVLA's training forward"):
+        _phr(vlm_dir, compile_model=True)
+    assert _phr(vlm_dir, compile_model=True, lambda_align=0.0).compile_model  # plain SmolVLA: lerobot's option
     mean = _phr(vlm_dir, target_granularity="mean", target_cameras=("a", "b"))
     assert mean.target_tokens == 2 and mean.target_offsets == [1, 2, 3, 4]
 

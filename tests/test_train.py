@@ -133,6 +133,8 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "'chunk_sise' is not a SmolVLA/PHR config field" in err
     rc, err = _cli(capsys, *base, "--policy-set", "chunk_size")
     assert rc == 2 and "--policy-set expects FIELD=VALUE" in err
+    rc, err = _cli(capsys, *base, "--policy-set", "compile_model=true")
+    assert rc == 2 and "compile_model compiles SmolVLA's training forward" in err
     rc, err = _cli(capsys, *base, "--mixed-precision", "fp8")
     assert rc == 2 and "--mixed-precision must be bf16 or no, got 'fp8'" in err
     for flag in ("--save-every", "--eval-every", "--holdout-episodes"):

@@ -49,6 +49,13 @@ class PHRVLAConfig(SmolVLAConfig):
                 f"horizon x stride = {self.target_horizon * self.target_stride} frames is longer than the action "
                 f"chunk ({self.chunk_size}); lower --horizon or --stride"
             )
+        if self.lambda_align > 0 and self.compile_model:
+            # measured: a compiled forward reused from a graph traced without the hook never calls it
+            raise ValueError(
+                "compile_model compiles SmolVLA's training forward, and the future head reads z_t there through a "
+                "hook that torch.compile does not reliably keep; set compile_model=false (or --lambda 0 for plain "
+                "SmolVLA)"
+            )
         if self.head_width is not None and self.head_width % self.head_num_heads:
             raise ValueError(f"head_width ({self.head_width}) must be a multiple of head_num_heads")
 
