@@ -75,8 +75,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.steps <= 0 or self.batch_size <= 0 or self.num_workers < 0:
             raise PhrvlaError("--steps and --batch-size must be positive, --num-workers at least 0")
-        if self.lambda_align < 0:
-            raise PhrvlaError(f"--lambda must be >= 0, got {self.lambda_align}")
+        if not 0 <= self.lambda_align < float("inf"):  # NaN included
+            raise PhrvlaError(f"--lambda must be a finite number >= 0, got {self.lambda_align}")
         for flag, value in (("--save-every", self.save_every), ("--eval-every", self.eval_every),
                             ("--holdout-episodes", self.holdout_episodes)):  # fmt: skip
             if value < 0:
@@ -225,11 +225,34 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
     unknown = [k for k, _ in cfg.policy_overrides if k not in known]
     if unknown:
         raise PhrvlaError(f"--policy-set: '{unknown[0]}' is not a SmolVLA/PHR config field; see PHRVLAConfig")
+    for name, value in cfg.policy_overrides:
+        _check_override(name, value)
     kwargs.update(dict(cfg.policy_overrides))
     try:
         return PHRVLAConfig(**kwargs)
     except ValueError as e:
         raise PhrvlaError(str(e)) from e
+
+
+def _check_override(name: str, value) -> None:
+    """A `--policy-set` value of its field's annotated type (None, and types JSON cannot write, are left to the
+    config to judge): e.g. optimizer_lr=abc is refused here rather than failing deep inside lerobot."""
+    import types
+    import typing
+
+    kinds = {bool: ((bool,), "true or false"), int: ((int,), "an integer"), float: ((int, float), "a number"),
+             str: ((str,), "a string"), Path: ((str,), "a path"), tuple: ((tuple,), "a JSON list"),
+             list: ((tuple,), "a JSON list"), dict: ((dict,), "a JSON object")}  # fmt: skip
+    hint = typing.get_type_hints(PHRVLAConfig)[name]
+    arms = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+    arms = [typing.get_origin(a) or a for a in arms if a is not type(None)]
+    if value is None or any(a not in kinds for a in arms):
+        return
+    for accepted, _ in (kinds[a] for a in arms):
+        if isinstance(value, accepted) and not (isinstance(value, bool) and bool not in accepted):
+            return
+    words = " or ".join(kinds[a][1] for a in arms)
+    raise PhrvlaError(f"--policy-set {name}: expects {words}, got {json.dumps(value)}")
 
 
 def _check_pretrained_fits(path: str, base, inputs: dict, outputs: dict) -> None:
@@ -624,7 +647,10 @@ def train_step(run: Run, batch: dict, step: int) -> dict:
         loss, info = run.model(batch, noise=noise, time=time, align_denominator=denominator)
     run.optimizer.zero_grad(set_to_none=True)
     acc.backward(loss)
-    grad_norm = acc.clip_grad_norm_(run.model.parameters(), config.optimizer_grad_clip_norm)
+    if config.optimizer_grad_clip_norm > 0:
+        grad_norm = acc.clip_grad_norm_(run.model.parameters(), config.optimizer_grad_clip_norm)
+    else:  # as lerobot's update_policy: 0 means no clipping, the norm is only measured
+        grad_norm = torch.nn.utils.clip_grad_norm_(run.model.parameters(), float("inf"), error_if_nonfinite=False)
     run.optimizer.step()
     if run.scheduler is not None:
         run.scheduler.step()

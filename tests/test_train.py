@@ -131,6 +131,13 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "--resume: no checkpoint" in err
     rc, err = _cli(capsys, *base, "--policy-set", "chunk_sise=10")
     assert rc == 2 and "'chunk_sise' is not a SmolVLA/PHR config field" in err
+    rc, err = _cli(capsys, *base, "--policy-set", "optimizer_lr=abc")
+    assert rc == 2 and '--policy-set optimizer_lr: expects a number, got "abc"' in err
+    rc, err = _cli(capsys, *base, "--policy-set", "chunk_size=10.5")
+    assert rc == 2 and "--policy-set chunk_size: expects an integer, got 10.5" in err
+    for bad in ("nan", "inf", "-1"):
+        rc, err = _cli(capsys, *base, "--lambda", bad)
+        assert rc == 2 and "--lambda must be a finite number >= 0, got" in err
     rc, err = _cli(capsys, *base, "--policy-set", "chunk_size")
     assert rc == 2 and "--policy-set expects FIELD=VALUE" in err
     rc, err = _cli(capsys, *base, "--policy-set", "compile_model=true")

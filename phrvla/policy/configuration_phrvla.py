@@ -40,8 +40,8 @@ class PHRVLAConfig(SmolVLAConfig):
             raise ValueError(f"target_type must be one of {TARGET_TYPES}, got {self.target_type!r}")
         if not self.target_cameras:
             raise ValueError("target_cameras must name at least one camera of the target store")
-        if self.lambda_align < 0:
-            raise ValueError(f"lambda_align must be >= 0, got {self.lambda_align}")
+        if not 0 <= self.lambda_align < float("inf"):  # NaN included
+            raise ValueError(f"lambda_align must be a finite number >= 0, got {self.lambda_align}")
         if self.target_horizon <= 0 or self.target_stride <= 0:
             raise ValueError("target_horizon and target_stride must be positive")
         if self.target_horizon * self.target_stride > self.chunk_size:
