@@ -366,6 +366,8 @@ def prepare(cfg: TrainConfig) -> Run:
     from phrvla.dataset import LeRobotSource
 
     accelerator = make_accelerator(cfg.device, cfg.precision)
+    torch.backends.cudnn.benchmark = True  # as lerobot_train sets them (CUDA only: no effect on CPU numerics)
+    torch.backends.cuda.matmul.allow_tf32 = True
     if not accelerator.is_main_process:  # one process reports
         logging.getLogger("phrvla").setLevel(logging.WARNING)
     store = TargetStore.open(cfg.targets)

@@ -112,7 +112,11 @@ def _lerobot(dataset_root, vlm_dir, out, batches, fused: bool, clip: float = CLI
 
 @pytest.fixture(scope="module")
 def phrvla_run(tmp_path_factory, siglip_store, vlm_dir):
-    return _phrvla(siglip_store, tmp_path_factory.mktemp("phrvla"), vlm_dir)
+    torch.backends.cudnn.benchmark = torch.backends.cuda.matmul.allow_tf32 = False
+    run = _phrvla(siglip_store, tmp_path_factory.mktemp("phrvla"), vlm_dir)
+    # lerobot_train's CUDA settings (cuDNN autotuning, TF32 matmuls), set by phrvla's trainer too
+    assert torch.backends.cudnn.benchmark and torch.backends.cuda.matmul.allow_tf32
+    return run
 
 
 def test_lambda_zero_trains_bit_identically_to_lerobots_trainer(tmp_path, phrvla_run, dataset_root, vlm_dir):
