@@ -23,13 +23,19 @@ class _StderrHandler(logging.StreamHandler):
         pass
 
 
-def run_cli(prog: str, main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None) -> int:
+RESUME_HINT = "completed work is kept, re-run the same command to resume"
+
+
+def run_cli(
+    prog: str, main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None, resume_hint: str = RESUME_HINT
+) -> int:
     """Runs a CLI main function; a `PhrvlaError` becomes one line on stderr and exit code 2.
 
     Args:
         prog: program name used as the message prefix.
         main: the CLI body; returns the exit code.
         argv: command-line arguments (None means `sys.argv[1:]`).
+        resume_hint: what an interrupted run keeps and how to continue it (after "interrupted; ").
 
     Returns:
         The process exit code.
@@ -52,5 +58,5 @@ def run_cli(prog: str, main: Callable[[Sequence[str] | None], int], argv: Sequen
             logging.getLogger("asyncio").disabled = True
         return 2
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted; completed work is kept, re-run the same command to resume", file=sys.stderr)
+        print(f"{prog}: interrupted; {resume_hint}", file=sys.stderr)
         return 130

@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
@@ -344,6 +346,21 @@ def make_accelerator(device: str, mixed_precision: str):
         ) from e
 
 
+@contextmanager
+def _reading_checkpoint(checkpoint: Path):
+    """Files of a checkpoint that are missing, cut short or unreadable become one line."""
+    from safetensors import SafetensorError
+
+    try:
+        yield
+    except (OSError, ValueError, KeyError, SafetensorError) as e:  # json.JSONDecodeError is a ValueError
+        what = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise PhrvlaError(
+            f"--resume: checkpoint {checkpoint} is damaged or incomplete ({type(e).__name__}: {what}); point "
+            f"checkpoints/last at an earlier checkpoint to resume from it, or start a new --output-dir"
+        ) from e
+
+
 def _resume_policy(path: Path) -> PHRVLAPolicy:
     """The full policy of a checkpoint, every weight loaded (lerobot's default, strict=False, would leave
     weights the checkpoint lacks at their random init, e.g. a future head of another phrvla version)."""
@@ -370,6 +387,7 @@ def prepare(cfg: TrainConfig) -> Run:
     torch.backends.cuda.matmul.allow_tf32 = True
     if not accelerator.is_main_process:  # one process reports
         logging.getLogger("phrvla").setLevel(logging.WARNING)
+    _check_output_dir(cfg)
     store = TargetStore.open(cfg.targets)
     recorded = store.attrs["dataset"]
     src = LeRobotSource(cfg.dataset or recorded["repo_id"], cfg.root or recorded["root"])
@@ -378,17 +396,20 @@ def prepare(cfg: TrainConfig) -> Run:
     if cfg.resume and checkpoint is None:
         raise PhrvlaError(f"--resume: no checkpoint in {cfg.output_dir}/checkpoints; start without --resume")
     if checkpoint is not None:
-        _check_resumable(cfg, accelerator, checkpoint / "training_state")
+        with _reading_checkpoint(checkpoint):
+            _check_resumable(cfg, accelerator, checkpoint / "training_state")
     cameras = cfg.cameras
     if cameras is None and checkpoint is not None:  # the run's own cameras (the default was another before session 7)
-        saved = checkpoint / "training_state" / PHR_STATE_DIR / "config.json"
-        cameras = tuple(json.loads(saved.read_text())["target_cameras"])
+        with _reading_checkpoint(checkpoint):
+            saved = checkpoint / "training_state" / PHR_STATE_DIR / "config.json"
+            cameras = tuple(json.loads(saved.read_text())["target_cameras"])
     elif cameras is None:
         cameras = (default_target_camera(store.cameras),)
     reader = TargetReader(store, TargetSpec(cameras, cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride))
     torch.manual_seed(cfg.seed)
     if checkpoint is not None:
-        policy = _resume_policy(checkpoint / "training_state" / PHR_STATE_DIR)
+        with _reading_checkpoint(checkpoint):
+            policy = _resume_policy(checkpoint / "training_state" / PHR_STATE_DIR)
     else:
         base = _pretrained_config(cfg.policy_path) if cfg.policy_path is not None else None
         config = _policy_config(cfg, store, src.meta, cameras, base)
@@ -415,6 +436,10 @@ def prepare(cfg: TrainConfig) -> Run:
     _warn_if_untrained(store, policy.config.vlm_model_name)
     policy.to(accelerator.device)
     episodes = [e.index for e, ok in zip(store.episodes(), store.complete(), strict=True) if ok]
+    if not episodes:
+        raise PhrvlaError(
+            f"target store {cfg.targets} has no complete episode yet; run (or finish) phrvla-precompute on it first"
+        )
     num_held = cfg.holdout_episodes if len(episodes) > cfg.holdout_episodes else 0
     if cfg.holdout_episodes and not num_held:
         log.warning(
@@ -445,8 +470,9 @@ def prepare(cfg: TrainConfig) -> Run:
     if checkpoint is not None:
         from lerobot.utils.train_utils import load_training_state
 
-        _take_saved_kernel_flags(optimizer, checkpoint)
-        start, optimizer, scheduler = load_training_state(checkpoint, optimizer, scheduler)
+        with _reading_checkpoint(checkpoint):
+            _take_saved_kernel_flags(optimizer, checkpoint)
+            start, optimizer, scheduler = load_training_state(checkpoint, optimizer, scheduler)
         _fused_on_cpu(optimizer, cfg.device)  # the saved groups replaced the built ones
     with_head = policy.future_head is not None  # lambda = 0: plain SmolVLA training, no targets read
     samples = dataset  # lerobot's samples; with the head, joined with their targets
@@ -488,6 +514,41 @@ def prepare(cfg: TrainConfig) -> Run:
     return Run(
         cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean, buffers
     )
+
+
+def _check_output_dir(cfg: TrainConfig) -> None:
+    """A new run never writes into another run's directory: its checkpoints and metrics would mix."""
+    out = cfg.output_dir
+    if out.exists() and not out.is_dir():
+        raise PhrvlaError(f"--output-dir {out} is a file; choose a directory")
+    ckpts = out / "checkpoints"
+    if not cfg.resume and ckpts.is_dir() and any(ckpts.iterdir()):
+        steps = sorted(p.name for p in ckpts.iterdir() if p.name.isdigit())
+        raise PhrvlaError(
+            f"--output-dir {out} already holds a run (checkpoints {', '.join(steps) or 'checkpoints/last'}); pass "
+            "--resume to continue it, or choose a new --output-dir"
+        )
+
+
+def _open_metrics(path: Path, start: int):
+    """`metrics.jsonl` opened for appending the steps after `start`. A resumed run keeps the lines of steps up
+    to its checkpoint and drops later ones (logged before an interruption, run again now) and lines cut by a
+    crash; a new run replaces the log of an earlier one that saved no checkpoint."""
+    kept = []
+    if path.is_file() and start > 0:
+        for line in path.read_text().splitlines():
+            try:
+                m = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(m, dict) and isinstance(m.get("step"), int) and m["step"] <= start:
+                kept.append(line + "\n")
+    elif path.is_file() and path.stat().st_size:
+        log.warning("%s of an earlier run that saved no checkpoint is replaced", path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(kept))
+    tmp.replace(path)
+    return path.open("a")
 
 
 def _run_settings(cfg: TrainConfig, accelerator) -> dict:
@@ -695,13 +756,18 @@ def train(cfg: TrainConfig) -> list[dict]:
         cfg.output_dir.mkdir(parents=True, exist_ok=True)
     history = []
     bar = tqdm(total=cfg.steps, initial=run.start_step, disable=not (cfg.progress and main), desc="train", unit="step")
-    metrics_file = (cfg.output_dir / "metrics.jsonl").open("a") if main else None
+    metrics_file = _open_metrics(cfg.output_dir / "metrics.jsonl", run.start_step) if main else None
     t_data = time.perf_counter()
     try:
         for step, batch in enumerate(run.loader, start=run.start_step + 1):
             data_wait = time.perf_counter() - t_data
             t0 = time.perf_counter()
             m = {"step": step, **train_step(run, batch, step)}
+            if not math.isfinite(m["loss"]):  # nothing to learn from: stop before a broken checkpoint is saved
+                raise PhrvlaError(
+                    f"the loss is {m['loss']} at step {step} (action {m['loss_vla']}, alignment {m['loss_align']}); "
+                    f"check the targets with phrvla-inspect {cfg.targets} --check, or lower the learning rate"
+                )
             m["samples_per_s"] = cfg.batch_size * acc.num_processes / max(time.perf_counter() - t0 + data_wait, 1e-9)
             m["data_wait_s"] = data_wait
             if main and ((cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps):

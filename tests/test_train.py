@@ -82,6 +82,68 @@ def test_resume_reproduces_the_uninterrupted_losses(tmp_path, siglip_store, vlm_
         )
 
 
+def test_resume_logs_each_step_once_and_a_new_run_cannot_write_into_an_old_ones_directory(
+    tmp_path, siglip_store, vlm_dir, monkeypatch
+):
+    import phrvla.train as tr
+
+    real, calls = tr.train_step, []
+
+    def interrupted(run, batch, step):
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # step 3 ran and was logged, its checkpoint (at 4) never came
+        calls.append(1)
+        return real(run, batch, step)
+
+    out = tmp_path / "cut"
+    monkeypatch.setattr(tr, "train_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(siglip_store, out, vlm_dir, save_every=2))
+    monkeypatch.undo()
+    log = out / "metrics.jsonl"
+    with log.open("a") as f:
+        f.write('{"step": 3, "loss": 0.1')  # a line cut short by a crash
+    resumed = train(_cfg(siglip_store, out, vlm_dir, resume=True))
+    lines = [json.loads(x) for x in log.read_text().splitlines()]
+    assert [m["step"] for m in lines] == [1, 2, 3, 4]  # step 3 once, from the resumed run; no cut line
+    assert [m["loss"] for m in lines[2:]] == [m["loss"] for m in resumed]
+
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    logged = log.read_text()
+    with pytest.raises(PhrvlaError, match=r"already holds a run \(checkpoints 000002, 000004\); pass --resume"):
+        train(_cfg(siglip_store, out, vlm_dir))  # the same command without --resume
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before and log.read_text() == logged
+
+    for damage in ("training_state/training_step.json", "training_state/phrvla_policy/model.safetensors"):
+        broken = tmp_path / damage.replace("/", "_")
+        shutil.copytree(out, broken, symlinks=True)  # checkpoints/last stays a link to 000004
+        f = broken / "checkpoints" / "000004" / damage
+        f.write_bytes(f.read_bytes()[:10])  # cut short
+        with pytest.raises(PhrvlaError, match=r"000004 is damaged or incomplete \(.*point checkpoints/last at an"):
+            train(_cfg(siglip_store, broken, vlm_dir, steps=6, resume=True))
+
+
+def test_a_store_without_a_complete_episode_and_a_diverging_loss_stop_in_one_line(
+    tmp_path, siglip_store, vlm_dir, monkeypatch
+):
+    import zarr
+
+    empty = copy_tree(siglip_store, tmp_path / "empty.zarr")
+    flags = zarr.open_array(empty / "meta" / "complete", mode="r+")
+    flags[:] = False  # as right after phrvla-precompute started
+    with pytest.raises(PhrvlaError, match="has no complete episode yet; run \\(or finish\\) phrvla-precompute"):
+        train(_cfg(empty, tmp_path / "a", vlm_dir))
+
+    import phrvla.train as tr
+
+    real = tr.train_step
+    monkeypatch.setattr(tr, "train_step", lambda run, batch, step: {**real(run, batch, step), "loss": float("nan")})
+    out = tmp_path / "nan"
+    with pytest.raises(PhrvlaError, match="the loss is nan at step 1 .*phrvla-inspect .* --check"):
+        train(_cfg(siglip_store, out, vlm_dir, save_every=1))
+    assert not (out / "checkpoints").exists()  # no checkpoint of a broken model
+
+
 def test_training_needs_no_encoder(tmp_path, dataset_root, siglip_dir, vlm_dir):
     encoder = copy_tree(siglip_dir, tmp_path / "encoder")
     store = tmp_path / "s.zarr"
@@ -140,6 +202,9 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
         assert rc == 2 and "--lambda must be a finite number >= 0, got" in err
     rc, err = _cli(capsys, *base, "--policy-set", "chunk_size")
     assert rc == 2 and "--policy-set expects FIELD=VALUE" in err
+    (tmp_path / "afile").write_text("x")
+    rc, err = _cli(capsys, *base[:4], "--output-dir", tmp_path / "afile")
+    assert rc == 2 and f"--output-dir {tmp_path / 'afile'} is a file; choose a directory" in err
     rc, err = _cli(capsys, *base, "--policy-set", "compile_model=true")
     assert rc == 2 and "compile_model compiles SmolVLA's training forward" in err
     rc, err = _cli(capsys, *base, "--mixed-precision", "fp8")
@@ -162,6 +227,17 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     if not torch.cuda.is_available():  # CI: a machine without a GPU
         rc, err = _cli(capsys, *base, "--device", "cuda")
         assert rc == 2 and "--device cuda was given but no CUDA device is available" in err
+
+
+def test_an_interrupted_run_is_told_to_resume_with_the_flag(monkeypatch, capsys):
+    def interrupted(argv):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_cli, "main", interrupted)
+    with pytest.raises(SystemExit) as exit_:
+        train_cli.entry()
+    assert exit_.value.code == 130  # re-running the same command would be refused: the run dir holds checkpoints
+    assert "interrupted; checkpoints already saved are kept; re-run with --resume" in capsys.readouterr().err
 
 
 def test_policy_set_values_are_json_or_strings():

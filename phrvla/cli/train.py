@@ -150,8 +150,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+INTERRUPTED = "checkpoints already saved are kept; re-run with --resume to continue from the last one"
+
+
 def entry() -> None:
-    sys.exit(run_cli("phrvla-train", main, None))
+    sys.exit(run_cli("phrvla-train", main, None, resume_hint=INTERRUPTED))
 
 
 if __name__ == "__main__":
