@@ -289,6 +289,8 @@ def _check_vlm(name: str, what: str) -> None:
         kind = AutoConfig.from_pretrained(name).model_type
     except (OSError, ValueError) as e:  # no such directory, no such hub id, no network (huggingface_hub errors)
         kind = f"none ({type(e).__name__})"
+    if Path(name).is_dir() and not (Path(name) / "config.json").is_file():
+        kind = "none: the directory has no config.json"  # not the type AutoConfig guessed from its name
     if kind not in ("smolvlm", "idefics3"):  # AutoConfig also guesses a type from the name of an empty directory
         raise PhrvlaError(
             f"{what} {name}: cannot load a SmolVLM config (model type {kind}); give a SmolVLM directory, or a hub id "
@@ -302,7 +304,10 @@ def _pretrained_config(path: str):
     try:
         config = PreTrainedConfig.from_pretrained(path)
     except Exception as e:
-        raise PhrvlaError(f"cannot load a pretrained policy config from {path} ({type(e).__name__})") from e
+        raise PhrvlaError(
+            f"cannot load a pretrained policy config from {path} ({type(e).__name__}); --policy-path takes a SmolVLA "
+            "checkpoint, e.g. OUTPUT_DIR/checkpoints/last/pretrained_model or the hub id lerobot/smolvla_base"
+        ) from e
     if config.type not in ("smolvla", "phrvla"):
         raise PhrvlaError(f"{path} holds a '{config.type}' policy; --policy-path needs a SmolVLA")
     return config

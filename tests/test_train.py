@@ -219,7 +219,9 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     (tmp_path / "opt-350m").mkdir()  # empty: AutoConfig would guess a model type from the name
     opt = tmp_path / "opt-350m"
     rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", opt, "--output-dir", tmp_path / "o")
-    assert rc == 2 and "cannot load a SmolVLM config" in err
+    assert rc == 2 and "cannot load a SmolVLM config (model type none: the directory has no config.json)" in err
+    rc, err = _cli(capsys, "--targets", siglip_store, "--policy-path", opt, "--output-dir", tmp_path / "o")
+    assert rc == 2 and "--policy-path takes a SmolVLA checkpoint, e.g. OUTPUT_DIR/checkpoints/last" in err
     rc, err = _cli(capsys, *base, "--batch-size", 1000)
     assert rc == 2 and "fewer than the global batch of 1000 (--batch-size 1000 x 1 processes)" in err
     rc, err = _cli(capsys, *base, "--device", "gpu")
