@@ -195,6 +195,8 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
     if cfg.policy_cameras is not None:  # e.g. keep a wrist camera as a source of targets only
         visual = [k for k, f in features.items() if f.type is FeatureType.VISUAL]
         unknown = [c for c in cfg.policy_cameras if c not in visual]
+        if len(set(cfg.policy_cameras)) < len(cfg.policy_cameras):
+            raise PhrvlaError(f"--policy-cameras names a camera twice: {', '.join(cfg.policy_cameras)}")
         if unknown or not cfg.policy_cameras:
             raise PhrvlaError(
                 f"--policy-cameras: '{(unknown or [''])[0]}' is not a camera of the dataset; it has {', '.join(visual)}"

@@ -454,6 +454,9 @@ def test_policy_cameras_keep_a_target_camera_out_of_the_policy(tmp_path, siglip_
     rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", vlm_dir, "--output-dir", tmp_path / "o",
                    "--policy-cameras", "observation.images.top")  # fmt: skip
     assert rc == 2 and "--policy-cameras: 'observation.images.top' is not a camera of the dataset" in err
+    rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", vlm_dir, "--output-dir", tmp_path / "o",
+                   "--policy-cameras", f"{FRONT},{FRONT}")  # fmt: skip
+    assert rc == 2 and f"--policy-cameras names a camera twice: {FRONT}, {FRONT}" in err
 
 
 def test_lambda_zero_reads_no_targets(tmp_path, siglip_store, vlm_dir):
