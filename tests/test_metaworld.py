@@ -224,6 +224,18 @@ def test_bad_input(tmp_path, checkpoint, vlm_dir, capsys):
     ev = ["--out", tmp_path / "r", "--episodes", 1]
     assert _eval("--policy-path", tmp_path / "missing", "--tasks", "reach-v3", *ev) == 2
     assert "no config.json there" in _one_line_error(capsys, "phrvla-eval")
+    (tmp_path / "state").mkdir()
+    (tmp_path / "state" / "config.json").write_text('{"type": "phrvla"}')  # a run's training_state/phrvla_policy
+    assert _eval("--policy-path", tmp_path / "state", "--tasks", "reach-v3", *ev) == 2
+    assert "is a phrvla training state (future head included); evaluate the exported SmolVLA" in _one_line_error(
+        capsys, "phrvla-eval"
+    )
+    (tmp_path / "enc").mkdir()
+    (tmp_path / "enc" / "config.json").write_text('{"model_type": "siglip", "hidden_size": 8}')  # not a policy
+    assert _eval("--policy-path", tmp_path / "enc", "--tasks", "reach-v3", *ev) == 2
+    err = _one_line_error(capsys, "phrvla-eval")
+    assert "cannot load a policy config from" in err and err.endswith("checkpoints/last/pretrained_model")
+    assert len(err) < 400
     assert _eval("--policy-path", checkpoint, "--tasks", "fly-v3", *ev) == 2
     assert "unknown Meta-World task 'fly-v3'" in _one_line_error(capsys, "phrvla-eval")
     assert _eval("--policy-path", checkpoint, "--tier", "expert", *ev) == 2

@@ -74,9 +74,22 @@ def load_policy(path: Path, device: str):
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
     try:
+        kind = json.loads((path / "config.json").read_text()).get("type")
+    except (OSError, ValueError, AttributeError):
+        kind = None
+    if kind == "phrvla":  # lerobot alone does not know the type: say where the exported SmolVLA is
+        raise PhrvlaError(
+            f"{path} is a phrvla training state (future head included); evaluate the exported SmolVLA, "
+            "OUTPUT_DIR/checkpoints/<step>/pretrained_model"
+        )
+    try:
         config = PreTrainedConfig.from_pretrained(path)
     except Exception as e:
-        raise PhrvlaError(f"cannot load a policy config from {path} ({type(e).__name__}: {e})".splitlines()[0]) from e
+        what = str(e).strip().splitlines()[0][:160] if str(e).strip() else ""  # some dump a whole config
+        raise PhrvlaError(
+            f"cannot load a policy config from {path} ({type(e).__name__}: {what}); point --policy-path at an "
+            "exported SmolVLA, e.g. OUTPUT_DIR/checkpoints/last/pretrained_model"
+        ) from e
     if config.type != "smolvla":
         raise PhrvlaError(f"{path} holds a '{config.type}' policy; evaluate the exported SmolVLA (pretrained_model/)")
     extra = sorted(set(config.input_features) - set(ENV_INPUTS))
