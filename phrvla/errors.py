@@ -23,6 +23,16 @@ class _StderrHandler(logging.StreamHandler):
         pass
 
 
+def _message(e: PhrvlaError) -> str:
+    """The error's line; for one raised in a DataLoader worker, the original line, not torch's re-raise text
+    ("Caught PhrvlaError in DataLoader worker process 0. Original Traceback ...", which ends with it)."""
+    text = str(e)
+    if "\nOriginal Traceback (most recent call last):" in text:
+        last = text.rstrip().splitlines()[-1]  # "phrvla.store.DamagedStoreError: target store ..."
+        text = last.split(": ", 1)[1] if ": " in last else last
+    return text
+
+
 RESUME_HINT = "completed work is kept, re-run the same command to resume"
 
 
@@ -51,7 +61,7 @@ def run_cli(
     try:
         return main(argv)
     except PhrvlaError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {_message(e)}", file=sys.stderr)
         if argv is None:  # the process exits next: stay one line
             # zarr writes in flight when the error struck (a full disk) fail too; asyncio would report each
             # at exit as "Future exception was never retrieved" with a traceback

@@ -242,6 +242,24 @@ def test_an_interrupted_run_is_told_to_resume_with_the_flag(monkeypatch, capsys)
     assert "interrupted; checkpoints already saved are kept; re-run with --resume" in capsys.readouterr().err
 
 
+class _Damaged(torch.utils.data.Dataset):
+    def __len__(self):
+        return 4
+
+    def __getitem__(self, i):
+        raise PhrvlaError("target store s.zarr is damaged: a shard is missing")
+
+
+def test_an_error_raised_in_a_loader_worker_is_its_own_one_line(capsys):
+    def main(argv):  # a run whose targets are read in a DataLoader worker process
+        next(iter(torch.utils.data.DataLoader(_Damaged(), num_workers=1)))
+        return 0
+
+    assert run_cli("phrvla-train", main, []) == 2
+    err = capsys.readouterr().err
+    assert err == "phrvla-train: error: target store s.zarr is damaged: a shard is missing\n"
+
+
 def test_policy_set_values_are_json_or_strings():
     assert train_cli.parse_overrides(["chunk_size=10", "resize_imgs_with_padding=[64, 64]", "vlm_model_name=a/b"]) == (
         ("chunk_size", 10), ("resize_imgs_with_padding", (64, 64)), ("vlm_model_name", "a/b"),
