@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
@@ -87,10 +88,9 @@ class TrainConfig:
             raise PhrvlaError("--shuffle-targets is a control of the future head; it needs --lambda > 0")
         if (self.vlm_path is None) == (self.policy_path is None):
             raise PhrvlaError("pass exactly one of --policy-path (a pretrained SmolVLA) and --vlm-path (a SmolVLM)")
-        kind, _, index = self.device.partition(":")
-        if kind not in ("cpu", "cuda") or (index and (kind == "cpu" or not index.isdigit())):
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
             raise PhrvlaError(f"--device must be cpu, cuda or cuda:N, got '{self.device}'")
-        if kind == "cuda" and not torch.cuda.is_available():
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise PhrvlaError(f"--device {self.device} was given but no CUDA device is available; use --device cpu")
         if self.mixed_precision not in (None, *MIXED_PRECISION):
             raise PhrvlaError(f"--mixed-precision must be {' or '.join(MIXED_PRECISION)}, got '{self.mixed_precision}'")

@@ -224,8 +224,9 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "--policy-path takes a SmolVLA checkpoint, e.g. OUTPUT_DIR/checkpoints/last" in err
     rc, err = _cli(capsys, *base, "--batch-size", 1000)
     assert rc == 2 and "fewer than the global batch of 1000 (--batch-size 1000 x 1 processes)" in err
-    rc, err = _cli(capsys, *base, "--device", "gpu")
-    assert rc == 2 and "--device must be cpu, cuda or cuda:N, got 'gpu'" in err
+    for bad in ("gpu", "cuda:", "cpu:0"):
+        rc, err = _cli(capsys, *base, "--device", bad)
+        assert rc == 2 and f"--device must be cpu, cuda or cuda:N, got '{bad}'" in err
     if not torch.cuda.is_available():  # CI: a machine without a GPU
         rc, err = _cli(capsys, *base, "--device", "cuda")
         assert rc == 2 and "--device cuda was given but no CUDA device is available" in err
