@@ -62,7 +62,7 @@ def _load_metadata(repo_id: str, root: Path | None):
                 f"{root} is not a LeRobot dataset (no meta/info.json); pass --root with a LeRobot v3.0 dataset"
             )
     if (local / "meta" / "info.json").is_file():
-        info = json.loads((local / "meta" / "info.json").read_text())
+        info = _read_info(local)
         version = info.get("codebase_version")
         if version != CODEBASE_VERSION:
             raise PhrvlaError(
@@ -84,6 +84,18 @@ def _load_metadata(repo_id: str, root: Path | None):
             f"dataset '{repo_id}' is not at {local} and could not be fetched from the hub "
             f"({type(e).__name__}); pass --root with a local LeRobot v3.0 dataset"
         ) from e
+
+
+def _read_info(root: Path) -> dict:
+    """The dataset's meta/info.json, refused in one line when it is not a JSON object."""
+    path = root / "meta" / "info.json"
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise PhrvlaError(f"cannot read {path} ({type(e).__name__}: {e}); repair or re-convert the dataset") from e
+    if not isinstance(info, dict):
+        raise PhrvlaError(f"{path} is not a JSON object; repair or re-convert the dataset")
+    return info
 
 
 class LeRobotSource:
@@ -181,7 +193,7 @@ class LeRobotSource:
 
     def fingerprint(self) -> str:
         """sha256 of the dataset's info.json and its episode table (index, rows, tasks)."""
-        info = json.loads((self.root / "meta" / "info.json").read_text())
+        info = _read_info(self.root)
         table = [[e.index, e.first, e.last, list(e.tasks)] for e in self.episodes]
         blob = json.dumps({"info": info, "episodes": table}, sort_keys=True).encode()
         return "sha256:" + hashlib.sha256(blob).hexdigest()
@@ -200,10 +212,14 @@ class LeRobotSource:
 
     def select_cameras(self, keys: list[str] | None) -> list[str]:
         """Checks requested camera keys (None means every visual feature) and returns them."""
-        keys = list(self.cameras) if not keys else keys
+        keys = list(self.cameras) if keys is None else keys
         if not keys:
             raise PhrvlaError(f"dataset {self.root} has no camera features")
         for key in keys:
+            if not key:
+                raise PhrvlaError(f"--cameras has an empty camera name; pass keys like {', '.join(self.cameras)}")
+            if keys.count(key) > 1:
+                raise PhrvlaError(f"--cameras names camera '{key}' twice; name each camera once")
             if key not in self.cameras:
                 raise PhrvlaError(f"camera '{key}' is not in the dataset; its cameras are: {', '.join(self.cameras)}")
             if self.cameras[key].stored_as != "video":
@@ -215,7 +231,7 @@ class LeRobotSource:
         return keys
 
     def select_episodes(self, spec: str | None) -> list[Episode]:
-        """Episodes named by `spec` ("0-9,15,20-"; None means all), in row order."""
+        """Episodes named by `spec` ("0-9,15,20-"; "-4" is 0-4; None means all), in row order."""
         if spec is None or spec.strip() in ("", "all"):
             return list(self.episodes)
         by_index = {e.index: e for e in self.episodes}
@@ -227,6 +243,10 @@ class LeRobotSource:
                 if "-" in part:
                     a, b = part.split("-", 1)
                     lo, hi = int(a) if a else 0, int(b) if b else last
+                    if lo > hi and b:
+                        raise PhrvlaError(f"--episodes '{spec}': range '{part}' is reversed; write it as '{hi}-{lo}'")
+                    if lo > hi:
+                        raise PhrvlaError(f"--episodes '{spec}': '{part}' starts after the last episode, {last}")
                     wanted.update(range(lo, hi + 1))
                 else:
                     wanted.add(int(part))

@@ -173,6 +173,7 @@ def connect(cfg: PrecomputeConfig) -> Iterator:
     from distributed import Client, LocalCluster
 
     if cfg.scheduler is not None:
+        _check_address(cfg.scheduler)
         try:
             client = Client(cfg.scheduler, timeout=cfg.connect_timeout, set_as_default=False)
         except (OSError, TimeoutError, ValueError) as e:
@@ -198,6 +199,23 @@ def connect(cfg: PrecomputeConfig) -> Iterator:
         )
         with cluster, Client(cluster, set_as_default=False) as client:
             yield client
+
+
+def _check_address(address: str) -> None:
+    """Refuses a --scheduler that is no Dask address before a `Client` is made (a failed one hangs at exit)."""
+    from distributed.comm import registry
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    try:
+        scheme, location = parse_address(address, strict=False)
+        if scheme not in registry.backends:
+            raise ValueError(f"unknown protocol '{scheme}'")
+        if scheme != "inproc":
+            parse_host_port(location)
+    except ValueError as e:
+        raise PhrvlaError(
+            f"--scheduler '{address}' is not a Dask scheduler address ({e}); pass one like tcp://HOST:8786"
+        ) from None
 
 
 def _num_threads(client) -> int:

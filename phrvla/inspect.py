@@ -11,7 +11,7 @@ import numpy as np
 
 from phrvla.dataset import LeRobotSource
 from phrvla.errors import PhrvlaError
-from phrvla.store import ARRAYS, TargetStore
+from phrvla.store import ARRAYS, DamagedStoreError, TargetStore
 
 
 def summarize_dataset(src: LeRobotSource) -> dict:
@@ -128,15 +128,25 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
             problems.append(f"camera {cam} of the store is not in the dataset")
     expected_mask = np.ones(store.num_frames, dtype=bool)
     expected_mask[[e.last for e in src.episodes]] = False
-    if not np.array_equal(store.root["meta"]["delta_valid"][:], expected_mask):
+    if not np.array_equal(store.read("meta", "delta_valid"), expected_mask):
         problems.append("meta/delta_valid does not mark exactly the last frame of every episode invalid")
     dtype = np.dtype(a["dtype"])
+    flags = store.root["meta"]["complete"]
+    if flags.nchunks_initialized < flags.nchunks:  # written at creation, so its file was deleted
+        problems.append(
+            "meta/complete has lost its chunk file: every episode reads as incomplete, complete ones included; "
+            "re-run phrvla-precompute to recompute them"
+        )
     complete = store.complete()
     work = [(e, cam) for e, ok in zip(src.episodes, complete, strict=True) if ok for cam in store.cameras]
     for ep, cam in tqdm(work, desc="check", unit="segment", disable=not progress):
         rows = slice(ep.first, ep.last + 1)
-        v = {name: store.array(cam, name)[rows].astype(np.float32) for name in ARRAYS}
         where = f"episode {ep.index}, camera {cam}"
+        try:
+            v = {name: store.read(cam, name, rows).astype(np.float32) for name in ARRAYS}
+        except DamagedStoreError as e:
+            problems.append(f"{where}: {e}")
+            continue
         bad = [name for name in ARRAYS if not np.isfinite(v[name]).all()]
         if bad:
             problems.append(f"{where}: non-finite values in {', '.join(bad)}")

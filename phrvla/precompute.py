@@ -12,9 +12,12 @@ at any moment resumes by recomputing just the incomplete episodes.
 from __future__ import annotations
 
 import logging
+import math
 import os
+import re
 import shutil
 import time
+import uuid
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -31,7 +34,7 @@ from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
 from phrvla.errors import PhrvlaError
 from phrvla.faults import crash_point
-from phrvla.store import ARRAYS, StoreLayout, TargetStore, is_store
+from phrvla.store import ARRAYS, StoreExistsError, StoreLayout, TargetStore, is_store
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +54,8 @@ class PrecomputeConfig:
     device: str = "cpu"  # "cpu" or "cuda" (bf16 autocast)
     overwrite: bool = False  # replace a store made with another dataset, encoder or camera set
     layout: StoreLayout = field(default_factory=StoreLayout)
+    # StoreLayout fields the user set: resuming refuses a store laid out otherwise (dtype is always compared)
+    layout_given: tuple[str, ...] = ()
     piece_frames: int = 64  # frames per decode call (one transfer from a decode worker each)
     num_prefetch: int = 8  # decoded pieces queued ahead of the encoder, over all workers
     # DataLoader decode processes per encoder (0: decode in-process); None: min(4, cores) in a single process,
@@ -75,12 +80,12 @@ class PrecomputeConfig:
             raise PhrvlaError(
                 "--workers starts a local Dask cluster and --scheduler uses an existing one; pass only one"
             )
-        if self.connect_timeout <= 0:
+        if not 0 < self.connect_timeout < math.inf:  # also refuses NaN
             raise PhrvlaError(f"--scheduler-timeout must be positive, got {self.connect_timeout}")
         if self.num_threads is not None and self.num_threads <= 0:
             raise PhrvlaError(f"--threads must be positive, got {self.num_threads}")
-        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise PhrvlaError(f"--device must be cpu or cuda, got '{self.device}'")
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
+            raise PhrvlaError(f"--device must be cpu, cuda or cuda:N, got '{self.device}'")
 
 
 @dataclass
@@ -103,7 +108,24 @@ class PrecomputeReport:
 
 
 # -- store identity -------------------------------------------------------------------------------------------------
-def _identity_mismatch(store: TargetStore, dataset: dict, cameras: list[str], layout: StoreLayout) -> str | None:
+LAYOUT_FLAGS = {"chunk_rows": "--chunk-rows", "shard_rows": "--shard-rows", "cname": "--compressor"}
+
+
+def _layout_mismatch(store: TargetStore, layout: StoreLayout, given: tuple[str, ...]) -> str | None:
+    """How the store's layout differs from the explicitly given fields of `layout` (resolved as `create` would)."""
+    a = store.attrs
+    itemsize = np.dtype(a["dtype"]).itemsize
+    want = layout.resolved(num_frames=store.num_frames, row_bytes=a["num_patches"] * a["dim"] * itemsize)
+    for key, flag in LAYOUT_FLAGS.items():
+        if key in given and getattr(want, key) != getattr(store.layout, key):
+            return (
+                f"{key} {getattr(store.layout, key)}, this run asks for {getattr(want, key)} "
+                f"(drop {flag} to resume into it)"
+            )
+    return None
+
+
+def _identity_mismatch(store: TargetStore, dataset: dict, cameras: list[str], cfg: PrecomputeConfig) -> str | None:
     a = store.attrs
     if a["dataset"]["fingerprint"] != dataset["fingerprint"]:
         old = a["dataset"]
@@ -113,9 +135,9 @@ def _identity_mismatch(store: TargetStore, dataset: dict, cameras: list[str], la
         )
     if sorted(a["cameras"]) != sorted(cameras):
         return f"cameras {', '.join(a['cameras'])}, this run asks for {', '.join(cameras)}"
-    if a["dtype"] != layout.dtype:
-        return f"dtype {a['dtype']}, this run asks for {layout.dtype}"
-    return None
+    if a["dtype"] != cfg.layout.dtype:
+        return f"dtype {a['dtype']}, this run asks for {cfg.layout.dtype}"
+    return _layout_mismatch(store, cfg.layout, cfg.layout_given)
 
 
 def _encoder_mismatch(store: TargetStore, info: dict) -> str | None:
@@ -428,31 +450,62 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
         info: the encoder's `EncoderInfo.to_json()`.
     """
     dataset = src.identity()
-    if is_store(cfg.out):
-        store = TargetStore.open(cfg.out, mode="r+")
-        why = _identity_mismatch(store, dataset, cameras, cfg.layout) or _encoder_mismatch(store, info)
-        if why is None:
-            return store
-        if not cfg.overwrite:
-            raise _refuse(cfg.out, why)
-        log.info("--overwrite: replacing %s (%s)", cfg.out, why)
-        shutil.rmtree(cfg.out)
-    attrs = {
-        "dataset": dataset,
-        "encoder": info,
-        "phrvla_version": __version__,
-        "created": datetime.now(UTC).isoformat(timespec="seconds"),
-    }
-    return TargetStore.create(
-        cfg.out,
-        attrs=attrs,
-        episodes=src.episodes,
-        num_frames=src.total_frames,
-        cameras=cameras,
-        num_patches=info["num_patches"],
-        dim=info["dim"],
-        layout=cfg.layout,
-    )
+
+    def create() -> TargetStore:
+        attrs = {
+            "dataset": dataset,
+            "encoder": info,
+            "phrvla_version": __version__,
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        }
+        return TargetStore.create(
+            cfg.out,
+            attrs=attrs,
+            episodes=src.episodes,
+            num_frames=src.total_frames,
+            cameras=cameras,
+            num_patches=info["num_patches"],
+            dim=info["dim"],
+            layout=cfg.layout,
+        )
+
+    if not is_store(cfg.out):
+        try:
+            return create()
+        except StoreExistsError:  # a concurrent run created it first: resume into it if it matches
+            log.info("%s was created by another run meanwhile", cfg.out)
+    store = TargetStore.open(cfg.out, mode="r+")
+    why = _identity_mismatch(store, dataset, cameras, cfg) or _encoder_mismatch(store, info)
+    if why is None:
+        return store
+    if not cfg.overwrite:
+        raise _refuse(cfg.out, why)
+    log.info("--overwrite: replacing %s (%s)", cfg.out, why)
+    return _replace(cfg.out, store.attrs, create)
+
+
+def _replace(out: Path, attrs: dict, create: Callable[[], TargetStore]) -> TargetStore:
+    """Replaces the store at `out` (root attributes `attrs`) by `create()`; the old one is deleted only after.
+
+    The old store is moved aside to a hidden sibling first and moved back when creating fails or
+    is interrupted, so no error or interrupt before the new store exists loses the old one.
+    """
+    out = Path(out)
+    aside = out.parent / f".{out.name}.replaced-{uuid.uuid4().hex[:8]}"
+    busy = PhrvlaError(f"another phrvla-precompute is replacing {out} at the same time; run one at a time")
+    try:
+        os.rename(out, aside)
+    except FileNotFoundError:
+        raise busy from None
+    try:
+        if dict(TargetStore.open(aside).attrs) != attrs:  # not the store judged above: another run's new one
+            raise busy
+        store = create()
+    except BaseException:
+        os.rename(aside, out)
+        raise
+    shutil.rmtree(aside)
+    return store
 
 
 def open_source(cfg: PrecomputeConfig) -> tuple[LeRobotSource, list[str], list[Episode]]:
@@ -468,7 +521,7 @@ def open_source(cfg: PrecomputeConfig) -> tuple[LeRobotSource, list[str], list[E
         out = Path(cfg.out)
         _check_out_path(out)
         if is_store(out) and not cfg.overwrite:  # fail before loading a large encoder
-            why = _identity_mismatch(TargetStore.open(out), src.identity(), cameras, cfg.layout)
+            why = _identity_mismatch(TargetStore.open(out), src.identity(), cameras, cfg)
             if why:
                 raise _refuse(out, why)
     except BaseException:

@@ -8,6 +8,10 @@ the end, little-endian uint64 (offset, nbytes) pairs and a crc32c) and decompres
 needs with numcodecs' Blosc, the codec zarr itself uses. That is 5-10x faster
 (docs/performance.md). It handles exactly the codec chain phrvla writes (bytes, optional Blosc);
 anything else is read through zarr. Tests check it against zarr on every layout.
+
+In a phrvla store, rows of complete episodes must be on disk: a shard file or chunk missing for
+them, or a truncated or corrupt one, is a `DamagedStoreError`, never NaN fill. Only rows of
+episodes not complete yet (when the reader was made) read as the fill value where unwritten.
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 from numcodecs import Blosc
+
+from phrvla.store import TargetStore, damaged, is_store
 
 EMPTY = 2**64 - 1  # offset and nbytes of a chunk that was never written
 
@@ -31,7 +37,11 @@ class RowReader:
 
     def __init__(self, array_dir: str | Path):
         self.dir = Path(array_dir)
-        meta = json.loads((self.dir / "zarr.json").read_text())
+        self.store_path = self.dir.parent.parent
+        try:
+            meta = json.loads((self.dir / "zarr.json").read_text())
+        except (OSError, ValueError) as e:
+            raise damaged(self.store_path, f"{self._name}/zarr.json cannot be read", e) from e
         self.shape = tuple(meta["shape"])
         self.dtype = np.dtype(meta["data_type"]).newbyteorder("<")
         self.fill = np.nan if meta["fill_value"] == "NaN" else meta["fill_value"]
@@ -42,6 +52,42 @@ class RowReader:
             self.chunk_shape, self.compressed, self.sharded = self.direct
             self.chunks_per_shard = self.shard_shape[0] // self.chunk_shape[0]
         self._shards: dict[int, tuple[mmap.mmap, np.ndarray | None] | None] = {}
+        # (N,) bool: rows that must be on disk (complete episodes'); None outside a phrvla store
+        self.required = TargetStore.open(self.store_path).filled_rows() if is_store(self.store_path) else None
+        if self.direct is not None and self.required is not None:  # missing or truncated shards fail here, early
+            for k in np.unique(np.flatnonzero(self.required) // self.shard_shape[0]):
+                self._check_size(k, self._file(k))
+
+    @property
+    def _name(self) -> str:
+        return f"{self.dir.parent.name}/{self.dir.name}"
+
+    def _file(self, k: int) -> Path:
+        return self.dir / "/".join(["c", str(k)] + ["0"] * (len(self.shape) - 1))
+
+    def _needed(self, a: int, b: int) -> bool:
+        """True when rows a..b-1 hold rows of complete episodes."""
+        return self.required is not None and bool(self.required[a:b].any())
+
+    def _damaged(self, path: Path, what: str, error: BaseException | None = None) -> Exception:
+        rel = path.relative_to(self.dir)
+        return damaged(self.store_path, f"{self._name} file {rel} {what}", error)
+
+    @property
+    def _index_bytes(self) -> int:
+        """Bytes of a shard file's index: (offset, nbytes) uint64 pairs and a crc32c."""
+        return 16 * self.chunks_per_shard + 4 if self.sharded else 0
+
+    def _check_size(self, k: int, path: Path) -> None:
+        """Refuses shard file k when it is missing though it holds rows of complete episodes, or is truncated."""
+        try:
+            size = path.stat().st_size
+        except FileNotFoundError:
+            if not self._needed(k * self.shard_shape[0], (k + 1) * self.shard_shape[0]):
+                return
+            raise self._damaged(path, "is missing, though it holds rows of complete episodes") from None
+        if size < max(self._index_bytes, 1):
+            raise self._damaged(path, f"is truncated ({size} bytes)")
 
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_shards": {}, "_zarr": None}  # maps are reopened per process
@@ -72,7 +118,7 @@ class RowReader:
         if raw is None:
             return False
         if self.compressed:
-            Blosc().decode(raw, out=dest)
+            self._decode(c, raw, dest)
         else:
             dest.reshape(-1).view(np.uint8)[:] = np.frombuffer(raw, dtype=np.uint8)
         return True
@@ -85,24 +131,37 @@ class RowReader:
             return None
         buf, index = mapped
         offset, nbytes = (int(v) for v in index[j]) if index is not None else (0, len(buf))
-        return None if offset == EMPTY else memoryview(buf)[offset : offset + nbytes]
+        if offset == EMPTY:
+            if self._needed(c * self.chunk_shape[0], (c + 1) * self.chunk_shape[0]):
+                raise self._damaged(self._file(shard), f"lacks chunk {c}, which holds rows of complete episodes")
+            return None
+        if offset + nbytes > len(buf) - self._index_bytes:
+            raise self._damaged(self._file(shard), f"is truncated (chunk {c} lies past its end)")
+        return memoryview(buf)[offset : offset + nbytes]
 
     def _chunk(self, c: int) -> np.ndarray:
         n_rows = min(self.chunk_shape[0], self.shape[0] - c * self.chunk_shape[0])
         raw = self._raw(c)
         if raw is None:
             return np.full((n_rows, *self.shape[1:]), self.fill, dtype=self.dtype)
-        data = Blosc().decode(raw) if self.compressed else raw
+        data = self._decode(c, raw) if self.compressed else raw
         return np.frombuffer(data, dtype=self.dtype).reshape(self.chunk_shape)[:n_rows]
+
+    def _decode(self, c: int, raw: memoryview, out: np.ndarray | None = None):
+        try:
+            return Blosc().decode(raw, out=out)
+        except Exception as e:  # a corrupt chunk
+            raise self._damaged(self._file(c // self.chunks_per_shard), f"has a corrupt chunk {c}", e) from e
 
     def _shard(self, k: int) -> tuple[mmap.mmap, np.ndarray] | None:
         if k not in self._shards:
-            key = "/".join(["c", str(k)] + ["0"] * (len(self.shape) - 1))
+            path = self._file(k)
+            self._check_size(k, path)
             try:
-                with open(self.dir / key, "rb") as f:
+                with open(path, "rb") as f:
                     buf = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
             except FileNotFoundError:
-                self._shards[k] = None  # never written: fill value
+                self._shards[k] = None  # never written (rows of incomplete episodes only): fill value
                 return None
             n = self.chunks_per_shard
             index = None  # an unsharded array: the file is one chunk

@@ -19,6 +19,7 @@ Rows of episodes not computed yet are unwritten and read as NaN (the fill value)
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import uuid
@@ -102,6 +103,28 @@ def auto_chunk_rows(row_bytes: int, shard_rows: int) -> int:
     return max(rows, 1)
 
 
+class DamagedStoreError(PhrvlaError):
+    """A store file is missing, truncated or corrupt; `phrvla-inspect --check` reports it as a problem."""
+
+
+class StoreExistsError(PhrvlaError):
+    """`TargetStore.create` found its path taken: another run created a store there meanwhile."""
+
+
+def damaged(path: Path, what: str, error: BaseException | None = None) -> DamagedStoreError:
+    """The one-line error for a damaged part `what` of the store at `path`."""
+    cause = f" ({type(error).__name__}: {_first_line(error)})" if error is not None else ""
+    return DamagedStoreError(
+        f"target store {path} is damaged: {what}{cause}; re-run phrvla-precompute with --overwrite (or restore "
+        "the store from a copy)"
+    )
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0] if text else ""
+
+
 def is_store(path: str | Path) -> bool:
     """True when `path` is a directory holding a phrvla target store."""
     meta = Path(path) / "zarr.json"
@@ -147,7 +170,7 @@ class TargetStore:
         """
         path = Path(path)
         if path.exists():
-            raise PhrvlaError(f"{path} already exists")
+            raise (StoreExistsError if is_store(path) else PhrvlaError)(f"{path} already exists")
         tmp = path.parent / f".{path.name}.creating-{uuid.uuid4().hex[:8]}"
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -182,7 +205,8 @@ class TargetStore:
                 "complete": np.zeros(len(episodes), dtype=bool),
             }
             for name, data in columns.items():
-                meta.create_array(name, data=data, chunks=(max(len(episodes), 1),), write_data=True)
+                # written even when all False, so a missing chunk file is damage (`phrvla-inspect --check`)
+                meta.create_array(name, data=data, chunks=(max(len(episodes), 1),), config={"write_empty_chunks": True})
             meta.create_array("delta_valid", data=delta_valid, chunks=(min(num_frames, 1 << 20),))
             for cam in cameras:
                 g = root.create_group(cam)
@@ -207,7 +231,12 @@ class TargetStore:
                         fill_value=np.nan,
                         dimension_names=("frame", "dim"),
                     )
-            os.rename(tmp, path)
+            try:
+                os.rename(tmp, path)
+            except OSError as e:
+                if e.errno not in (errno.EEXIST, errno.ENOTEMPTY) or not is_store(path):
+                    raise
+                raise StoreExistsError(f"another run created the store {path} meanwhile") from e
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         return cls.open(path, mode="r+")
@@ -238,6 +267,9 @@ class TargetStore:
             raise PhrvlaError(
                 f"{where} has format version {version}, newer than this phrvla reads ({FORMAT_VERSION}); upgrade phrvla"
             )
+        missing = [k for k in ("cameras", "num_frames", "num_patches", "dim", "dtype", "layout") if k not in a]
+        if missing:
+            raise damaged(self.path, f"its root attributes lack {', '.join(missing)}")
         n, p, d = a["num_frames"], a["num_patches"], a["dim"]
         try:
             meta = self.root["meta"]
@@ -245,6 +277,8 @@ class TargetStore:
             shapes = {(cam, name): self.root[cam][name].shape for cam in a["cameras"] for name in ARRAYS}
         except KeyError as e:
             raise PhrvlaError(f"{where} is incomplete: missing {e}; recreate it with --overwrite") from e
+        except Exception as e:  # a broken zarr.json, an unreadable file
+            raise damaged(self.path, "its array metadata cannot be read", e) from e
         num_eps = lengths["episode_index"][0]
         if any(lengths[k] != (num_eps,) for k in META_EPISODE_ARRAYS) or lengths["delta_valid"] != (n,):
             raise PhrvlaError(f"{where} is corrupt: meta arrays have inconsistent lengths {lengths}")
@@ -252,8 +286,9 @@ class TargetStore:
             want = (n, p, d) if name in PATCH_ARRAYS else (n, d)
             if shape != want:
                 raise PhrvlaError(f"{where} is corrupt: {cam}/{name} has shape {shape}, expected {want}")
-        if num_eps and int(meta["last_index"][-1]) + 1 != n:
-            raise PhrvlaError(f"{where} is corrupt: episodes end at row {int(meta['last_index'][-1])}, N is {n}")
+        last = self.read("meta", "last_index")
+        if num_eps and int(last[-1]) + 1 != n:
+            raise PhrvlaError(f"{where} is corrupt: episodes end at row {int(last[-1])}, N is {n}")
 
     # -- properties -------------------------------------------------------------------------------------------------
     @property
@@ -270,13 +305,19 @@ class TargetStore:
 
     def episodes(self) -> list[Episode]:
         """The store's episode table (tasks are not stored and come back empty)."""
-        m = self.root["meta"]
-        idx, first, last = m["episode_index"][:], m["first_index"][:], m["last_index"][:]
+        idx, first, last = (self.read("meta", name) for name in ("episode_index", "first_index", "last_index"))
         return [Episode(int(i), int(a), int(b), ()) for i, a, b in zip(idx, first, last, strict=True)]
 
     def complete(self) -> np.ndarray:
         """Per-episode completion flags, (E,) bool, in the order of `episodes()`."""
-        return self._open("meta", "complete")[:]
+        return self.read("meta", "complete")
+
+    def read(self, group: str, name: str, rows: slice = slice(None)) -> np.ndarray:
+        """Rows of array `group/name` (a camera's or `meta`); a damaged file is a `DamagedStoreError`."""
+        try:
+            return self._open(group, name)[rows]
+        except Exception as e:  # a truncated or corrupt chunk: zarr raises codec errors of every kind
+            raise damaged(self.path, f"reading {group}/{name} failed", e) from e
 
     def filled_rows(self) -> np.ndarray:
         """(N,) bool: rows whose episode is complete."""

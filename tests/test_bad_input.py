@@ -165,6 +165,11 @@ def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
         (["--episodes", "0,7"], "names episodes [7] that the dataset lacks"),
         (["--dtype", "int8"], "float16 or float32"),
         (["--shard-rows", "10", "--chunk-rows", "4"], "multiple of chunk_rows"),
+        (["--episodes", "2-0"], "--episodes '2-0': range '2-0' is reversed; write it as '0-2'"),
+        (["--episodes", "0,5-"], "--episodes '0,5-': '5-' starts after the last episode, 2"),
+        (["--cameras", f"{WRIST},{WRIST}"], f"--cameras names camera '{WRIST}' twice"),
+        (["--cameras", ",,"], "--cameras has an empty camera name"),
+        (["--device", "cuda:abc"], "--device must be cpu, cuda or cuda:N, got 'cuda:abc'"),
     ],
 )
 def test_bad_options(tmp_path, dataset_root, siglip_dir, extra, message, capsys):
@@ -312,3 +317,78 @@ def test_empty_dataset(tmp_path, siglip_dir, capsys):
     assert precompute(*args, "--encoder-path", siglip_dir, "--out", tmp_path / "s.zarr") == 2
     assert "has no episodes; record or convert some first" in _error_line(capsys)
     assert not (tmp_path / "s.zarr").exists()
+
+
+def test_overwrite_keeps_the_old_store_until_the_new_one_exists(
+    tmp_path, dataset_root, siglip_store, siglip_dir, monkeypatch, capsys
+):
+    from phrvla.store import TargetStore
+
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    before = _tree_digest(store)
+    args = _base(dataset_root, siglip_dir, store) + ["--overwrite"]
+    # a bad camera list is refused before anything is deleted (it used to delete the store, then crash)
+    assert precompute(*args, "--cameras", f"{WRIST},{WRIST}") == 2
+    assert "names camera" in _error_line(capsys)
+    assert _tree_digest(store) == before
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(TargetStore, "create", interrupted)  # an interrupt while the new store is created
+    assert precompute(*args, "--cameras", WRIST) == 130
+    assert "interrupted; completed work is kept" in capsys.readouterr().err
+    assert _tree_digest(store) == before and [p.name for p in tmp_path.iterdir()] == ["s.zarr"]
+    monkeypatch.undo()
+    assert precompute(*args, "--cameras", WRIST) == 0
+    assert zarr.open_group(store, mode="r").attrs["cameras"] == [WRIST]
+    assert [p.name for p in tmp_path.iterdir()] == ["s.zarr"]  # the old store, moved aside, is gone
+
+
+def test_a_store_created_by_a_concurrent_run_is_resumed(
+    tmp_path, dataset_root, siglip_store, siglip_dir, monkeypatch, capsys
+):
+    import phrvla.store
+
+    out = tmp_path / "s.zarr"
+    real = phrvla.store.os.rename
+
+    def other_run_first(src, dst):  # the other run renames its new store into place just before this one
+        if Path(dst) == out and not out.exists():
+            shutil.copytree(siglip_store, out)
+        real(src, dst)
+
+    monkeypatch.setattr(phrvla.store.os, "rename", other_run_first)
+    args = _base(dataset_root, siglip_dir, out) + ["--batch-size", "5", "--chunk-rows", "4", "--shard-rows", "8"]
+    assert precompute(*args) == 0
+    cap = capsys.readouterr()
+    assert "Traceback" not in cap.err and "0 episodes written, 3 already complete" in cap.out
+
+
+def test_resume_with_another_explicit_layout_is_refused(tmp_path, dataset_root, siglip_store, siglip_dir, capsys):
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")  # made with --chunk-rows 4 --shard-rows 8, lz4
+    before = _tree_digest(store)
+    for extra, why in [
+        (["--compressor", "zstd"], "cname lz4, this run asks for zstd (drop --compressor to resume into it)"),
+        (["--shard-rows", "16"], "shard_rows 8, this run asks for 16 (drop --shard-rows"),
+        (["--chunk-rows", "2"], "chunk_rows 4, this run asks for 2 (drop --chunk-rows"),
+    ]:
+        assert precompute(*_base(dataset_root, siglip_dir, store), *extra) == 2
+        line = _error_line(capsys)
+        assert f"was made with {why}" in line and "--overwrite" in line
+        assert _tree_digest(store) == before
+    for extra in ([], ["--compressor", "lz4", "--shard-rows", "8", "--chunk-rows", "4"]):  # unset or equal: resumed
+        assert precompute(*_base(dataset_root, siglip_dir, store), *extra) == 0
+        assert "3 already complete" in capsys.readouterr().out
+
+
+def test_malformed_dataset_info_json(tmp_path, dataset_root, siglip_dir, capsys):
+    from conftest import inspect
+
+    bad = copy_tree(dataset_root, tmp_path / "bad")
+    (bad / "meta" / "info.json").write_text('{"codebase_version": "v3.0",')
+    assert precompute(*_base(bad, siglip_dir, tmp_path / "s.zarr")) == 2
+    assert f"cannot read {bad}/meta/info.json (JSONDecodeError: " in _error_line(capsys)
+    assert inspect(bad) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "phrvla-inspect: error: cannot read" in err

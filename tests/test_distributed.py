@@ -163,8 +163,12 @@ def test_unreachable_scheduler_fails_within_seconds(tmp_path, split_dataset_root
         (["--workers", "0"], "--workers must be positive"),
         (["--workers", "2", "--scheduler", "tcp://127.0.0.1:9"], "pass only one"),
         (["--decode-workers", "-1"], "--decode-workers must be at least 0"),
+        (["--scheduler", "tcp://127.0.0.1:9", "--scheduler-timeout", "nan"], "--scheduler-timeout must be positive"),
+        (["--scheduler", "notaurl"], "--scheduler 'notaurl' is not a Dask scheduler address (missing port number"),
+        (["--scheduler", "foo://h:1"], "is not a Dask scheduler address (unknown protocol 'foo')"),
     ],
 )
 def test_bad_cluster_options(tmp_path, split_dataset_root, siglip_dir, extra, message, capsys):
     assert precompute(*_args(split_dataset_root, siglip_dir, tmp_path / "s.zarr"), *extra) == 2
-    assert message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import zarr
 from conftest import FRONT, LENGTHS, REPO_ID, WRIST, copy_tree, inspect
 
@@ -110,3 +111,62 @@ def test_check_on_a_dataset_and_a_missing_path_are_errors(dataset_root, tmp_path
     assert "--check validates a target store" in capsys.readouterr().err
     assert inspect(tmp_path / "nothing") == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def _damaged(tmp_path, siglip_store, edit):
+    store = copy_tree(siglip_store, tmp_path / "damaged.zarr")
+    edit(store)
+    return store
+
+
+def _truncate(path, size=10):
+    path.write_bytes(path.read_bytes()[:size])
+
+
+def test_check_reports_a_truncated_shard_as_a_problem(tmp_path, siglip_store, capsys):
+    store = _damaged(tmp_path, siglip_store, lambda s: _truncate(s / WRIST / "patch" / "c" / "1" / "0" / "0"))
+    rc, s = _json(capsys, store, "--check")
+    assert rc == 1
+    [problem] = s["check"]["problems"]  # episode 1 alone has rows in shard 1
+    assert problem.startswith(f"episode 1, camera {WRIST}: target store {store} is damaged: reading {WRIST}/patch")
+    assert problem.endswith("re-run phrvla-precompute with --overwrite (or restore the store from a copy)")
+
+
+def _broken_json(s):
+    (s / WRIST / "mean" / "zarr.json").write_text("{")
+
+
+def _no_num_frames(s):
+    meta = json.loads((s / "zarr.json").read_text())
+    del meta["attributes"]["num_frames"]
+    (s / "zarr.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize(
+    ("edit", "what"),
+    [
+        (lambda s: _truncate(s / "meta" / "complete" / "c" / "0", 3), "reading meta/complete failed (RuntimeError: "),
+        (_broken_json, "its array metadata cannot be read (JSONDecodeError: "),
+        (_no_num_frames, "its root attributes lack num_frames"),
+    ],
+)
+def test_a_damaged_store_is_one_line_and_a_check_problem(tmp_path, siglip_store, edit, what, capsys):
+    store = _damaged(tmp_path, siglip_store, edit)
+    assert inspect(store) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.startswith(f"phrvla-inspect: error: target store {store} is damaged: {what}")
+    assert inspect(store, "--check") == 1
+    out = capsys.readouterr().out
+    assert out.startswith(f"check: 1 problems\n  - target store {store} is damaged: {what}")
+
+
+def test_check_says_how_many_episodes_it_checked_and_finds_lost_completion_flags(tmp_path, siglip_store, capsys):
+    assert inspect(siglip_store, "--check") == 0
+    assert "check: OK (3 of 3 episodes complete; only complete episodes are checked)" in capsys.readouterr().out
+    store = _damaged(tmp_path, siglip_store, lambda s: (s / "meta" / "complete" / "c" / "0").unlink())
+    rc, s = _json(capsys, store, "--check")
+    assert rc == 1 and s["coverage"]["episodes_complete"] == 0
+    assert s["check"]["problems"] == [
+        "meta/complete has lost its chunk file: every episode reads as incomplete, complete ones included; "
+        "re-run phrvla-precompute to recompute them"
+    ]

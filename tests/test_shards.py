@@ -76,3 +76,44 @@ def test_reads_into_a_given_array_equal_zarr(tmp_path, layout):
         assert (wide[:, :P] == 7).all()  # nothing written outside the view
         as32 = reader.read(lo, hi, out=np.zeros((hi - lo, P, D), dtype=np.float32))
         np.testing.assert_array_equal(as32, want.astype(np.float32))
+
+
+def _damaged_copy(tmp_path, siglip_store, edit):
+    from conftest import copy_tree
+
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    edit(store / "observation.images.wrist" / "patch" / "c" / "1" / "0" / "0")  # rows 8..15: episode 1
+    return store
+
+
+@pytest.mark.parametrize(
+    ("edit", "what"),
+    [
+        (lambda f: f.unlink(), "file c/1/0/0 is missing, though it holds rows of complete episodes"),
+        (lambda f: f.write_bytes(f.read_bytes()[:10]), "file c/1/0/0 is truncated (10 bytes)"),
+    ],
+)
+def test_a_missing_or_truncated_shard_of_complete_episodes_is_refused(tmp_path, siglip_store, edit, what):
+    from phrvla.errors import PhrvlaError
+    from phrvla.targets import TargetReader, TargetSpec
+
+    store = _damaged_copy(tmp_path, siglip_store, edit)
+    with pytest.raises(PhrvlaError) as e:  # not NaN targets (or a ValueError from inside numpy)
+        TargetReader(store, TargetSpec(cameras=("observation.images.wrist",), target_type="absolute"))
+    assert str(e.value) == (
+        f"target store {store} is damaged: observation.images.wrist/patch {what}; re-run phrvla-precompute with "
+        "--overwrite (or restore the store from a copy)"
+    )
+
+
+def test_rows_of_incomplete_episodes_still_read_as_fill(tmp_path, siglip_store):
+    from phrvla.store import TargetStore
+
+    store = _damaged_copy(tmp_path, siglip_store, lambda f: f.unlink())
+    g = zarr.open_group(store, mode="r+")
+    g["meta"]["complete"][:] = [True, False, True]  # the shard's rows 8..15 are all episode 1's
+    reader = RowReader(store / "observation.images.wrist" / "patch")
+    assert np.isnan(reader.read(8, 16)).all()
+    np.testing.assert_array_equal(
+        reader.read(0, 8), TargetStore.open(store).array("observation.images.wrist", "patch")[:8]
+    )

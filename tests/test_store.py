@@ -131,3 +131,15 @@ def test_compressor_choice_reaches_the_arrays_and_the_layout_attribute(tmp_path,
     assert (store.layout.cname, store.layout.clevel) == (cname, clevel)
     with pytest.raises(PhrvlaError, match="compressor must be one of"):
         StoreLayout(cname="gzip")
+
+
+def test_a_new_store_writes_its_completion_flags(tmp_path, dataset_root):
+    from phrvla.inspect import check_store
+
+    src = LeRobotSource(REPO_ID, dataset_root)
+    store = TargetStore.create(
+        tmp_path / "new.zarr", attrs={"dataset": src.identity()}, episodes=src.episodes,
+        num_frames=src.total_frames, cameras=[WRIST], num_patches=4, dim=8, layout=StoreLayout(),
+    )  # fmt: skip
+    assert (store.path / "meta" / "complete" / "c" / "0").is_file()  # all False, yet written: a lost one is damage
+    assert check_store(store, src) == []

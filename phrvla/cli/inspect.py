@@ -56,6 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from phrvla.inspect import is_run_dir
+    from phrvla.store import DamagedStoreError
 
     if args.frames <= 0:
         raise PhrvlaError(f"--frames must be positive, got {args.frames}")
@@ -65,7 +66,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise PhrvlaError(f"{others[0]} is not a training run directory; several paths must all be runs (to overlay)")
     if not runs and len(args.path) > 1:
         raise PhrvlaError(f"{args.path[0]} is not a training run directory; only runs (with metrics.jsonl) overlay")
-    summary, figures, tables = _runs(args) if runs else _target(args)
+    try:
+        summary, figures, tables = _runs(args) if runs else _target(args)
+    except DamagedStoreError as e:
+        if not args.check:
+            raise
+        summary = {"kind": "damaged store", "path": args.path[0], "check": {"ok": False, "problems": [str(e)]}}
+        figures = tables = []
     _write_outputs(args, summary, figures, tables)
     print(json.dumps(summary, indent=1) if args.json else _text(summary))
     return 1 if summary.get("check", {}).get("problems") else 0
@@ -75,10 +82,17 @@ def _text(summary: dict) -> str:
     """The summary as text, with the check's verdict and problems when there was one."""
     from phrvla.inspect import format_summary
 
-    lines = [format_summary(summary)]
+    lines = [] if summary["kind"] == "damaged store" else [format_summary(summary)]
     if "check" in summary:
         problems = summary["check"]["problems"]
-        lines.append("check: OK" if not problems else f"check: {len(problems)} problems")
+        if problems:
+            lines.append(f"check: {len(problems)} problems")
+        else:
+            cov = summary["coverage"]
+            lines.append(
+                f"check: OK ({cov['episodes_complete']} of {cov['episodes_total']} episodes complete; "
+                "only complete episodes are checked)"
+            )
         lines += [f"  - {line}" for line in problems]
     return "\n".join(lines)
 

@@ -51,20 +51,17 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="torch threads of the encoder on CPU, per Dask worker with --workers (default: torch's)",
     )
-    p.add_argument("--dtype", default=d.dtype, help=f"storage dtype, float16 or float32 (default: {d.dtype})")
+    # layout options default to None: a resumed store must have the layout of each one given (`layout_given`)
+    p.add_argument("--dtype", help=f"storage dtype, float16 or float32 (default: {d.dtype})")
     p.add_argument(
-        "--chunk-rows",
-        type=int,
-        default=d.chunk_rows,
-        help="frames per chunk (default: about 512 KiB per chunk, at least 2 frames)",
+        "--chunk-rows", type=int, help="frames per chunk (default: about 512 KiB per chunk, at least 2 frames)"
     )
     p.add_argument(
         "--compressor",
         choices=["lz4", "zstd"],
-        default=d.cname,
         help=f"Blosc compressor of the latents (default: {d.cname}, fastest to read; zstd: smaller, slower reads)",
     )
-    p.add_argument("--shard-rows", type=int, default=d.shard_rows, help=f"frames per shard (default: {d.shard_rows})")
+    p.add_argument("--shard-rows", type=int, help=f"frames per shard (default: {d.shard_rows})")
     p.add_argument("--overwrite", action="store_true", help="replace a store made with another dataset/encoder/cameras")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -75,20 +72,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     from phrvla.precompute import PrecomputeConfig, run_precompute
     from phrvla.store import StoreLayout
 
+    options = {
+        "chunk_rows": args.chunk_rows,
+        "shard_rows": args.shard_rows,
+        "dtype": args.dtype,
+        "cname": args.compressor,
+    }
+    layout = {k: v for k, v in options.items() if v is not None}  # the layout options given
     cfg = PrecomputeConfig(
         dataset=args.dataset,
         root=args.root,
         encoder=args.encoder,
         encoder_path=args.encoder_path,
-        cameras=tuple(c.strip() for c in args.cameras.split(",") if c.strip()) if args.cameras else None,
+        cameras=tuple(c.strip() for c in args.cameras.split(",")) if args.cameras is not None else None,
         episodes=args.episodes,
         out=args.out,
         batch_size=args.batch_size,
         device=args.device,
         overwrite=args.overwrite,
-        layout=StoreLayout(
-            chunk_rows=args.chunk_rows, shard_rows=args.shard_rows, dtype=args.dtype, cname=args.compressor
-        ),
+        layout=StoreLayout(**layout),
+        layout_given=tuple(layout),
         progress=not args.no_progress,
         num_threads=args.threads,
         num_decode_workers=args.decode_workers,
