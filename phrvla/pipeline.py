@@ -9,7 +9,7 @@ option that does not exist.
                                          merged key by key, `runs` and `eval` are replaced
     name, description, hardware          what the experiment is and what it is sized for
     [data]       repo_id, root; for Meta-World data not on disk yet: record = {phrvla-make-metaworld options}
-    [precompute] phrvla-precompute options (encoder, encoder_path, cameras, ...); skipped when the store is complete
+    [precompute] phrvla-precompute options (encoder, encoder_path, cameras, ...) and out, the store
     [train]      phrvla-train options shared by every run; seeds = [..] runs each run once per seed
     [[runs]]     name + the options that differ (lambda, camera, granularity, target, ...)
     [eval]       phrvla-eval options (Meta-World), or command = ["lerobot-eval", ...] with {policy_path}
@@ -21,16 +21,23 @@ store, logs and results say they are untrained). Outputs go under `output_dir` (
 `plots/` and `store-report.html` (phrvla-inspect). The results table reads phrvla-eval's
 `results.json` of each run and seed, or lerobot-eval's `eval_info.json` when `[eval] command` runs it
 (`phrvla.lerobot_eval`).
+
+A step is done (skipped) only when its output is there and is what the config asks for now: a complete
+store of this dataset, encoder, cameras and dtype; a run whose last checkpoint is at `steps` with the
+config's settings (short of them: trained on with `--resume`); an evaluation written after the checkpoint
+it evaluates. An output made with other settings stops the pipeline, naming the setting (docs/pipelines.md).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import re
 import statistics
 import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 from phrvla.errors import PhrvlaError
@@ -39,6 +46,13 @@ log = logging.getLogger(__name__)
 TINY = "tiny"
 SECTIONS = {"base", "name", "description", "hardware", "output_dir", "data", "precompute", "train", "runs", "eval"}
 EXTERNAL_EVALUATORS = ("lerobot-eval",)  # [eval] command = [...] may run these
+SHAPES = {"name": str, "description": str, "hardware": str, "output_dir": str, "data": dict, "precompute": dict,
+          "train": dict, "runs": list, "eval": dict}  # fmt: skip
+DATA_KEYS = {"repo_id": str, "root": str, "record": dict}
+DATA_HELP = {"repo_id": "the dataset's LeRobot repo id", "root": "the dataset directory"}
+KINDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "an array",
+         dict: "a table"}  # fmt: skip
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # run and experiment names become directory names
 
 
 @dataclass
@@ -68,7 +82,10 @@ class Step:
     name: str  # e.g. "train phr-s0"
     cli: str  # the console script
     argv: list[str]
-    skip: Callable[[], bool] = lambda: False  # True when its output is already there
+    # None when its output is there and is what the config asks for (skipped), else the arguments to add
+    # (["--resume"] continues a run); raises when the output was made with other settings
+    todo: Callable[[], list[str] | None] = list
+    after: str = ""  # the step whose running makes this one run too (an evaluation after its run's training)
 
 
 def _options(section: dict, skip: Sequence[str] = ()) -> list[str]:
@@ -127,24 +144,110 @@ def _read(path: Path, depth: int = 0) -> dict:
         return doc
     if depth > 8:
         raise PhrvlaError(f"pipeline config {path}: `base` chain too deep (a cycle?)")
-    base = _read(path.parent / doc.pop("base"), depth + 1)
+    base = doc.pop("base")
+    _expect(base, str, f"pipeline config {path}: `base`", " (the path of the config this one extends)")
+    base = _read(path.parent / base, depth + 1)
     for key, value in doc.items():
         merge = isinstance(value, dict) and isinstance(base.get(key), dict) and key != "eval"
         base[key] = {**base[key], **value} if merge else value
     return base
 
 
+def _kind(value) -> str:
+    """What a TOML value is, in the words of the messages."""
+    return next((w for t, w in KINDS.items() if isinstance(value, t)), type(value).__name__)
+
+
+def _expect(value, kind: type, what: str, example: str = "") -> None:
+    if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
+        raise PhrvlaError(f"{what} must be {KINDS[kind]}{example}, got {_kind(value)}")
+
+
+def _check_name(name, what: str) -> None:
+    """A name that becomes one directory: never a path out of the outputs."""
+    _expect(name, str, what)
+    if not SAFE_NAME.fullmatch(name):
+        raise PhrvlaError(
+            f"{what} '{name}' must be a plain directory name (letters, digits, '.', '_', '-', not starting with '.')"
+        )
+
+
+def _check_shape(doc: dict, where: str) -> None:
+    """Section types and required keys, before anything reads them."""
+    for key, kind in SHAPES.items():
+        if key in doc:
+            _expect(doc[key], kind, f"{where}: `{key}`", " of tables ([[runs]] entries)" if key == "runs" else "")
+    _check_name(doc["name"], f"{where}: `name`")
+    data = doc["data"]
+    unknown = sorted(set(data) - set(DATA_KEYS))
+    if unknown:
+        raise PhrvlaError(f"{where}: unknown key `data.{unknown[0]}`; [data] keys are {', '.join(DATA_KEYS)}")
+    for key, kind in DATA_KEYS.items():
+        if key != "record" and key not in data:
+            raise PhrvlaError(f"{where}: [data] needs `{key}` ({DATA_HELP[key]})")
+        if key in data:
+            _expect(data[key], kind, f"{where}: `data.{key}`")
+    if "out" not in doc["precompute"]:
+        raise PhrvlaError(f"{where}: [precompute] needs `out` (the target store directory, e.g. stores/NAME.zarr)")
+    _expect(doc["precompute"]["out"], str, f"{where}: `precompute.out`")
+    if not doc["runs"]:
+        raise PhrvlaError(f"{where}: `runs` is empty; add a [[runs]] entry per run")
+    for i, r in enumerate(doc["runs"]):
+        _expect(r, dict, f"{where}: runs[{i}]", " (a [[runs]] entry)")
+        if "name" not in r:
+            raise PhrvlaError(f"{where}: runs[{i}] needs a `name`")
+        _check_name(r["name"], f"{where}: run name")
+    names = [r["name"] for r in doc["runs"]]
+    twice = next((n for n in names if names.count(n) > 1), None)
+    if twice is not None:
+        raise PhrvlaError(f"{where}: two [[runs]] entries are named '{twice}'; every run needs a distinct name")
+    command = doc.get("eval", {}).get("command")
+    if command is not None:
+        _expect(
+            command,
+            list,
+            f"{where}: `eval.command`",
+            ' of strings, e.g. ["lerobot-eval", "--policy.path={policy_path}"]',
+        )
+        if not command or command[0] not in EXTERNAL_EVALUATORS:
+            raise PhrvlaError(f"{where}: `eval.command` must start with one of {', '.join(EXTERNAL_EVALUATORS)}")
+        for arg in command:
+            try:
+                str(arg).format(policy_path="", out="")
+            except (KeyError, IndexError, ValueError) as e:
+                raise PhrvlaError(
+                    f"{where}: `eval.command` argument '{arg}': unknown placeholder or stray brace ({e}); the "
+                    "placeholders are {policy_path} and {out}, write {{ and }} for literal braces"
+                ) from e
+
+
+def _seeds(train: dict, where: str) -> list[int]:
+    """`seeds = [..]` (or one `seed`), taken out of the [train] options: distinct integers."""
+    if "seed" in train and "seeds" in train:
+        raise PhrvlaError(f"{where}: [train] has both `seed` and `seeds`; keep `seeds`")
+    seeds = train.pop("seeds", [train.pop("seed", 0)])
+    good = isinstance(seeds, list) and seeds and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
+    if not good:
+        raise PhrvlaError(f"{where}: `train.seeds` must be a non-empty array of integers, e.g. [0, 1, 2]")
+    twice = next((s for s in seeds if seeds.count(s) > 1), None)
+    if twice is not None:
+        raise PhrvlaError(f"{where}: `train.seeds` lists seed {twice} twice; give each seed once")
+    return seeds
+
+
 def load(path: str | Path) -> Pipeline:
     """Reads and checks a pipeline config (every option against its CLI's parser)."""
     path = Path(path)
     doc = _read(path)
+    where = f"pipeline config {path}"
     unknown = sorted(set(doc) - SECTIONS)
     missing = [k for k in ("name", "hardware", "data", "precompute", "train", "runs") if k not in doc]
     if unknown or missing:
         what = f"unknown key '{unknown[0]}'" if unknown else f"missing '{missing[0]}'"
-        raise PhrvlaError(f"pipeline config {path}: {what}; keys are {', '.join(sorted(SECTIONS))}")
+        raise PhrvlaError(f"{where}: {what}; keys are {', '.join(sorted(SECTIONS))}")
+    _check_shape(doc, where)
     train = dict(doc["train"])
-    seeds = train.pop("seeds", [train.pop("seed", 0)])
+    seeds = _seeds(train, where)
     p = Pipeline(
         path=path,
         name=doc["name"],
@@ -155,13 +258,27 @@ def load(path: str | Path) -> Pipeline:
         precompute=dict(doc["precompute"]),
         train=train,
         runs=[dict(r) for r in doc["runs"]],
-        seeds=list(seeds),
+        seeds=seeds,
         eval=dict(doc.get("eval", {})),
     )
-    if len({r.get("name") for r in p.runs}) != len(p.runs) or any("name" not in r for r in p.runs):
-        raise PhrvlaError(f"pipeline config {path}: every [[runs]] entry needs a distinct name")
     p.steps = plan(p)
     return p
+
+
+def _check_policy_set(fields: object, where: str) -> None:
+    """`policy_set` names PHRVLAConfig fields (the dataclass's, no model is built); phrvla-train checks the values."""
+    import dataclasses
+    import difflib
+
+    from phrvla.policy.configuration_phrvla import PHRVLAConfig
+
+    _expect(fields, dict, f"{where}: `policy_set`", " like { chunk_size = 10 }")
+    known = [f.name for f in dataclasses.fields(PHRVLAConfig) if f.init]
+    for name in fields:
+        if name not in known:
+            close = difflib.get_close_matches(name, known, n=1)
+            hint = f"did you mean '{close[0]}'?" if close else "see phrvla/policy/configuration_phrvla.py"
+            raise PhrvlaError(f"{where}: `policy_set` field '{name}' is not a SmolVLA/PHR config field; {hint}")
 
 
 def plan(p: Pipeline) -> list[Step]:
@@ -172,12 +289,13 @@ def plan(p: Pipeline) -> list[Step]:
     steps = []
     if "record" in p.data:
         argv = [*_options(p.data["record"]), "--out", str(root), "--repo-id", p.data["repo_id"]]
-        steps.append(Step("record demonstrations", "phrvla-make-metaworld", argv, lambda: (root / "meta").is_dir()))
+        steps.append(Step("record demonstrations", "phrvla-make-metaworld", argv, partial(_record_todo, root)))
     pre = dict(p.precompute)
     if pre.get("encoder_path") == TINY:
         pre["encoder_path"] = str(models / f"{pre.get('encoder', 'siglip')}-tiny")
     argv = ["--dataset", p.data["repo_id"], "--root", str(root), *_options(pre)]
-    steps.append(Step("precompute targets", "phrvla-precompute", argv, lambda: _store_done(p)))
+    name = "precompute targets"
+    steps.append(Step(name, "phrvla-precompute", argv, partial(_precompute_todo, argv, _where(p, name))))
     for run in p.runs:
         for seed in p.seeds:
             tag = f"{run['name']}-s{seed}"
@@ -186,41 +304,167 @@ def plan(p: Pipeline) -> list[Step]:
                 opts["vlm_path"] = str(models / "smolvlm-tiny")
             run_dir = out / "runs" / tag
             argv = ["--targets", str(p.store), *_options(opts), "--output-dir", str(run_dir)]
-            done = run_dir / "checkpoints" / "last" / "pretrained_model"
-            steps.append(Step(f"train {tag}", "phrvla-train", argv, lambda d=done: (d / "config.json").is_file()))
+            train = f"train {tag}"
+            if "policy_set" in opts:
+                _check_policy_set(opts["policy_set"], _where(p, train))
+            steps.append(Step(train, "phrvla-train", argv, partial(_train_todo, argv, _where(p, train))))
+            policy = run_dir / "checkpoints" / "last" / "pretrained_model"
             res = out / "eval" / tag
             if "command" in p.eval:
-                cmd = [str(a).format(policy_path=done, out=res) for a in p.eval["command"]]
-                info = res / "eval_info.json"  # written at the very end: a crashed evaluation runs again
-                steps.append(Step(f"evaluate {tag}", cmd[0], cmd[1:], lambda i=info: i.is_file()))
+                cli, *argv = [str(a).format(policy_path=policy, out=res) for a in p.eval["command"]]
+                result = res / "eval_info.json"  # written at the very end: a crashed evaluation runs again
             elif p.eval:
-                argv = ["--policy-path", str(done), *_options(p.eval), "--out", str(res)]
-                steps.append(Step(f"evaluate {tag}", "phrvla-eval", argv, lambda r=res: (r / "results.json").is_file()))
+                cli, argv = "phrvla-eval", ["--policy-path", str(policy), *_options(p.eval), "--out", str(res)]
+                result = res / "results.json"
+            else:
+                continue
+            todo = partial(_eval_todo, result, policy / "config.json")
+            steps.append(Step(f"evaluate {tag}", cli, argv, todo, after=train))
     plots = out / "plots"
     run_dirs = [str(out / "runs" / f"{r['name']}-s{seed}") for r in p.runs for seed in p.seeds]
     steps.append(Step("plot the store", "phrvla-inspect", [str(p.store), "--plot", str(plots / "store"),
                                                            "--html", str(out / "store-report.html")]))  # fmt: skip
     steps.append(Step("plot training", "phrvla-inspect", [*run_dirs, "--plot", str(plots / "training")]))
     for s in steps:
-        where = f"pipeline config {p.path}, step '{s.name}'"
-        if s.cli in EXTERNAL_EVALUATORS:
-            continue  # not phrvla's: its options are its own (documented next to the config)
-        if s.name.startswith("evaluate") and "command" in p.eval:
-            raise PhrvlaError(f"{where}: [eval] command must start with one of {', '.join(EXTERNAL_EVALUATORS)}")
-        _check_argv(s.cli, s.argv, where)
+        if s.cli not in EXTERNAL_EVALUATORS:  # lerobot-eval's options are its own (documented next to the config)
+            _check_argv(s.cli, s.argv, _where(p, s.name))
     return steps
 
 
-def _store_done(p: Pipeline) -> bool:
-    """The store exists, is complete and was computed from this config's dataset (else precompute runs)."""
+def _where(p: Pipeline, step: str) -> str:
+    return f"pipeline config {p.path}, step '{step}'"
+
+
+def _record_todo(root: Path) -> list[str] | None:
+    return None if (root / "meta").is_dir() else []
+
+
+def _precompute_todo(argv: list[str], where: str) -> list[str] | None:
+    """None (done) when the store is complete for the selected episodes and made as `argv` asks; [] runs
+    phrvla-precompute, which resumes an incomplete store, or with `overwrite = true` replaces another one."""
     from phrvla.dataset import LeRobotSource
     from phrvla.store import TargetStore, is_store
 
-    if not is_store(p.store):
-        return False
-    store = TargetStore.open(p.store)
-    src = LeRobotSource(p.data["repo_id"], p.data["root"])
-    return bool(store.complete().all()) and store.attrs["dataset"]["fingerprint"] == src.fingerprint()
+    args = _parser("phrvla-precompute").build_parser().parse_args(argv)
+    if not is_store(args.out) or not (args.root / "meta" / "info.json").is_file():
+        return []  # nothing made yet (or the dataset is recorded first)
+    store = TargetStore.open(args.out)
+    src = LeRobotSource(args.dataset, args.root)
+    try:
+        why = _store_mismatch(store, src, args)
+        episodes = src.select_episodes(args.episodes)
+    finally:
+        src.close()
+    if why and not args.overwrite:
+        raise PhrvlaError(
+            f"{where}: {args.out} was made with {why}; delete it, or set overwrite = true in [precompute] to replace it"
+        )
+    position = {e.index: i for i, e in enumerate(store.episodes())}
+    complete = store.complete()
+    return [] if why or not all(complete[position[e.index]] for e in episodes) else None
+
+
+def _store_mismatch(store, src, args) -> str | None:
+    """How the store differs from what phrvla-precompute `args` would make: dataset, cameras, dtype and layout as
+    phrvla-precompute judges them, then the encoder's name and weights (a local checkpoint by the sha256 of its
+    weight files, a hub one by its id: no encoder is loaded); None when it does not."""
+    from phrvla.cli.precompute import config_from_args
+    from phrvla.encoders import ENCODERS
+    from phrvla.encoders.base import weights_sha256
+    from phrvla.precompute import _identity_mismatch
+
+    cfg = config_from_args(args)  # as phrvla-precompute would run
+    cameras = src.select_cameras(list(cfg.cameras) if cfg.cameras is not None else None)
+    why = _identity_mismatch(store, src.identity(), cameras, cfg)
+    enc = store.attrs["encoder"]
+    if why or enc["name"] != args.encoder:
+        return why or f"encoder {enc['name']}, the config asks for {args.encoder}"
+    path = args.encoder_path or ENCODERS[args.encoder].default_checkpoint
+    if Path(path).is_dir() and weights_sha256(Path(path)) != enc["weights_sha256"]:
+        return f"other encoder weights (from {enc['checkpoint']}) than those in {path}"
+    if not Path(path).is_dir() and path != enc["checkpoint"]:
+        return f"encoder weights from {enc['checkpoint']}, the config asks for {path}"
+    return None
+
+
+def _train_todo(argv: list[str], where: str) -> list[str] | None:
+    """None (done) when the run's last checkpoint is at `--steps` with the settings of `argv`; ["--resume"] when it
+    is short of `--steps`; [] (a new run) when the run has no checkpoint. Other settings stop the pipeline."""
+    args = _parser("phrvla-train").build_parser().parse_args(argv)
+    checkpoints = args.output_dir / "checkpoints"
+    if not checkpoints.is_dir() or not any(checkpoints.iterdir()):
+        return []
+    state = checkpoints / "last" / "training_state"
+    try:
+        step, why = _run_mismatch(args, state)
+    except (OSError, ValueError, KeyError) as e:
+        raise PhrvlaError(
+            f"{where}: the last checkpoint of {args.output_dir} is missing or damaged ({type(e).__name__}); point "
+            f"{checkpoints / 'last'} at an earlier checkpoint, or delete {args.output_dir} to train it again"
+        ) from e
+    if why:
+        raise PhrvlaError(
+            f"{where}: {args.output_dir} was trained with {why}; delete {args.output_dir} to train it again, or "
+            "restore the config"
+        )
+    return None if step == args.steps else ["--resume"]
+
+
+def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
+    """The step of the checkpoint in `state` and the first setting it was trained with that `args` (phrvla-train's)
+    change (None when none): what the trainer records of the run (`RUN_SETTINGS`, the PHR policy config)."""
+    from datetime import datetime
+
+    from phrvla.cli.train import parse_overrides
+    from phrvla.store import TargetStore, is_store
+    from phrvla.train import PHR_STATE_DIR, RUN_SETTINGS
+
+    step = json.loads((state / "training_step.json").read_text())["step"]
+    recorded = json.loads((state / PHR_STATE_DIR / "config.json").read_text())
+    if (state / RUN_SETTINGS).is_file():  # absent from checkpoints older than it
+        recorded |= json.loads((state / RUN_SETTINGS).read_text())
+    asked = {
+        "global_batch": args.batch_size,  # the pipeline trains in one process
+        "seed": args.seed,
+        "holdout_episodes": args.holdout_episodes,
+        "shuffle_targets": args.shuffle_targets,
+        "lambda_align": args.lambda_align,
+        "target_granularity": args.granularity,
+        "target_type": args.target,
+        "target_horizon": args.horizon,
+        "target_stride": args.stride,
+    }
+    if args.vlm_path:
+        asked["vlm_model_name"] = args.vlm_path
+    if args.camera and args.camera != "multicam":
+        asked["target_cameras"] = [args.camera]
+    store = TargetStore.open(args.targets) if is_store(args.targets) else None
+    if store is not None:
+        asked |= {"target_num_patches": store.attrs["num_patches"], "target_dim": store.attrs["dim"]}
+        if args.camera == "multicam":
+            asked["target_cameras"] = store.cameras
+    if args.policy_cameras:
+        seen = sorted(k for k, f in recorded["input_features"].items() if f["type"] == "VISUAL")
+        asked["policy_cameras"], recorded["policy_cameras"] = sorted(args.policy_cameras.split(",")), seen
+    asked |= {k: list(v) if isinstance(v, tuple) else v for k, v in parse_overrides(args.policy_set)}  # as JSON
+    for key, value in asked.items():
+        if key in recorded and recorded[key] != value:
+            return step, f"{key} {json.dumps(recorded[key])}, the config asks for {json.dumps(value)}"
+    if step > args.steps:
+        return step, f"{step} steps, the config asks for steps = {args.steps}"
+    made = store.attrs.get("created") if store is not None else None  # the store was made (again) then
+    if made and datetime.fromisoformat(made).timestamp() > (state / "training_step.json").stat().st_mtime:
+        return step, f"the targets of an earlier {args.targets} (made again at {store.attrs['created']})"
+    return step, None
+
+
+def _eval_todo(result: Path, policy_config: Path) -> list[str] | None:
+    """None (done) when the result is there and not older than the checkpoint it evaluates (by modification time):
+    a run trained on, or again, is evaluated again (`Step.after` covers a dry run, before the training)."""
+    if not result.is_file():
+        return []
+    stale = policy_config.is_file() and policy_config.stat().st_mtime > result.stat().st_mtime
+    return [] if stale else None
 
 
 def _build_tiny_models(p: Pipeline) -> None:
@@ -245,20 +489,25 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
 
     if not dry_run:
         _build_tiny_models(p)
+    ran = set()  # the steps run (or, in a dry run, that would run)
     for s in p.steps:
-        line = " ".join([s.cli, *s.argv])
-        if s.skip():
+        extra = s.todo()
+        if extra is None and s.after not in ran:
             print(f"pipeline {p.name}: skip (done): {s.name}")
             continue
-        print(f"pipeline {p.name}: {s.name}\n  $ {line}", flush=True)
+        ran.add(s.name)
+        argv = [*s.argv, *(extra or [])]
+        print(
+            f"pipeline {p.name}: {s.name}{' (resuming)' if extra else ''}\n  $ {' '.join([s.cli, *argv])}", flush=True
+        )
         if dry_run:
             continue
         if s.cli in EXTERNAL_EVALUATORS:
             import subprocess
 
-            rc = subprocess.run([s.cli, *s.argv]).returncode
+            rc = subprocess.run([s.cli, *argv]).returncode
         else:
-            rc = run_cli(s.cli, _parser(s.cli).main, s.argv)
+            rc = run_cli(s.cli, _parser(s.cli).main, argv)
         if rc != 0:
             raise PhrvlaError(f"pipeline {p.name}: step '{s.name}' failed (exit {rc}); fix it and re-run to resume")
     if dry_run or not p.eval:

@@ -203,7 +203,7 @@ def test_the_pipeline_tables_lerobot_eval_runs_side_by_side_with_the_spread_over
     evals = {s.name: s for s in p.steps if s.name.startswith("evaluate")}
     assert evals["evaluate phr-s1"].argv[-1] == f"--output_dir={tmp_path / 'eval' / 'phr-s1'}"
     (tmp_path / "eval" / "phr-s0").mkdir(parents=True)  # a crashed lerobot-eval leaves its directory
-    assert not evals["evaluate phr-s0"].skip()  # so the step runs again until eval_info.json is there
+    assert evals["evaluate phr-s0"].todo() == []  # so the step runs again until eval_info.json is there
     T, F = True, False
     runs = {  # suite rates -> the average, the mean of the two suites
         "phr-s0": {"libero_spatial": [[T, T], [T, F]], "libero_object": [[T, T], [T, T]]},  # .75, 1 -> .875
@@ -213,7 +213,7 @@ def test_the_pipeline_tables_lerobot_eval_runs_side_by_side_with_the_spread_over
     }
     for tag, suites in runs.items():
         _dump(_eval_info(suites), tmp_path / "eval" / tag)
-    assert evals["evaluate phr-s0"].skip()
+    assert evals["evaluate phr-s0"].todo() is None
     vlm = tmp_path / "models" / "smolvlm-tiny"
     vlm.mkdir(parents=True)
     (vlm / "config.json").write_text(json.dumps({RANDOM_INIT_FLAG: True}))

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 
 import pytest
 from conftest import REPO_ID, TINY_POLICY
 
-from phrvla.errors import PhrvlaError
+from phrvla.cli import pipeline as pipeline_cli
+from phrvla.errors import PhrvlaError, run_cli
 from phrvla.pipeline import load, run
 
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
@@ -69,6 +72,7 @@ batch_size = 2
 num_workers = 0
 horizon = 3
 no_progress = true
+save_every = 1
 policy_set = {policy_set}
 seeds = [0]
 [[runs]]
@@ -80,10 +84,13 @@ lambda = 0.0
 """
 
 
+SIGLIP = 'encoder = "siglip"'
+
+
 def _policy_set() -> str:
-    return (
-        "{ " + ", ".join(f"{k} = {json.dumps(list(v) if isinstance(v, tuple) else v)}" for k, v in TINY_POLICY) + " }"
-    )
+    # a string field too (SmolVLA's default): the pipeline passes it on as FIELD=VALUE, not as JSON
+    fields = (*TINY_POLICY, ("attention_mode", "cross_attn"))
+    return "{ " + ", ".join(f"{k} = {json.dumps(list(v) if isinstance(v, tuple) else v)}" for k, v in fields) + " }"
 
 
 def test_an_unknown_option_is_refused_naming_the_step(tmp_path):
@@ -94,26 +101,189 @@ def test_an_unknown_option_is_refused_naming_the_step(tmp_path):
         load(_write(tmp_path, text.replace("[train]", "[trian]")))
 
 
-@pytest.mark.slow
-def test_the_runner_runs_every_stage_and_a_rerun_skips_what_is_done(
-    tmp_path, dataset_root, siglip_dir, vlm_dir, capsys
-):
+RUNS = '[[runs]]\nname = "phr"\nlambda = 0.02\n'
+DATA = '[data]\nrepo_id = "{repo}"\nroot = "{root}"\n'.format(repo=REPO_ID, root="/data")
+
+
+@pytest.mark.parametrize(
+    "old, new, why",
+    [  # each was a traceback, or accepted
+        ('root = "/data"\n', "", "[data] needs `root` (the dataset directory)"),
+        (f'repo_id = "{REPO_ID}"\n', "", "[data] needs `repo_id` (the dataset's LeRobot repo id)"),
+        (DATA, 'data = "x"\n', "`data` must be a table, got a string"),
+        ('root = "/data"', "root = 5", "`data.root` must be a string, got an integer"),
+        ('root = "/data"', 'root = "/data"\nrecord = "yes"', "`data.record` must be a table, got a string"),
+        ('root = "/data"', 'root = "/data"\nrevision = "v1"', "unknown key `data.revision`; [data] keys are"),
+        ('out = "/o/store.zarr"\n', "", "[precompute] needs `out` (the target store directory"),
+        ("[train]", "[[train]]", "`train` must be a table, got an array"),
+        ("seeds = [0]", "seeds = 0", "`train.seeds` must be a non-empty array of integers, e.g. [0, 1, 2]"),
+        ("seeds = [0]", "seeds = []", "`train.seeds` must be a non-empty array of integers"),
+        ("seeds = [0]", "seeds = [0, 0]", "`train.seeds` lists seed 0 twice; give each seed once"),
+        ('output_dir = "/o"', "output_dir = 5", "`output_dir` must be a string, got an integer"),
+        ('name = "exp"', 'base = 3\nname = "exp"', "`base` must be a string (the path of the config this one extends)"),
+        (RUNS + "[[runs]]", '[runs]\nname = "phr"\n[runs.other]',
+         "`runs` must be an array of tables ([[runs]] entries), got a table"),
+        ('name = "phr"', 'name = "../x"', "run name '../x' must be a plain directory name"),
+        ('name = "phr"', 'name = "../../etc"', "run name '../../etc' must be a plain directory name"),
+        ('name = "phr"', "name = 3", "run name must be a string, got an integer"),
+        ('name = "exp"', 'name = "a/b"', "`name` 'a/b' must be a plain directory name"),
+        ("policy_set = {", "policy_set = 5 #", "`policy_set` must be a table like { chunk_size = 10 }"),
+        ("chunk_size = 10", "chunk_sise = 10", "`policy_set` field 'chunk_sise' is not a SmolVLA/PHR config field; "
+                                               "did you mean 'chunk_size'?"),
+        (RUNS, RUNS + "[eval]\ncommand = []\n", "`eval.command` must start with one of lerobot-eval"),
+        (RUNS, RUNS + '[eval]\ncommand = "lerobot-eval"\n', "`eval.command` must be an array of strings"),
+        (RUNS, RUNS + '[eval]\ncommand = ["lerobot-eval", "--x={policy}"]\n',
+         "`eval.command` argument '--x={policy}': unknown placeholder or stray brace ('policy'); the placeholders are "
+         "{policy_path} and {out}"),
+    ],
+)  # fmt: skip
+def test_a_config_of_the_wrong_shape_is_one_line_naming_the_key(tmp_path, capsys, old, new, why):
+    text = BASE.format(out="/o", repo=REPO_ID, root="/data", siglip="x", vlm="y", policy_set=_policy_set())
+    assert old in text
+    rc, printed, err = _cli(capsys, _write(tmp_path, text.replace(old, new, 1)), "--dry-run")
+    line = _error(rc, err)
+    assert line.startswith(f"phrvla-pipeline: error: pipeline config {tmp_path / 'exp.toml'}") and why in line
+    assert printed == ""  # refused before any step
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, dataset_root, siglip_dir, vlm_dir) -> Path:
+    """BASE run once (a checkpoint every step): its output directory, to copy."""
+    out = tmp_path_factory.mktemp("trained") / "out"
     text = BASE.format(
-        out=tmp_path / "out", repo=REPO_ID, root=dataset_root, siglip=siglip_dir, vlm=vlm_dir, policy_set=_policy_set()
+        out=out, repo=REPO_ID, root=dataset_root, siglip=siglip_dir, vlm=vlm_dir, policy_set=_policy_set()
     )
-    p = load(_write(tmp_path, text))
-    assert run(p) is None  # no [eval]: no results table
+    assert run(load(_write(out.parent, text))) is None  # no [eval]: no results table
+    return out
+
+
+@pytest.fixture
+def rerun(trained, tmp_path, dataset_root, siglip_dir, vlm_dir):
+    """A function writing BASE with (old, new) text replacements for a copy of `trained`'s outputs (its `.out`)."""
     out = tmp_path / "out"
+    shutil.copytree(trained, out, symlinks=True)  # checkpoints/last stays a link, file times are kept
+
+    def config(*edits: tuple[str, str]) -> Path:
+        text = BASE.format(
+            out=out, repo=REPO_ID, root=dataset_root, siglip=siglip_dir, vlm=vlm_dir, policy_set=_policy_set()
+        )
+        for old, new in edits:
+            assert old in text
+            text = text.replace(old, new)
+        return _write(tmp_path, text)
+
+    config.out = out
+    return config
+
+
+def _cli(capsys, config: Path, *args: str) -> tuple[int, str, str]:
+    capsys.readouterr()
+    rc = run_cli("phrvla-pipeline", pipeline_cli.main, [str(config), *args])
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
+def _error(rc: int, err: str) -> str:
+    """The pipeline's one line of a refusal, its last words (a step's own output may come before)."""
+    lines = [line for line in err.splitlines() if line.startswith("phrvla-pipeline")]
+    assert rc == 2 and len(lines) == 1 and err.strip().endswith(lines[0]), err
+    assert lines[0].startswith("phrvla-pipeline: error: ") and "Traceback" not in err
+    return lines[0]
+
+
+@pytest.mark.slow
+def test_the_runner_runs_every_stage_and_a_rerun_skips_what_is_done(trained, rerun, capsys):
     for tag in ("phr-s0", "baseline-s0"):
-        metrics = [json.loads(x) for x in (out / "runs" / tag / "metrics.jsonl").read_text().splitlines()]
+        metrics = [json.loads(x) for x in (trained / "runs" / tag / "metrics.jsonl").read_text().splitlines()]
         assert [m["step"] for m in metrics] == [1, 2]
         assert (metrics[0]["loss_align"] > 0) == (tag == "phr-s0")  # each run got its own lambda
-    assert (out / "store-report.html").is_file() and list((out / "plots" / "training").glob("*.png"))
-    capsys.readouterr()
-    run(load(_write(tmp_path, text)))
-    printed = capsys.readouterr().out
+    assert (trained / "store-report.html").is_file() and list((trained / "plots" / "training").glob("*.png"))
+    rc, printed, _ = _cli(capsys, rerun())
+    assert rc == 0
     for step in ("precompute targets", "train phr-s0", "train baseline-s0"):
         assert f"skip (done): {step}" in printed
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "old, new, step, why",
+    [
+        ("lambda = 0.02", "lambda = 0.5", "train phr-s0", "lambda_align 0.02, the config asks for 0.5"),
+        ("horizon = 3", "horizon = 4", "train phr-s0", "target_horizon 3, the config asks for 4"),
+        ("batch_size = 2", "batch_size = 1", "train phr-s0", "global_batch 2, the config asks for 1"),
+        ("chunk_size = 10", "chunk_size = 20", "train phr-s0", "chunk_size 10, the config asks for 20"),
+        ("\nsteps = 2", "\nsteps = 1", "train phr-s0", "2 steps, the config asks for steps = 1"),
+        ("num_workers = 0", 'num_workers = 0\npolicy_cameras = ["observation.images.front"]', "train phr-s0",
+         'policy_cameras ["observation.images.front", "observation.images.wrist"], the config asks for '
+         '["observation.images.front"]'),
+        (SIGLIP, 'encoder = "vjepa2"', "precompute targets", "encoder siglip, the config asks for vjepa2"),
+        (SIGLIP, SIGLIP + '\ndtype = "float32"', "precompute targets", "dtype float16, this run asks for float32"),
+        ('encoder_path = "', 'encoder_path = "google/siglip-base-patch16-224"  # "', "precompute targets",
+         "the config asks for google/siglip-base-patch16-224"),
+        (SIGLIP, SIGLIP + '\ncameras = ["observation.images.wrist"]', "precompute targets",
+         "cameras observation.images.wrist, observation.images.front, this run asks for observation.images.wrist"),
+    ],
+)  # fmt: skip
+def test_outputs_made_with_other_settings_are_refused_not_reused(rerun, capsys, old, new, step, why):
+    rc, printed, err = _cli(capsys, rerun((old, new)))  # was: "skip (done)" and the old results reported
+    line = _error(rc, err)
+    assert f"step '{step}': " in line and why in line
+    assert "delete" in line and ("overwrite = true" in line) == (step == "precompute targets")
+    assert f"pipeline exp: {step}\n" not in printed  # nothing ran
+    last = rerun.out / "runs" / "phr-s0" / "checkpoints" / "last"
+    assert json.loads((last / "training_state" / "training_step.json").read_text())["step"] == 2  # kept
+
+
+def _eval_results(out: Path, tags=("phr-s0", "baseline-s0")) -> None:
+    """What phrvla-eval writes for each run."""
+    from phrvla.metaworld.evaluate import summarize, write_results
+
+    for tag in tags:
+        per_task = {"reach-v3": {"success_rate": 0.5, "num_episodes": 2, "tier": "easy"}}
+        write_results(summarize(per_task), out / "eval" / tag)
+
+
+EVAL = '[eval]\ntasks = ["reach-v3"]\nepisodes = 2\n'
+
+
+@pytest.mark.slow
+def test_an_interrupted_run_is_resumed_and_evaluated_again(rerun, capsys):
+    out = rerun.out
+    _eval_results(out)  # both runs evaluated after their checkpoints at step 2
+    last = out / "runs" / "phr-s0" / "checkpoints" / "last"
+    last.unlink()
+    shutil.rmtree(last.parent / "000002")
+    last.symlink_to("000001")  # phr-s0 stopped after its checkpoint at step 1 (--save-every)
+    with_eval = ("lambda = 0.0\n", "lambda = 0.0\n" + EVAL)
+    rc, printed, _ = _cli(capsys, rerun(with_eval), "--dry-run")
+    assert rc == 0 and "pipeline exp: train phr-s0 (resuming)\n" in printed and " --resume\n" in printed
+    assert "pipeline exp: evaluate phr-s0\n" in printed  # after its training, whatever is on disk now
+    assert "skip (done): train baseline-s0" in printed and "skip (done): evaluate baseline-s0" in printed
+
+    rc, printed, _ = _cli(capsys, rerun())  # was: "skip (done): train phr-s0", training never finished
+    assert rc == 0 and "pipeline exp: train phr-s0 (resuming)\n" in printed
+    state = last / "training_state"
+    assert last.resolve().name == "000002" and json.loads((state / "training_step.json").read_text())["step"] == 2
+    metrics = [json.loads(x) for x in (out / "runs" / "phr-s0" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in metrics] == [1, 2]
+
+    rc, printed, _ = _cli(capsys, rerun(with_eval), "--dry-run")  # its evaluation predates the new checkpoint
+    assert rc == 0 and "skip (done): train phr-s0" in printed and "pipeline exp: evaluate phr-s0\n" in printed
+    assert "skip (done): evaluate baseline-s0" in printed
+    rc, printed, _ = _cli(capsys, rerun(("\nsteps = 2", "\nsteps = 3")), "--dry-run")  # more steps: trained on
+    assert rc == 0 and "train phr-s0 (resuming)" in printed and "train baseline-s0 (resuming)" in printed
+
+
+@pytest.mark.slow
+def test_runs_trained_on_a_store_made_again_are_refused(rerun, capsys):
+    out = rerun.out
+    state = out / "runs" / "phr-s0" / "checkpoints" / "last" / "training_state" / "training_step.json"
+    os.utime(state, (state.stat().st_mtime - 10,) * 2)  # trained a while before the store is made again
+    new_store = (SIGLIP, SIGLIP + '\ncameras = ["observation.images.wrist"]\noverwrite = true')
+    rc, printed, err = _cli(capsys, rerun(new_store))  # was: "skip (done)" for every step, the old store kept
+    line = _error(rc, err)
+    assert "pipeline exp: precompute targets\n" in printed  # phrvla-precompute replaced the store
+    assert f"step 'train phr-s0': {out / 'runs' / 'phr-s0'} was trained with the targets of an earlier" in line
 
 
 def test_results_put_runs_side_by_side_with_the_spread_over_seeds(tmp_path):

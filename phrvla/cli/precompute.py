@@ -67,9 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    from phrvla.precompute import PrecomputeConfig, run_precompute
+def config_from_args(args: argparse.Namespace):
+    """The `PrecomputeConfig` of parsed arguments (phrvla-pipeline judges its stores by it too)."""
+    from phrvla.precompute import PrecomputeConfig
     from phrvla.store import StoreLayout
 
     options = {
@@ -79,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "cname": args.compressor,
     }
     layout = {k: v for k, v in options.items() if v is not None}  # the layout options given
-    cfg = PrecomputeConfig(
+    return PrecomputeConfig(
         dataset=args.dataset,
         root=args.root,
         encoder=args.encoder,
@@ -99,6 +99,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         scheduler=args.scheduler,
         connect_timeout=args.scheduler_timeout,
     )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from phrvla.precompute import run_precompute
+
+    cfg = config_from_args(args)
     report = run_precompute(cfg)
     print(
         f"phrvla-precompute: {report.store}: {report.episodes_done} episodes written, {report.episodes_skipped} "
