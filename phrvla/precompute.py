@@ -502,9 +502,15 @@ def _replace(out: Path, attrs: dict, create: Callable[[], TargetStore]) -> Targe
             raise busy
         store = create()
     except BaseException:
-        os.rename(aside, out)
+        try:
+            os.rename(aside, out)
+        except OSError:  # another run has put a store at `out` meanwhile: keep the old one where it is
+            log.warning("the old store is kept at %s: %s is taken by another run's store", aside, out)
         raise
-    shutil.rmtree(aside)
+    try:
+        shutil.rmtree(aside)
+    except OSError as e:  # e.g. files a reader still holds open on a network filesystem
+        log.warning("could not delete the replaced store at %s (%s); delete it by hand", aside, e)
     return store
 
 

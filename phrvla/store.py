@@ -115,8 +115,8 @@ def damaged(path: Path, what: str, error: BaseException | None = None) -> Damage
     """The one-line error for a damaged part `what` of the store at `path`."""
     cause = f" ({type(error).__name__}: {_first_line(error)})" if error is not None else ""
     return DamagedStoreError(
-        f"target store {path} is damaged: {what}{cause}; re-run phrvla-precompute with --overwrite (or restore "
-        "the store from a copy)"
+        f"target store {path} is damaged: {what}{cause}; delete it and re-run phrvla-precompute (or restore it "
+        "from a copy)"
     )
 
 

@@ -529,12 +529,14 @@ def _check_output_dir(cfg: TrainConfig) -> None:
     if out.exists() and not out.is_dir():
         raise PhrvlaError(f"--output-dir {out} is a file; choose a directory")
     ckpts = out / "checkpoints"
-    if not cfg.resume and ckpts.is_dir() and any(ckpts.iterdir()):
-        steps = sorted(p.name for p in ckpts.iterdir() if p.name.isdigit())
+    steps = sorted(p.name for p in ckpts.iterdir() if p.name.isdigit()) if ckpts.is_dir() else []
+    if not cfg.resume and last_checkpoint(out) is not None:
         raise PhrvlaError(
-            f"--output-dir {out} already holds a run (checkpoints {', '.join(steps) or 'checkpoints/last'}); pass "
-            "--resume to continue it, or choose a new --output-dir"
+            f"--output-dir {out} already holds a run (checkpoints {', '.join(steps)}); pass --resume to continue "
+            "it, or choose a new --output-dir"
         )
+    if not cfg.resume and steps:  # lerobot links checkpoints/last once a save is complete: the first one was cut
+        log.warning("%s holds %s but no checkpoints/last (a first save was interrupted); starting over", ckpts, steps)
 
 
 def _open_metrics(path: Path, start: int):

@@ -340,9 +340,26 @@ def test_overwrite_keeps_the_old_store_until_the_new_one_exists(
     assert "interrupted; completed work is kept" in capsys.readouterr().err
     assert _tree_digest(store) == before and [p.name for p in tmp_path.iterdir()] == ["s.zarr"]
     monkeypatch.undo()
+    again = copy_tree(store, tmp_path / "again.zarr")
     assert precompute(*args, "--cameras", WRIST) == 0
     assert zarr.open_group(store, mode="r").attrs["cameras"] == [WRIST]
-    assert [p.name for p in tmp_path.iterdir()] == ["s.zarr"]  # the old store, moved aside, is gone
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["again.zarr", "s.zarr"]  # the old one, moved aside, is gone
+
+    import phrvla.precompute
+
+    real_rmtree = shutil.rmtree
+
+    def undeletable(path, **kw):  # the replaced store: e.g. a reader holds its files open on a network filesystem
+        if ".replaced-" in str(path):
+            raise OSError("Device or resource busy")
+        real_rmtree(path, **kw)
+
+    monkeypatch.setattr(phrvla.precompute.shutil, "rmtree", undeletable)
+    assert precompute(*_base(dataset_root, siglip_dir, again), "--overwrite", "--cameras", WRIST) == 0
+    err = capsys.readouterr().err
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith(".again.zarr.replaced-")]
+    assert len(aside) == 1 and f"could not delete the replaced store at {aside[0]}" in err and "Traceback" not in err
+    assert zarr.open_group(again, mode="r").attrs["cameras"] == [WRIST]  # the new store is in place
 
 
 def test_a_store_created_by_a_concurrent_run_is_resumed(

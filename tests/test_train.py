@@ -114,6 +114,12 @@ def test_resume_logs_each_step_once_and_a_new_run_cannot_write_into_an_old_ones_
         train(_cfg(siglip_store, out, vlm_dir))  # the same command without --resume
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before and log.read_text() == logged
 
+    cut = tmp_path / "first-save-cut"
+    shutil.copytree(out, cut, symlinks=True)
+    (cut / "checkpoints" / "last").unlink()  # lerobot links `last` when a save is complete: the first one was cut
+    shutil.rmtree(cut / "checkpoints" / "000004")
+    assert [m["step"] for m in train(_cfg(siglip_store, cut, vlm_dir, steps=2))] == [1, 2]  # a new run, not refused
+
     for damage in ("training_state/training_step.json", "training_state/phrvla_policy/model.safetensors"):
         broken = tmp_path / damage.replace("/", "_")
         shutil.copytree(out, broken, symlinks=True)  # checkpoints/last stays a link to 000004

@@ -150,7 +150,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-INTERRUPTED = "checkpoints already saved are kept; re-run with --resume to continue from the last one"
+INTERRUPTED = (
+    "checkpoints already saved are kept; re-run with --resume to continue from the last one (the same command if "
+    "none was saved yet)"
+)
 
 
 def entry() -> None:
