@@ -445,7 +445,8 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
             asked["target_cameras"] = store.cameras
     if args.policy_cameras:
         seen = sorted(k for k, f in recorded["input_features"].items() if f["type"] == "VISUAL")
-        asked["policy_cameras"], recorded["policy_cameras"] = sorted(args.policy_cameras.split(",")), seen
+        asked["policy_cameras"] = sorted(c.strip() for c in args.policy_cameras.split(",") if c.strip())  # as the CLI
+        recorded["policy_cameras"] = seen
     asked |= {k: list(v) if isinstance(v, tuple) else v for k, v in parse_overrides(args.policy_set)}  # as JSON
     for key, value in asked.items():
         if key in recorded and recorded[key] != value:
