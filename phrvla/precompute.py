@@ -34,7 +34,7 @@ from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
 from phrvla.errors import PhrvlaError
 from phrvla.faults import crash_point
-from phrvla.store import ARRAYS, StoreExistsError, StoreLayout, TargetStore, is_store
+from phrvla.store import ARRAYS, DamagedStoreError, StoreExistsError, StoreLayout, TargetStore, is_store
 
 log = logging.getLogger(__name__)
 
@@ -474,7 +474,13 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
             return create()
         except StoreExistsError:  # a concurrent run created it first: resume into it if it matches
             log.info("%s was created by another run meanwhile", cfg.out)
-    store = TargetStore.open(cfg.out, mode="r+")
+    try:
+        store = TargetStore.open(cfg.out, mode="r+")
+    except DamagedStoreError as e:  # a store that cannot be opened: only --overwrite can replace it
+        if not cfg.overwrite:
+            raise
+        log.info("--overwrite: replacing %s (%s)", cfg.out, e)
+        return _replace(cfg.out, None, create)
     why = _identity_mismatch(store, dataset, cameras, cfg) or _encoder_mismatch(store, info)
     if why is None:
         return store
@@ -484,8 +490,9 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
     return _replace(cfg.out, store.attrs, create)
 
 
-def _replace(out: Path, attrs: dict, create: Callable[[], TargetStore]) -> TargetStore:
-    """Replaces the store at `out` (root attributes `attrs`) by `create()`; the old one is deleted only after.
+def _replace(out: Path, attrs: dict | None, create: Callable[[], TargetStore]) -> TargetStore:
+    """Replaces the store at `out` (root attributes `attrs`; None: a damaged one) by `create()`; the old one is
+    deleted only after.
 
     The old store is moved aside to a hidden sibling first and moved back when creating fails or
     is interrupted, so no error or interrupt before the new store exists loses the old one.
@@ -498,7 +505,7 @@ def _replace(out: Path, attrs: dict, create: Callable[[], TargetStore]) -> Targe
     except FileNotFoundError:
         raise busy from None
     try:
-        if dict(TargetStore.open(aside).attrs) != attrs:  # not the store judged above: another run's new one
+        if attrs is not None and dict(TargetStore.open(aside).attrs) != attrs:  # another run's new store
             raise busy
         store = create()
     except BaseException:

@@ -276,7 +276,7 @@ class TargetStore:
             lengths = {name: meta[name].shape for name in (*META_EPISODE_ARRAYS, "delta_valid")}
             shapes = {(cam, name): self.root[cam][name].shape for cam in a["cameras"] for name in ARRAYS}
         except KeyError as e:
-            raise PhrvlaError(f"{where} is incomplete: missing {e}; recreate it with --overwrite") from e
+            raise DamagedStoreError(f"{where} is incomplete: missing {e}; recreate it with --overwrite") from e
         except Exception as e:  # a broken zarr.json, an unreadable file
             raise damaged(self.path, "its array metadata cannot be read", e) from e
         num_eps = lengths["episode_index"][0]

@@ -362,6 +362,22 @@ def test_overwrite_keeps_the_old_store_until_the_new_one_exists(
     assert zarr.open_group(again, mode="r").attrs["cameras"] == [WRIST]  # the new store is in place
 
 
+def test_overwrite_replaces_a_store_that_cannot_be_opened(tmp_path, dataset_root, siglip_store, siglip_dir, capsys):
+    from phrvla.dataset import LeRobotSource
+    from phrvla.inspect import check_store
+    from phrvla.store import TargetStore
+
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    shutil.rmtree(store / WRIST / "delta_mean")  # an array lost
+    args = _base(dataset_root, siglip_dir, store)
+    assert precompute(*args) == 2
+    assert f"target store {store} is incomplete: missing 'delta_mean'; recreate it with --overwrite" in _error_line(
+        capsys
+    )
+    assert precompute(*args, "--overwrite") == 0  # what the message says (before: the same error again)
+    assert check_store(TargetStore.open(store), LeRobotSource(REPO_ID, dataset_root)) == []
+
+
 def test_a_store_created_by_a_concurrent_run_is_resumed(
     tmp_path, dataset_root, siglip_store, siglip_dir, monkeypatch, capsys
 ):
