@@ -35,7 +35,9 @@ class RowReader:
         array_dir: the array's directory (holding its `zarr.json`), e.g. `STORE.zarr/<camera>/delta_patch`.
     """
 
-    def __init__(self, array_dir: str | Path):
+    def __init__(self, array_dir: str | Path, required: np.ndarray | None | str = "store"):
+        """`required`: (N,) bool, the rows that must be on disk (complete episodes'); "store": read from the
+        array's phrvla store (None outside one); None: none (every unwritten row reads as the fill value)."""
         self.dir = Path(array_dir)
         self.store_path = self.dir.parent.parent
         try:
@@ -52,8 +54,9 @@ class RowReader:
             self.chunk_shape, self.compressed, self.sharded = self.direct
             self.chunks_per_shard = self.shard_shape[0] // self.chunk_shape[0]
         self._shards: dict[int, tuple[mmap.mmap, np.ndarray | None] | None] = {}
-        # (N,) bool: rows that must be on disk (complete episodes'); None outside a phrvla store
-        self.required = TargetStore.open(self.store_path).filled_rows() if is_store(self.store_path) else None
+        if isinstance(required, str):
+            required = TargetStore.open(self.store_path).filled_rows() if is_store(self.store_path) else None
+        self.required = required
         if self.direct is not None and self.required is not None:  # missing or truncated shards fail here, early
             for k in np.unique(np.flatnonzero(self.required) // self.shard_shape[0]):
                 self._check_size(k, self._file(k))

@@ -72,7 +72,8 @@ class TargetReader:
         self.complete = {e.index: bool(ok) for e, ok in zip(store.episodes(), store.complete(), strict=True)}
         patch = spec.granularity == "patch"
         name = ("delta_patch" if patch else "delta_mean") if self._reads_deltas else ("patch" if patch else "mean")
-        self.arrays = {cam: RowReader(self.store_path / cam / name) for cam in spec.cameras}  # maps open lazily
+        filled = store.filled_rows()  # rows of complete episodes: a reader refuses them missing on disk
+        self.arrays = {cam: RowReader(self.store_path / cam / name, filled) for cam in spec.cameras}  # maps lazily
 
     @property
     def _reads_deltas(self) -> bool:
