@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
-from phrvla.errors import PhrvlaError
+from phrvla.errors import PhrvlaError, first_line
 from phrvla.precompute import (
     PrecomputeConfig,
     PrecomputeReport,
@@ -177,7 +177,7 @@ def connect(cfg: PrecomputeConfig) -> Iterator:
         try:
             client = Client(cfg.scheduler, timeout=cfg.connect_timeout, set_as_default=False)
         except (OSError, TimeoutError, ValueError) as e:
-            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            msg = first_line(e) or type(e).__name__
             raise PhrvlaError(
                 f"cannot reach the Dask scheduler at {cfg.scheduler} within {cfg.connect_timeout:g} s ({msg}); "
                 "check the address, or use --workers N for a local cluster"
@@ -228,8 +228,7 @@ def _failure_message(task: Task, error: BaseException) -> str:
     if isinstance(error, KilledWorker):
         why = "the Dask worker running them died (killed, out of memory or crashed)"
     else:
-        msg = str(error).strip().splitlines()[0] if str(error).strip() else ""
-        why = f"{type(error).__name__}: {msg}"
+        why = f"{type(error).__name__}: {first_line(error)}"
     return f"{task.describe()} ({task.num_frames} frames): {why}"
 
 
@@ -245,8 +244,7 @@ def _worker_infos(client, cfg: PrecomputeConfig) -> dict:
     except PhrvlaError:
         raise
     except Exception as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise PhrvlaError(f"preparing the Dask workers failed ({type(e).__name__}: {msg})") from e
+        raise PhrvlaError(f"preparing the Dask workers failed ({type(e).__name__}: {first_line(e)})") from e
     for w, info in zip(workers[1:], infos[1:], strict=True):
         if info["weights_sha256"] != infos[0]["weights_sha256"]:
             raise PhrvlaError(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 import sys
 from collections.abc import Callable, Sequence
 
@@ -21,6 +22,18 @@ class _StderrHandler(logging.StreamHandler):
     @stream.setter
     def stream(self, value):
         pass
+
+
+def check_device(device: str) -> None:
+    """`--device` as phrvla-precompute and phrvla-train take it: cpu, cuda or cuda:N."""
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", device):
+        raise PhrvlaError(f"--device must be cpu, cuda or cuda:N, got '{device}'")
+
+
+def first_line(error: BaseException) -> str:
+    """The first line of an exception's message ("" when it has none), for one-line errors that name a cause."""
+    text = str(error).strip()
+    return text.splitlines()[0] if text else ""
 
 
 def _message(e: PhrvlaError) -> str:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import re
 import shutil
 import time
 import uuid
@@ -32,7 +31,7 @@ from tqdm import tqdm
 from phrvla import __version__
 from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
-from phrvla.errors import PhrvlaError
+from phrvla.errors import PhrvlaError, check_device, first_line
 from phrvla.faults import crash_point
 from phrvla.store import ARRAYS, DamagedStoreError, StoreExistsError, StoreLayout, TargetStore, is_store
 
@@ -84,8 +83,7 @@ class PrecomputeConfig:
             raise PhrvlaError(f"--scheduler-timeout must be positive, got {self.connect_timeout}")
         if self.num_threads is not None and self.num_threads <= 0:
             raise PhrvlaError(f"--threads must be positive, got {self.num_threads}")
-        if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
-            raise PhrvlaError(f"--device must be cpu, cuda or cuda:N, got '{self.device}'")
+        check_device(self.device)
 
 
 @dataclass
@@ -191,8 +189,8 @@ class _Pieces(torch.utils.data.Dataset):
         try:
             frames = self.src.decode(ep, cam, start, stop)  # (T, 3, H, W) uint8
         except Exception as e:  # corrupt or truncated video: report this episode, go on with the rest
-            msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-            err = f"episode {ep.index}, camera {cam}, file {self.src.video_path(ep, cam)}: {type(e).__name__}: {msg}"
+            where = f"episode {ep.index}, camera {cam}, file {self.src.video_path(ep, cam)}"
+            err = f"{where}: {type(e).__name__}: {first_line(e)}"
             return {"job": i, "pixels": None, "error": err}
         return {"job": i, "pixels": self.preprocess(frames), "error": None}
 

@@ -32,7 +32,7 @@ from zarr.codecs import BloscCodec
 from zarr.storage import LocalStore
 
 from phrvla.dataset import Episode
-from phrvla.errors import PhrvlaError
+from phrvla.errors import PhrvlaError, first_line
 from phrvla.faults import crash_point
 
 FORMAT = "phrvla-targets"
@@ -113,16 +113,11 @@ class StoreExistsError(PhrvlaError):
 
 def damaged(path: Path, what: str, error: BaseException | None = None) -> DamagedStoreError:
     """The one-line error for a damaged part `what` of the store at `path`."""
-    cause = f" ({type(error).__name__}: {_first_line(error)})" if error is not None else ""
+    cause = f" ({type(error).__name__}: {first_line(error)})" if error is not None else ""
     return DamagedStoreError(
         f"target store {path} is damaged: {what}{cause}; delete it and re-run phrvla-precompute (or restore it "
         "from a copy)"
     )
-
-
-def _first_line(error: BaseException) -> str:
-    text = str(error).strip()
-    return text.splitlines()[0] if text else ""
 
 
 def is_store(path: str | Path) -> bool:

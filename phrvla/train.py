@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import re
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
@@ -30,7 +29,7 @@ import torch
 from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
-from phrvla.errors import PhrvlaError
+from phrvla.errors import PhrvlaError, check_device, first_line
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy
@@ -88,8 +87,7 @@ class TrainConfig:
             raise PhrvlaError("--shuffle-targets is a control of the future head; it needs --lambda > 0")
         if (self.vlm_path is None) == (self.policy_path is None):
             raise PhrvlaError("pass exactly one of --policy-path (a pretrained SmolVLA) and --vlm-path (a SmolVLM)")
-        if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
-            raise PhrvlaError(f"--device must be cpu, cuda or cuda:N, got '{self.device}'")
+        check_device(self.device)
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise PhrvlaError(f"--device {self.device} was given but no CUDA device is available; use --device cpu")
         if self.mixed_precision not in (None, *MIXED_PRECISION):
@@ -361,9 +359,8 @@ def _reading_checkpoint(checkpoint: Path):
     try:
         yield
     except (OSError, ValueError, KeyError, SafetensorError) as e:  # json.JSONDecodeError is a ValueError
-        what = str(e).strip().splitlines()[0] if str(e).strip() else ""
         raise PhrvlaError(
-            f"--resume: checkpoint {checkpoint} is damaged or incomplete ({type(e).__name__}: {what}); point "
+            f"--resume: checkpoint {checkpoint} is damaged or incomplete ({type(e).__name__}: {first_line(e)}); point "
             f"checkpoints/last at an earlier checkpoint to resume from it, or start a new --output-dir"
         ) from e
 
@@ -374,9 +371,8 @@ def _resume_policy(path: Path) -> PHRVLAPolicy:
     try:
         return PHRVLAPolicy.from_pretrained(path, strict=True)
     except RuntimeError as e:
-        first = str(e).strip().splitlines()[0]
         raise PhrvlaError(
-            f"--resume: the checkpoint in {path} does not match this phrvla's policy ({first}); it was written "
+            f"--resume: the checkpoint in {path} does not match this phrvla's policy ({first_line(e)}); it was written "
             "by another phrvla version: start a new --output-dir"
         ) from e
 
@@ -430,7 +426,7 @@ def prepare(cfg: TrainConfig) -> Run:
             try:
                 pretrained = SmolVLAPolicy.from_pretrained(cfg.policy_path, config=shell)
             except (OSError, ValueError) as e:  # e.g. a directory without model.safetensors
-                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                first = first_line(e) or type(e).__name__
                 raise PhrvlaError(f"cannot load the weights of pretrained policy {cfg.policy_path} ({first})") from e
             try:
                 missing, unexpected = policy.load_state_dict(pretrained.state_dict(), strict=False)

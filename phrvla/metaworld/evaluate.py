@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-from phrvla.errors import PhrvlaError
+from phrvla.errors import PhrvlaError, first_line
 from phrvla.metaworld.env import (
     IMAGE_KEY,
     MAX_STEPS,
@@ -85,7 +85,7 @@ def load_policy(path: Path, device: str):
     try:
         config = PreTrainedConfig.from_pretrained(path)
     except Exception as e:
-        what = str(e).strip().splitlines()[0][:160] if str(e).strip() else ""  # some dump a whole config
+        what = first_line(e)[:160]  # some dump a whole config
         raise PhrvlaError(
             f"cannot load a policy config from {path} ({type(e).__name__}: {what}); point --policy-path at an "
             "exported SmolVLA, e.g. OUTPUT_DIR/checkpoints/last/pretrained_model"
