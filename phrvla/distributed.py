@@ -21,7 +21,7 @@ import signal
 import time
 import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager, nullcontext
+from contextlib import ExitStack, contextmanager, nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -40,7 +40,7 @@ from phrvla.precompute import (
     open_or_create_store,
     open_source,
 )
-from phrvla.store import TargetStore
+from phrvla.store import TargetStore, writing
 
 log = logging.getLogger(__name__)
 
@@ -277,9 +277,10 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
         num_decode_workers=cfg.num_decode_workers or 0,  # a worker decodes in-process unless told otherwise
     )
     try:
-        with nullcontext(client) if client is not None else connect(cfg) as client:
+        with nullcontext(client) if client is not None else connect(cfg) as client, ExitStack() as lock:
             info = _worker_infos(client, task_cfg)
             store = open_or_create_store(cfg, src, cameras, info)
+            lock.enter_context(writing(store.path))  # held until the last task is in
             todo = episodes_to_do(store, episodes)
             threads = max(1, _num_threads(client))
             frames = sum(e.length for e in todo)

@@ -336,7 +336,11 @@ def _where(p: Pipeline, step: str) -> str:
 
 
 def _record_todo(root: Path) -> list[str] | None:
-    return None if (root / "meta").is_dir() else []
+    """None (done) once the recording is whole: its bookkeeping is written last, and phrvla-make-metaworld renames
+    the dataset into place after it. [] otherwise (an interrupted recording is started over)."""
+    from phrvla.metaworld.record import SIDECAR
+
+    return None if (root / SIDECAR).is_file() else []
 
 
 def _precompute_todo(argv: list[str], where: str) -> list[str] | None:
@@ -391,16 +395,19 @@ def _train_todo(argv: list[str], where: str) -> list[str] | None:
     """None (done) when the run's last checkpoint is at `--steps` with the settings of `argv`; ["--resume"] when it
     is short of `--steps`; [] (a new run) when the run has no checkpoint. Other settings stop the pipeline."""
     args = _parser("phrvla-train").build_parser().parse_args(argv)
-    checkpoints = args.output_dir / "checkpoints"
-    if not checkpoints.is_dir() or not any(checkpoints.iterdir()):
+    from phrvla.train import last_checkpoint
+
+    last = last_checkpoint(args.output_dir)
+    if last is None:  # as the trainer judges it: no run yet, or one whose first save was cut (it starts over)
         return []
-    state = checkpoints / "last" / "training_state"
+    state = last / "training_state"
     try:
         step, why = _run_mismatch(args, state)
     except (OSError, ValueError, KeyError) as e:
         raise PhrvlaError(
             f"{where}: the last checkpoint of {args.output_dir} is missing or damaged ({type(e).__name__}); point "
-            f"{checkpoints / 'last'} at an earlier checkpoint, or delete {args.output_dir} to train it again"
+            f"{args.output_dir / 'checkpoints' / 'last'} at an earlier checkpoint, or delete {args.output_dir} to "
+            "train it again"
         ) from e
     if why:
         raise PhrvlaError(
@@ -415,11 +422,14 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
     change (None when none): what the trainer records of the run (`RUN_SETTINGS`, the PHR policy config)."""
     from datetime import datetime
 
+    from lerobot.utils.constants import TRAINING_STEP
+    from lerobot.utils.train_utils import load_training_step
+
     from phrvla.cli.train import parse_overrides
     from phrvla.store import TargetStore, is_store
     from phrvla.train import PHR_STATE_DIR, RUN_SETTINGS
 
-    step = json.loads((state / "training_step.json").read_text())["step"]
+    step = load_training_step(state)
     recorded = json.loads((state / PHR_STATE_DIR / "config.json").read_text())
     if (state / RUN_SETTINGS).is_file():  # absent from checkpoints older than it
         recorded |= json.loads((state / RUN_SETTINGS).read_text())
@@ -454,7 +464,7 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
     if step > args.steps:
         return step, f"{step} steps, the config asks for steps = {args.steps}"
     made = store.attrs.get("created") if store is not None else None  # the store was made (again) then
-    if made and datetime.fromisoformat(made).timestamp() > (state / "training_step.json").stat().st_mtime:
+    if made and datetime.fromisoformat(made).timestamp() > (state / TRAINING_STEP).stat().st_mtime:
         return step, f"the targets of an earlier {args.targets} (made again at {store.attrs['created']})"
     return step, None
 

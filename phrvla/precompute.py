@@ -33,7 +33,15 @@ from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
 from phrvla.errors import PhrvlaError, check_device, first_line
 from phrvla.faults import crash_point
-from phrvla.store import ARRAYS, DamagedStoreError, StoreExistsError, StoreLayout, TargetStore, is_store
+from phrvla.store import (
+    ARRAYS,
+    DamagedStoreError,
+    StoreExistsError,
+    StoreLayout,
+    TargetStore,
+    is_store,
+    writing,
+)
 
 log = logging.getLogger(__name__)
 
@@ -478,6 +486,8 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
         if not cfg.overwrite:
             raise
         log.info("--overwrite: replacing %s (%s)", cfg.out, e)
+        with writing(cfg.out):
+            pass
         return _replace(cfg.out, None, create)
     why = _identity_mismatch(store, dataset, cameras, cfg) or _encoder_mismatch(store, info)
     if why is None:
@@ -485,6 +495,8 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
     if not cfg.overwrite:
         raise _refuse(cfg.out, why)
     log.info("--overwrite: replacing %s (%s)", cfg.out, why)
+    with writing(cfg.out):  # not a store another run is writing to
+        pass
     return _replace(cfg.out, store.attrs, create)
 
 
@@ -632,10 +644,11 @@ def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None
     try:
         encoder = encoder or load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
         store = open_or_create_store(cfg, src, cameras, encoder.info.to_json())
-        todo = episodes_to_do(store, episodes)
-        t1 = time.perf_counter()
-        result = encode_episodes(src, encoder, store, cfg, todo)
-        pipeline_seconds = time.perf_counter() - t1
+        with writing(store.path):
+            todo = episodes_to_do(store, episodes)  # read under the lock: what another run finished is done
+            t1 = time.perf_counter()
+            result = encode_episodes(src, encoder, store, cfg, todo)
+            pipeline_seconds = time.perf_counter() - t1
     finally:
         src.close()
     return finish_report(cfg, episodes, todo, result, t0, pipeline_seconds)

@@ -20,9 +20,13 @@ Rows of episodes not computed yet are unwritten and read as NaN (the fill value)
 from __future__ import annotations
 
 import errno
+import fcntl
+import logging
 import os
 import shutil
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -118,6 +122,50 @@ def damaged(path: Path, what: str, error: BaseException | None = None) -> Damage
         f"target store {path} is damaged: {what}{cause}; delete it and re-run phrvla-precompute (or restore it "
         "from a copy)"
     )
+
+
+_HELD_LOCKS: set[int] = set()  # descriptors of the writer locks this process holds
+
+
+def _drop_locks_in_child() -> None:
+    """A forked child (a decode worker) closes its copies of the lock descriptors: the lock then goes with the
+    run's own process, not with the last of its children."""
+    for fd in _HELD_LOCKS:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    _HELD_LOCKS.clear()
+
+
+os.register_at_fork(after_in_child=_drop_locks_in_child)
+
+
+@contextmanager
+def writing(path: str | Path) -> Iterator[None]:
+    """Holds the store's writer lock: an exclusive `flock` on its directory, so no second phrvla-precompute
+    writes into it at the same time (two writers of one shard lose each other's rows). The kernel releases it
+    when the process ends, however it ends. A filesystem that cannot lock (some network filesystems) gets a
+    warning instead, and the run goes on unguarded."""
+    path = Path(path)
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise PhrvlaError(
+                f"another phrvla-precompute is writing to {path} now; let it finish (then re-run to resume), or stop "
+                "it first: two runs writing one store lose each other's rows"
+            ) from None
+        except OSError as e:
+            logging.getLogger("phrvla.store").warning(
+                "cannot lock %s (%s); make sure no other phrvla-precompute writes to it meanwhile", path, e
+            )
+        _HELD_LOCKS.add(fd)
+        yield
+    finally:
+        _HELD_LOCKS.discard(fd)
+        os.close(fd)  # releases the lock
 
 
 def is_store(path: str | Path) -> bool:

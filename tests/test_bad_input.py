@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
+import signal
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -396,6 +399,44 @@ def test_a_store_created_by_a_concurrent_run_is_resumed(
     assert precompute(*args) == 0
     cap = capsys.readouterr()
     assert "Traceback" not in cap.err and "0 episodes written, 3 already complete" in cap.out
+
+
+def _hold_writer_lock(store: Path) -> subprocess.Popen:
+    """Another process holding the store's writer lock, as a running phrvla-precompute holds it."""
+    code = (  # with a forked child that outlives it, as decode workers can for a moment after a kill -9
+        "import os, sys, time\nfrom phrvla.store import writing\nwith writing(sys.argv[1]):\n"
+        "    child = os.fork()\n    if child == 0:\n        time.sleep(120)\n        os._exit(0)\n"
+        "    print(child, flush=True)\n    time.sleep(120)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code, str(store)], stdout=subprocess.PIPE, text=True)
+    proc.child = int(proc.stdout.readline())
+    return proc
+
+
+def test_a_store_another_run_is_writing_to_is_refused_and_left_intact(
+    tmp_path, dataset_root, siglip_store, siglip_dir, capsys
+):
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    flags = zarr.open_array(store / "meta" / "complete", mode="r+")
+    flags[1] = False  # episode 1 left to do, as in a store being written
+    before = _tree_digest(store)
+    other = _hold_writer_lock(store)
+    try:
+        base = _base(dataset_root, siglip_dir, store) + ["--batch-size", "5"]
+        for extra in ([], ["--overwrite", "--dtype", "float32"]):  # resuming into it, and replacing it
+            assert precompute(*base, *extra) == 2  # was: both runs wrote episode 1's shards
+            line = _error_line(capsys)
+            assert f"another phrvla-precompute is writing to {store} now; let it finish" in line, extra
+            assert _tree_digest(store) == before
+    finally:
+        other.kill()
+        other.wait()
+    try:
+        os.kill(other.child, 0)  # its child still runs
+        assert precompute(*base) == 0  # the lock went with its process (killed), not with the child
+    finally:
+        os.kill(other.child, signal.SIGKILL)
+    assert "1 episodes written, 2 already complete" in capsys.readouterr().out
 
 
 def test_resume_with_another_explicit_layout_is_refused(tmp_path, dataset_root, siglip_store, siglip_dir, capsys):

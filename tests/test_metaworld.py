@@ -198,6 +198,32 @@ def test_tier_means_average_and_side_by_side_table():
     assert [line.split(" | ")[0] for line in lines[2:6]] == ["| Easy", "| Medium", "| Hard", "| **Average**"]
 
 
+def test_an_interrupted_recording_leaves_no_dataset_and_the_next_run_starts_it_over(tmp_path, monkeypatch, caplog):
+    from phrvla.metaworld import record as rec
+
+    out = tmp_path / "reach"
+    cfg = rec.RecordConfig(out=out, repo_id=REPO, tasks=("reach-v3",), num_episodes_per_task=2, image_size=SIZE,
+                           max_steps=48, progress=False)  # fmt: skip
+    expert, calls = rec.rollout_expert, []
+
+    def cut_on_the_second_attempt(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return expert(*args, **kwargs)
+
+    monkeypatch.setattr(rec, "rollout_expert", cut_on_the_second_attempt)
+    with pytest.raises(KeyboardInterrupt):
+        rec.record(cfg)
+    assert not out.exists()  # was: a dataset with one episode and no bookkeeping, taken as recorded
+    assert (rec.partial_dir(out) / "meta" / "info.json").is_file()  # the first episode was saved there
+    monkeypatch.setattr(rec, "rollout_expert", expert)
+    report = rec.record(cfg)
+    assert "an interrupted recording" in caplog.text and not rec.partial_dir(out).exists()
+    assert [a["seed"] for a in read_attempts(out)] == [0, 1] and report.num_kept == 1  # as EXPECTED
+    assert LeRobotDataset(REPO, root=out).num_episodes == 1
+
+
 def _one_line_error(capsys, prog: str) -> str:
     err = capsys.readouterr().err.strip()
     assert "Traceback" not in err
@@ -220,6 +246,9 @@ def test_bad_input(tmp_path, checkpoint, vlm_dir, capsys):
     assert _record("--tasks", "reach-v3", "--episodes-per-task", 1, "--max-steps", 5, "--image-size", 32, *out)[0] == 2
     assert "no successful demonstration in 1 attempts" in _one_line_error(capsys, "phrvla-make-metaworld")
     assert not (tmp_path / "x").exists()  # nothing left to block the re-run
+    (tmp_path / "x").mkdir()
+    assert _record("--tasks", "reach-v3", *out)[0] == 2
+    assert f"--out {tmp_path / 'x'} exists; choose a new directory" in _one_line_error(capsys, "phrvla-make-metaworld")
 
     ev = ["--out", tmp_path / "r", "--episodes", 1]
     assert _eval("--policy-path", tmp_path / "missing", "--tasks", "reach-v3", *ev) == 2

@@ -275,6 +275,17 @@ def test_an_interrupted_run_is_resumed_and_evaluated_again(rerun, capsys):
 
 
 @pytest.mark.slow
+def test_a_run_whose_first_save_was_cut_is_trained_again_as_the_trainer_would(rerun, capsys):
+    ckpts = rerun.out / "runs" / "phr-s0" / "checkpoints"
+    (ckpts / "last").unlink()  # lerobot links checkpoints/last once a save is complete
+    shutil.rmtree(ckpts / "000002")
+    rc, printed, _ = _cli(capsys, rerun(), "--dry-run")  # was: refused, "the last checkpoint ... is damaged"
+    assert rc == 0 and "pipeline exp: train phr-s0\n" in printed and "skip (done): train baseline-s0" in printed
+    rc, printed, _ = _cli(capsys, rerun())
+    assert rc == 0 and json.loads((ckpts / "last" / "training_state" / "training_step.json").read_text())["step"] == 2
+
+
+@pytest.mark.slow
 def test_runs_trained_on_a_store_made_again_are_refused(rerun, capsys):
     out = rerun.out
     state = out / "runs" / "phr-s0" / "checkpoints" / "last" / "training_state" / "training_step.json"
@@ -304,3 +315,16 @@ def test_results_put_runs_side_by_side_with_the_spread_over_seeds(tmp_path):
     assert "| phr | 0.750 ± 0.354 | 2 |" in md
     header = next(line for line in md.splitlines() if "phr-s0" in line)
     assert all(tag in header for tag in rates)  # one column per run and seed
+
+
+def test_a_recording_is_done_only_once_its_bookkeeping_is_written(tmp_path):
+    from phrvla.metaworld.record import SIDECAR
+    from phrvla.pipeline import _record_todo
+
+    root = tmp_path / "data"
+    assert _record_todo(root) == []
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text("{}")  # lerobot writes it first: a recording cut after it
+    assert _record_todo(root) == []  # was: "skip (done)", and the steps after it ran on a partial dataset
+    (root / SIDECAR).write_text("{}")  # phrvla-make-metaworld writes it last, before renaming the dataset in
+    assert _record_todo(root) is None

@@ -2,6 +2,8 @@
 
     aux_overhead            full step (data, forward, backward, optimizer) with the PHR head and store
                             targets / the same step with lambda = 0, no head, plain lerobot loader
+    control_ratio           a second lambda = 0 run, built like the first / the first: what the comparison
+                            reads between two identical runs (tiny policy only, by default; `--control`)
     online_overhead         the naive alternative (decode the supervised future frames through lerobot's
                             delta_timestamps and run the target encoder's architecture on them in the step) / plain
     loader_cost             samples/s of the plain lerobot DataLoader / samples/s of the one with targets
@@ -76,6 +78,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="leave out the online-encoder variant (its step is the longest: more rounds of the other two fit)",
     )
     p.add_argument(
+        "--control",
+        action=argparse.BooleanOptionalAction,
+        help="also time a second lambda = 0 run, built like the first, against it: `control_ratio`, the floor of the "
+        "comparison itself (default: on for the tiny policy, whose ratios it bounds; off for the real one, whose "
+        "third model would not fit in memory next to the others on machine A)",
+    )
+    p.add_argument(
         "--loader-batches", type=positive_int, default=48, help="timed batches per loader and round (after one untimed)"
     )
     p.add_argument("--workers", type=int, default=2)
@@ -143,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     # (free data; DataLoader's prefetch_factor is 2 per worker), and one more
     warm = args.warmup if args.warmup is not None else (1 if real else 2 * args.workers + 1)
     args.rounds = args.rounds or (9 if real else 40)
+    args.control = not real if args.control is None else args.control
     total_steps = args.rounds * (args.steps + warm) + 4  # per variant; one epoch holds them all
     args.target_shape = args.target_shape or ("base" if real else "tiny")
     if args.threads is None and not real and args.device == "cpu":  # the tiny policy: leave the workers their cores
@@ -165,18 +175,20 @@ def run(args: argparse.Namespace) -> int:
         if args.head_width:
             overrides += (("head_width", args.head_width),)
 
-        def make(lam: float):
+        def make(lam: float, name: str):
             cfg = TrainConfig(
-                targets=tmp / "store.zarr", output_dir=tmp / f"out{lam}", vlm_path=str(vlm), lambda_align=lam,
+                targets=tmp / "store.zarr", output_dir=tmp / name, vlm_path=str(vlm), lambda_align=lam,
                 horizon=args.horizon, steps=total_steps, batch_size=args.batch_size, num_workers=args.workers,
                 holdout_episodes=0, policy_overrides=overrides, progress=False, device=args.device,
             )  # fmt: skip
             return prepare(cfg)
 
-        plain, phr = make(0.0), make(0.02)
+        plain, phr = make(0.0, "plain"), make(0.02, "phr")
         head_width = phr.policy.config.head_width
         # lambda = 0 trains on lerobot's samples alone (no targets read), the same batches as PHR
         variants = {"plain": (plain, train_step), "phr": (phr, train_step)}
+        if args.control:  # the same plain run again: what the comparison reads between two identical runs
+            variants["control"] = (make(0.0, "control"), train_step)
         online = online_step = siglip = None
         if not args.no_online:
             siglip = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **arch)), args.device)
@@ -186,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
                 root=tmp / "data",
                 delta_timestamps={**plain.loader.dataset.delta_timestamps, CAM: offsets},
             )
-            online = make(0.02)
+            online = make(0.02, "online")
             online.loader = torch.utils.data.DataLoader(
                 online_ds, batch_size=args.batch_size, num_workers=args.workers, shuffle=True, drop_last=True
             )
@@ -314,6 +326,7 @@ def run(args: argparse.Namespace) -> int:
         "torch_threads": torch.get_num_threads(),
         "step_s": {k: round(v, 4) for k, v in step.items()},
         "aux_overhead": round(ratio["phr"], 3),
+        "control_ratio": round(ratio["control"], 3) if "control" in ratio else None,
         "online_overhead": round(ratio["online"], 3) if "online" in ratio else None,
         "loader_cost": round(ratio["loader"], 3),
         "target_read_efficiency": round(ratio["read"], 3),
@@ -323,11 +336,19 @@ def run(args: argparse.Namespace) -> int:
         "sequential_MBps": round(seq_bps / 1e6, 1),
         "per_round": {  # the ratios the medians are taken over
             name: [round(x, 3) for x in per_round[k]]
-            for name, k in (("aux_overhead", "phr"), ("loader_cost", "loader"), ("target_read_efficiency", "read"))
+            for name, k in (
+                ("aux_overhead", "phr"),
+                ("control_ratio", "control"),
+                ("loader_cost", "loader"),
+                ("target_read_efficiency", "read"),
+            )
+            if k in per_round
         },
     }
     online = f", online encoder {step['online']:.3f} s" if "online" in step else ""
     online_ratio = f"online_overhead {result['online_overhead']}  " if "online" in step else ""
+    if "control" in step:
+        online_ratio += f"control_ratio {result['control_ratio']}  "
     print(
         f"train step (mean of {args.steps} steps, median of {args.rounds} rounds): plain {step['plain']:.3f} s, "
         f"PHR {step['phr']:.3f} s{online}\n"

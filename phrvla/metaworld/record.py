@@ -5,6 +5,9 @@ agent_pos) plus the gripperPOV view (`observation.images.gripper`, a target sour
 4-dim action the expert took and lerobot's task description. Episode k of every task is reset with
 seed `seed + k`; an episode ends at the first success or after `max_steps` steps. Failed episodes
 are dropped unless `keep_failed`; every attempt is listed in `meta/phrvla_record.json`.
+
+The dataset is recorded into `OUT.recording/` and renamed to `OUT` once finalized, so `OUT` exists only
+as a whole dataset; an interrupted recording's `OUT.recording/` is removed by the next run into `OUT`.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ FPS = 80  # Meta-World's render_fps, as lerobot's metaworld env config
 class RecordConfig:
     """What `phrvla-make-metaworld` records."""
 
-    out: Path  # dataset directory to create (must not exist)
+    out: Path  # dataset directory to create (must not exist; recorded in `partial_dir(out)` first)
     repo_id: str  # the dataset's repo id, e.g. "local/metaworld-easy"
     tasks: tuple[str, ...]  # Meta-World task names, e.g. ("reach-v3",)
     num_episodes_per_task: int = 10  # attempts per task; kept <= this unless keep_failed
@@ -140,15 +143,24 @@ def _drop_episode_buffer(ds) -> None:
         shutil.rmtree(ds._get_image_file_dir(index, key), ignore_errors=True)
 
 
+def partial_dir(out: Path) -> Path:
+    """Where the dataset of `out` is recorded until it is whole."""
+    return out.with_name(out.name + ".recording")
+
+
 def record(cfg: RecordConfig) -> RecordReport:
     """Records the dataset of `cfg`; raises `PhrvlaError` when no attempt succeeded."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
+    partial = partial_dir(cfg.out)
+    if partial.exists():  # only a recording of ours names a directory so, and it was cut short
+        log.warning("removing %s, an interrupted recording of %s, and recording again", partial, cfg.out)
+        shutil.rmtree(partial)
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")  # Meta-World's experts
     start = time.perf_counter()
     ds = LeRobotDataset.create(
-        repo_id=cfg.repo_id, fps=FPS, features=features(cfg.image_size), root=cfg.out, image_writer_threads=2
+        repo_id=cfg.repo_id, fps=FPS, features=features(cfg.image_size), root=partial, image_writer_threads=2
     )
     report = RecordReport(root=cfg.out)
     bar = tqdm(total=len(cfg.tasks) * cfg.num_episodes_per_task, desc="recording", disable=not cfg.progress)
@@ -175,7 +187,7 @@ def record(cfg: RecordConfig) -> RecordReport:
         ds.finalize()
     report.seconds = time.perf_counter() - start
     if report.num_kept == 0:
-        shutil.rmtree(cfg.out)  # a dataset without episodes is of no use, and would block the re-run
+        shutil.rmtree(partial)  # a dataset without episodes is of no use
         raise PhrvlaError(
             f"no successful demonstration in {len(report.attempts)} attempts (all dropped, nothing written); "
             "raise --max-steps, or pass --keep-failed to keep failed attempts"
@@ -186,7 +198,8 @@ def record(cfg: RecordConfig) -> RecordReport:
         "num_dropped": report.num_dropped,
         "attempts": [asdict(a) for a in report.attempts],
     }
-    (cfg.out / SIDECAR).write_text(json.dumps(sidecar, indent=2) + "\n")
+    (partial / SIDECAR).write_text(json.dumps(sidecar, indent=2) + "\n")
+    partial.rename(cfg.out)  # the dataset appears whole or not at all
     return report
 
 
