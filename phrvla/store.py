@@ -24,6 +24,7 @@ import fcntl
 import logging
 import os
 import shutil
+import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -151,7 +152,7 @@ def writing(path: str | Path) -> Iterator[None]:
     fd = os.open(path, os.O_RDONLY)
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _lock_soon(fd)
         except BlockingIOError:
             raise PhrvlaError(
                 f"another phrvla-precompute is writing to {path} now; let it finish (then re-run to resume), or stop "
@@ -166,6 +167,34 @@ def writing(path: str | Path) -> Iterator[None]:
     finally:
         _HELD_LOCKS.discard(fd)
         os.close(fd)  # releases the lock
+
+
+def _lock_soon(fd: int, patience_s: float = 1.0) -> None:
+    """The exclusive lock, waiting out a moment's hold (`being_written`'s probe); BlockingIOError after that."""
+    deadline = time.monotonic() + patience_s
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+
+
+def being_written(path: str | Path) -> bool:
+    """True while a phrvla-precompute holds the store's writer lock (a probe: a shared lock, released at once;
+    False where the filesystem cannot lock)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+    return False
 
 
 def is_store(path: str | Path) -> bool:

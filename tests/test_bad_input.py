@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 import zarr
-from conftest import REPO_ID, WRIST, copy_tree, precompute
+from conftest import REPO_ID, WRIST, copy_tree, inspect, precompute
 
 from phrvla import tiny
 
@@ -428,6 +428,8 @@ def test_a_store_another_run_is_writing_to_is_refused_and_left_intact(
             line = _error_line(capsys)
             assert f"another phrvla-precompute is writing to {store} now; let it finish" in line, extra
             assert _tree_digest(store) == before
+        assert inspect(store) == 0
+        assert "(a phrvla-precompute is writing to it now)" in capsys.readouterr().out
     finally:
         other.kill()
         other.wait()
@@ -437,6 +439,7 @@ def test_a_store_another_run_is_writing_to_is_refused_and_left_intact(
     finally:
         os.kill(other.child, signal.SIGKILL)
     assert "1 episodes written, 2 already complete" in capsys.readouterr().out
+    assert inspect(store) == 0 and "writing to it now" not in capsys.readouterr().out
 
 
 def test_resume_with_another_explicit_layout_is_refused(tmp_path, dataset_root, siglip_store, siglip_dir, capsys):

@@ -31,7 +31,9 @@ def test_dataset_summary(dataset_root, capsys):
 def test_store_summary(siglip_store, capsys):
     rc, s = _json(capsys, siglip_store)
     assert rc == 0 and s["kind"] == "store"
-    assert s["coverage"] == {"episodes_complete": 3, "episodes_total": 3, "frames_filled": 24, "frames_total": 24}
+    assert s["coverage"] == {
+        "episodes_complete": 3, "episodes_total": 3, "frames_filled": 24, "frames_total": 24, "being_written": False
+    }  # fmt: skip
     patch = s["cameras"][WRIST]["patch"]
     assert patch["shape"] == [24, 16, 32] and patch["chunks"] == [4, 16, 32] and patch["shards"] == [8, 16, 32]
     assert patch["bytes_raw"] == 24 * 16 * 32 * 2
