@@ -21,7 +21,7 @@ import signal
 import time
 import uuid
 from collections.abc import Iterator
-from contextlib import ExitStack, contextmanager, nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -277,10 +277,9 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
         num_decode_workers=cfg.num_decode_workers or 0,  # a worker decodes in-process unless told otherwise
     )
     try:
-        with nullcontext(client) if client is not None else connect(cfg) as client, ExitStack() as lock:
+        with writing(cfg.out), nullcontext(client) if client is not None else connect(cfg) as client:
             info = _worker_infos(client, task_cfg)
             store = open_or_create_store(cfg, src, cameras, info)
-            lock.enter_context(writing(store.path))  # held until the last task is in
             todo = episodes_to_do(store, episodes)
             threads = max(1, _num_threads(client))
             frames = sum(e.length for e in todo)

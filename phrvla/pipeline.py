@@ -338,7 +338,7 @@ def _where(p: Pipeline, step: str) -> str:
 def _record_todo(root: Path) -> list[str] | None:
     """None (done) once the recording is whole: its bookkeeping is written last, and phrvla-make-metaworld renames
     the dataset into place after it. [] otherwise (an interrupted recording is started over)."""
-    from phrvla.metaworld.record import SIDECAR
+    from phrvla.metaworld import SIDECAR  # not .record: no mujoco import for a dry run
 
     return None if (root / SIDECAR).is_file() else []
 

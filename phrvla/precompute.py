@@ -486,8 +486,6 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
         if not cfg.overwrite:
             raise
         log.info("--overwrite: replacing %s (%s)", cfg.out, e)
-        with writing(cfg.out):
-            pass
         return _replace(cfg.out, None, create)
     why = _identity_mismatch(store, dataset, cameras, cfg) or _encoder_mismatch(store, info)
     if why is None:
@@ -495,8 +493,6 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
     if not cfg.overwrite:
         raise _refuse(cfg.out, why)
     log.info("--overwrite: replacing %s (%s)", cfg.out, why)
-    with writing(cfg.out):  # not a store another run is writing to
-        pass
     return _replace(cfg.out, store.attrs, create)
 
 
@@ -642,10 +638,10 @@ def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None
     t0 = time.perf_counter()
     src, cameras, episodes = open_source(cfg)
     try:
-        encoder = encoder or load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
-        store = open_or_create_store(cfg, src, cameras, encoder.info.to_json())
-        with writing(store.path):
-            todo = episodes_to_do(store, episodes)  # read under the lock: what another run finished is done
+        with writing(cfg.out):  # from before the store is opened, created or replaced to its last write
+            encoder = encoder or load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
+            store = open_or_create_store(cfg, src, cameras, encoder.info.to_json())
+            todo = episodes_to_do(store, episodes)
             t1 = time.perf_counter()
             result = encode_episodes(src, encoder, store, cfg, todo)
             pipeline_seconds = time.perf_counter() - t1

@@ -20,14 +20,10 @@ Rows of episodes not computed yet are unwritten and read as NaN (the fill value)
 from __future__ import annotations
 
 import errno
-import fcntl
-import logging
 import os
 import shutil
-import time
 import uuid
-from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -39,6 +35,7 @@ from zarr.storage import LocalStore
 from phrvla.dataset import Episode
 from phrvla.errors import PhrvlaError, first_line
 from phrvla.faults import crash_point
+from phrvla.locks import exclusive, held
 
 FORMAT = "phrvla-targets"
 FORMAT_VERSION = 2  # 2: Blosc cname recorded in `layout`, lz4 by default (1: zstd only)
@@ -125,76 +122,31 @@ def damaged(path: Path, what: str, error: BaseException | None = None) -> Damage
     )
 
 
-_HELD_LOCKS: set[int] = set()  # descriptors of the writer locks this process holds
-
-
-def _drop_locks_in_child() -> None:
-    """A forked child (a decode worker) closes its copies of the lock descriptors: the lock then goes with the
-    run's own process, not with the last of its children."""
-    for fd in _HELD_LOCKS:
-        try:
-            os.close(fd)
-        except OSError:
-            pass
-    _HELD_LOCKS.clear()
-
-
-os.register_at_fork(after_in_child=_drop_locks_in_child)
-
-
-@contextmanager
-def writing(path: str | Path) -> Iterator[None]:
-    """Holds the store's writer lock: an exclusive `flock` on its directory, so no second phrvla-precompute
-    writes into it at the same time (two writers of one shard lose each other's rows). The kernel releases it
-    when the process ends, however it ends. A filesystem that cannot lock (some network filesystems) gets a
-    warning instead, and the run goes on unguarded."""
+def writer_lock(path: str | Path) -> Path:
+    """The file of the store's writer lock: a hidden sibling, so it guards the path while the store is created,
+    resumed or replaced (a lock inside the store would not outlive its replacement)."""
     path = Path(path)
-    fd = os.open(path, os.O_RDONLY)
+    return path.parent / f".{path.name}.lock"
+
+
+def writing(path: str | Path):
+    """Holds the writer lock of the store at `path` (existing or not; its parent directory is made): no second
+    phrvla-precompute writes into it meanwhile (two writers of one shard lose each other's rows). See
+    `phrvla.locks.exclusive`."""
     try:
-        try:
-            _lock_soon(fd)
-        except BlockingIOError:
-            raise PhrvlaError(
-                f"another phrvla-precompute is writing to {path} now; let it finish (then re-run to resume), or stop "
-                "it first: two runs writing one store lose each other's rows"
-            ) from None
-        except OSError as e:
-            logging.getLogger("phrvla.store").warning(
-                "cannot lock %s (%s); make sure no other phrvla-precompute writes to it meanwhile", path, e
-            )
-        _HELD_LOCKS.add(fd)
-        yield
-    finally:
-        _HELD_LOCKS.discard(fd)
-        os.close(fd)  # releases the lock
-
-
-def _lock_soon(fd: int, patience_s: float = 1.0) -> None:
-    """The exclusive lock, waiting out a moment's hold (`being_written`'s probe); BlockingIOError after that."""
-    deadline = time.monotonic() + patience_s
-    while True:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            return
-        except BlockingIOError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+    except OSError:  # nothing can be written there: the run stops on its own, with its own message
+        return nullcontext()
+    return exclusive(
+        writer_lock(path),
+        f"another phrvla-precompute is writing to {path} now; let it finish (then re-run to resume), or stop it "
+        "first: two runs writing one store lose each other's rows",
+    )
 
 
 def being_written(path: str | Path) -> bool:
-    """True while a phrvla-precompute holds the store's writer lock (a probe: a shared lock, released at once;
-    False where the filesystem cannot lock)."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    except OSError:
-        return False
-    finally:
-        os.close(fd)
-    return False
+    """True while a phrvla-precompute holds the writer lock of the store at `path`."""
+    return held(writer_lock(path))
 
 
 def is_store(path: str | Path) -> bool:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
@@ -738,7 +739,7 @@ def train_step(run: Run, batch: dict, step: int) -> dict:
 
 def save(run: Run, step: int) -> Path:
     """Writes checkpoints/STEP in lerobot's layout and points checkpoints/last at it."""
-    from lerobot.utils.train_utils import get_step_checkpoint_dir, save_training_state, update_last_checkpoint
+    from lerobot.utils.train_utils import get_step_checkpoint_dir, save_training_state
 
     ckpt = get_step_checkpoint_dir(run.cfg.output_dir, run.cfg.steps, step)
     pretrained = ckpt / "pretrained_model"
@@ -748,8 +749,19 @@ def save(run: Run, step: int) -> Path:
     save_training_state(ckpt, step, run.optimizer, run.scheduler)
     run.policy.save_pretrained(ckpt / "training_state" / PHR_STATE_DIR)
     (ckpt / "training_state" / RUN_SETTINGS).write_text(json.dumps(_run_settings(run.cfg, run.accelerator)) + "\n")
-    update_last_checkpoint(ckpt)
+    _link_last(ckpt)
     return ckpt
+
+
+def _link_last(ckpt: Path) -> None:
+    """Points checkpoints/last at `ckpt` as lerobot's `update_last_checkpoint` does (a relative link), but
+    atomically: a new link renamed over the old one. lerobot's unlinks the old link first, so a crash between
+    the two steps leaves a run of complete checkpoints without `last`, which would read as a first save cut."""
+    for stale in ckpt.parent.glob(".last-*"):  # left by a crash while linking
+        stale.unlink(missing_ok=True)
+    tmp = ckpt.parent / f".last-{os.getpid()}"
+    tmp.symlink_to(ckpt.name)
+    os.replace(tmp, ckpt.parent / "last")
 
 
 def train(cfg: TrainConfig) -> list[dict]:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -60,6 +62,20 @@ def vjepa2_dir(tmp_path_factory) -> Path:
 def copy_tree(src: Path, dst: Path) -> Path:
     shutil.copytree(src, dst)
     return dst
+
+
+def hold_lock(lock_file: Path) -> subprocess.Popen:
+    """Another process holding `phrvla.locks.exclusive(lock_file)`, as a running phrvla CLI holds it, with a
+    forked child (`.child`, its pid) that would outlive it if it were killed, as DataLoader workers can."""
+    code = (
+        "import os, sys, time\nfrom pathlib import Path\nfrom phrvla.locks import exclusive\n"
+        "with exclusive(Path(sys.argv[1]), 'busy'):\n"
+        "    child = os.fork()\n    if child == 0:\n        time.sleep(120)\n        os._exit(0)\n"
+        "    print(child, flush=True)\n    time.sleep(120)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code, str(lock_file)], stdout=subprocess.PIPE, text=True)
+    proc.child = int(proc.stdout.readline())
+    return proc
 
 
 def precompute(*args: str) -> int:

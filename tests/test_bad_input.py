@@ -14,9 +14,10 @@ from pathlib import Path
 import pytest
 import torch
 import zarr
-from conftest import REPO_ID, WRIST, copy_tree, inspect, precompute
+from conftest import REPO_ID, WRIST, copy_tree, hold_lock, inspect, precompute
 
 from phrvla import tiny
+from phrvla.store import writer_lock
 
 
 def _tree_digest(path: Path) -> str:
@@ -243,7 +244,6 @@ def test_store_of_a_newer_format_version_is_refused_by_the_clis(
 def _in_small_filesystem(tmp_path, options: str, args: list) -> subprocess.CompletedProcess:
     """Runs phrvla-precompute with its --out on a fresh tmpfs mounted with `options`, in a private mount namespace."""
     import shlex
-    import sys
 
     if shutil.which("unshare") is None:
         pytest.fail("these tests need util-linux's unshare (user and mount namespaces) to mount a small tmpfs")
@@ -401,18 +401,6 @@ def test_a_store_created_by_a_concurrent_run_is_resumed(
     assert "Traceback" not in cap.err and "0 episodes written, 3 already complete" in cap.out
 
 
-def _hold_writer_lock(store: Path) -> subprocess.Popen:
-    """Another process holding the store's writer lock, as a running phrvla-precompute holds it."""
-    code = (  # with a forked child that outlives it, as decode workers can for a moment after a kill -9
-        "import os, sys, time\nfrom phrvla.store import writing\nwith writing(sys.argv[1]):\n"
-        "    child = os.fork()\n    if child == 0:\n        time.sleep(120)\n        os._exit(0)\n"
-        "    print(child, flush=True)\n    time.sleep(120)"
-    )
-    proc = subprocess.Popen([sys.executable, "-c", code, str(store)], stdout=subprocess.PIPE, text=True)
-    proc.child = int(proc.stdout.readline())
-    return proc
-
-
 def test_a_store_another_run_is_writing_to_is_refused_and_left_intact(
     tmp_path, dataset_root, siglip_store, siglip_dir, capsys
 ):
@@ -420,7 +408,7 @@ def test_a_store_another_run_is_writing_to_is_refused_and_left_intact(
     flags = zarr.open_array(store / "meta" / "complete", mode="r+")
     flags[1] = False  # episode 1 left to do, as in a store being written
     before = _tree_digest(store)
-    other = _hold_writer_lock(store)
+    other = hold_lock(writer_lock(store))  # as a running phrvla-precompute holds it, decode workers forked
     try:
         base = _base(dataset_root, siglip_dir, store) + ["--batch-size", "5"]
         for extra in ([], ["--overwrite", "--dtype", "float32"]):  # resuming into it, and replacing it

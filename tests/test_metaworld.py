@@ -5,12 +5,15 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
+import signal
 from pathlib import Path
 
 import av
 import numpy as np
 import pytest
 import torch
+from conftest import hold_lock
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from phrvla import tiny
@@ -222,6 +225,23 @@ def test_an_interrupted_recording_leaves_no_dataset_and_the_next_run_starts_it_o
     assert "an interrupted recording" in caplog.text and not rec.partial_dir(out).exists()
     assert [a["seed"] for a in read_attempts(out)] == [0, 1] and report.num_kept == 1  # as EXPECTED
     assert LeRobotDataset(REPO, root=out).num_episodes == 1
+
+
+def test_a_recording_another_run_is_making_is_left_alone(tmp_path, monkeypatch, capsys):
+    from phrvla.metaworld import record as rec
+
+    out = tmp_path / "reach"
+    rec.partial_dir(out).mkdir()  # the other run's recording so far
+    other = hold_lock(tmp_path / ".reach.recording.lock")  # as that run holds it
+    try:
+        assert _record("--tasks", "reach-v3", "--out", out, "--repo-id", REPO)[0] == 2
+        line = _one_line_error(capsys, "phrvla-make-metaworld")
+        assert f"another phrvla-make-metaworld is recording {out} now" in line
+        assert rec.partial_dir(out).is_dir() and not out.exists()  # was: deleted as an interrupted recording
+    finally:
+        for pid in (other.pid, other.child):
+            os.kill(pid, signal.SIGKILL)
+        other.wait()
 
 
 def _one_line_error(capsys, prog: str) -> str:

@@ -82,6 +82,15 @@ def test_resume_reproduces_the_uninterrupted_losses(tmp_path, siglip_store, vlm_
         )
 
 
+def _crash_linking_last(real):
+    def replace(src, dst):
+        if os.path.basename(dst) == "last":
+            raise KeyboardInterrupt
+        return real(src, dst)
+
+    return replace
+
+
 def test_resume_logs_each_step_once_and_a_new_run_cannot_write_into_an_old_ones_directory(
     tmp_path, siglip_store, vlm_dir, monkeypatch
 ):
@@ -113,6 +122,18 @@ def test_resume_logs_each_step_once_and_a_new_run_cannot_write_into_an_old_ones_
     with pytest.raises(PhrvlaError, match=r"already holds a run \(checkpoints 000002, 000004\); pass --resume"):
         train(_cfg(siglip_store, out, vlm_dir))  # the same command without --resume
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before and log.read_text() == logged
+
+    linked = tmp_path / "cut-while-linking"
+    shutil.copytree(out, linked, symlinks=True)
+    # a crash as the save at step 6 links checkpoints/last
+    monkeypatch.setattr(tr.os, "replace", _crash_linking_last(os.replace))
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(siglip_store, linked, vlm_dir, steps=6, save_every=2, resume=True))
+    monkeypatch.undo()
+    last = linked / "checkpoints" / "last"  # was: unlinked (lerobot's update_last_checkpoint), read as a cut first save
+    assert last.is_symlink() and os.readlink(last) == "000004" and (linked / "checkpoints" / "000006").is_dir()
+    assert [m["step"] for m in train(_cfg(siglip_store, linked, vlm_dir, steps=6, resume=True))] == [5, 6]
+    assert os.readlink(last) == "000006" and not list(last.parent.glob(".last-*"))  # no temporary link left
 
     cut = tmp_path / "first-save-cut"
     shutil.copytree(out, cut, symlinks=True)

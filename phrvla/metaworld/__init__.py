@@ -3,6 +3,8 @@
 Both use `env.MetaworldSim`, lerobot's own Meta-World environment at a chosen render size.
 """
 
+SIDECAR = "meta/phrvla_record.json"  # a recording's per-attempt bookkeeping, next to lerobot's own metadata
+
 
 def add_task_arguments(parser) -> None:
     """`--tasks a,b` or `--tier NAME` (exactly one), as `env.resolve_tasks` reads them; no mujoco import."""

@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from phrvla.errors import PhrvlaError
+from phrvla.locks import exclusive
+from phrvla.metaworld import SIDECAR
 from phrvla.metaworld.env import (
     GRIPPER_KEY,
     IMAGE_KEY,
@@ -35,7 +37,6 @@ from phrvla.metaworld.env import (
 )
 
 log = logging.getLogger("phrvla.metaworld")
-SIDECAR = "meta/phrvla_record.json"  # per-attempt bookkeeping, next to lerobot's own metadata
 FPS = 80  # Meta-World's render_fps, as lerobot's metaworld env config
 
 
@@ -149,12 +150,22 @@ def partial_dir(out: Path) -> Path:
 
 
 def record(cfg: RecordConfig) -> RecordReport:
-    """Records the dataset of `cfg`; raises `PhrvlaError` when no attempt succeeded."""
+    """Records the dataset of `cfg`, one run per `cfg.out` at a time; raises `PhrvlaError` when no attempt
+    succeeded."""
+    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+    busy = f"another phrvla-make-metaworld is recording {cfg.out} now; let it finish, or stop it first"
+    with exclusive(cfg.out.parent / f".{cfg.out.name}.recording.lock", busy):
+        return _record(cfg)
+
+
+def _record(cfg: RecordConfig) -> RecordReport:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
+    if cfg.out.exists():  # recorded by another run meanwhile
+        raise PhrvlaError(f"--out {cfg.out} exists; choose a new directory or delete it")
     partial = partial_dir(cfg.out)
-    if partial.exists():  # only a recording of ours names a directory so, and it was cut short
+    if partial.exists():  # no run holds the lock: a recording of ours that was cut short
         log.warning("removing %s, an interrupted recording of %s, and recording again", partial, cfg.out)
         shutil.rmtree(partial)
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")  # Meta-World's experts
