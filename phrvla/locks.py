@@ -36,71 +36,89 @@ os.register_at_fork(after_in_child=_drop_in_child)
 
 
 @contextmanager
-def exclusive(lock_file: Path, busy: str, patience_s: float = 1.0) -> Iterator[None]:
+def exclusive(lock_file: Path, busy: str, patience_s: float = 1.0, fallback: Path | None = None) -> Iterator[None]:
     """Holds an exclusive lock on `lock_file`, which exists only while it is held (or after a crash, until the
     next run); raises `PhrvlaError(busy)` when another process holds it for longer than `patience_s` (a `held`
-    probe lasts an instant). Where the file cannot be made or locked (a read-only directory, some network
-    filesystems) a warning says so and the caller goes on unguarded."""
-    fd = _acquire(lock_file, busy, patience_s)
-    if fd is None:
-        yield
-        return
-    _HELD.add(fd)
+    probe lasts an instant).
+
+    Where `lock_file` cannot be created (its directory is not writable), the existing directory `fallback` is
+    locked instead, and with no `fallback` the caller goes on unguarded: there is nothing it could write there.
+    Where locking itself fails (some network filesystems) a warning says so and the caller goes on unguarded.
+    """
+    fd, owned = _acquire(lock_file, busy, patience_s, fallback)
     try:
+        if fd is not None:
+            _HELD.add(fd)
         yield
     finally:
-        if fd in _HELD:  # a forked child that unwinds here has closed its copy already, and must not unlink
+        if fd is not None and fd in _HELD:  # a forked child unwinding here closed its copy already: leave it
             _HELD.discard(fd)
-            try:
-                os.unlink(lock_file)  # still holding it: a run waiting on this file sees it gone and retries
-            except OSError:
-                pass
+            if owned:
+                try:
+                    os.unlink(lock_file)  # still holding it: a run waiting on this file sees it gone and retries
+                except OSError:
+                    pass
             os.close(fd)  # releases the lock
 
 
-def _acquire(lock_file: Path, busy: str, patience_s: float) -> int | None:
-    """A descriptor holding the lock of the file now at `lock_file`; None when locking is not possible here."""
+def _acquire(lock_file: Path, busy: str, patience_s: float, fallback: Path | None) -> tuple[int | None, bool]:
+    """(a descriptor holding the lock, whether it is `lock_file`'s); (None, False) when nothing can be locked."""
     deadline = time.monotonic() + patience_s
     while True:
         try:
-            fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+            fd, owned = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644), True
         except OSError as e:
-            log.warning("cannot create lock file %s (%s); make sure no other run writes there meanwhile", lock_file, e)
-            return None
+            if fallback is None or not fallback.is_dir():
+                log.debug("no lock: cannot create %s (%s)", lock_file, e)
+                return None, False
+            fd, owned = os.open(fallback, os.O_RDONLY), False  # a directory: never unlinked, no inode check
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if not owned or _names(lock_file, fd):
+                return fd, owned
+            busy_now = False  # its holder unlinked it as it let go: lock the file at the path now
         except BlockingIOError:
-            os.close(fd)
-            if time.monotonic() > deadline:
-                raise PhrvlaError(busy) from None
-            time.sleep(0.05)
-            continue
+            busy_now = True
         except OSError as e:
             os.close(fd)
             log.warning("cannot lock %s (%s); make sure no other run writes there meanwhile", lock_file, e)
-            return None
+            return None, False
+        except BaseException:  # an interrupt between open and return: no descriptor, no lock left behind
+            os.close(fd)
+            raise
+        os.close(fd)
+        if busy_now:
+            if time.monotonic() > deadline:
+                raise PhrvlaError(busy)
+            time.sleep(0.05)
+
+
+def _names(lock_file: Path, fd: int) -> bool:
+    """Whether `lock_file` still names the file open as `fd`."""
+    try:
+        a, b = os.stat(lock_file), os.fstat(fd)
+    except FileNotFoundError:
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
+def held(lock_file: Path, fallback: Path | None = None) -> bool:
+    """True while another process holds `lock_file` (or, where there is no `lock_file`, the directory
+    `fallback`); a probe: a shared lock taken and released at once. False when there is nothing to probe or it
+    cannot be locked."""
+    for path in (lock_file, fallback):
+        if path is None:
+            continue
         try:
-            same = os.stat(lock_file).st_ino == os.fstat(fd).st_ino
-        except FileNotFoundError:  # its holder unlinked it as it let go: lock the next one
-            same = False
-        if same:
-            return fd
-        os.close(fd)
-
-
-def held(lock_file: Path) -> bool:
-    """True while another process holds `lock_file` (a probe: a shared lock taken and released at once; False
-    when the file is missing or cannot be locked)."""
-    try:
-        fd = os.open(lock_file, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    except OSError:
-        return False
-    finally:
-        os.close(fd)
+            fd = os.open(path, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
     return False

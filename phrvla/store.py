@@ -124,29 +124,31 @@ def damaged(path: Path, what: str, error: BaseException | None = None) -> Damage
 
 def writer_lock(path: str | Path) -> Path:
     """The file of the store's writer lock: a hidden sibling, so it guards the path while the store is created,
-    resumed or replaced (a lock inside the store would not outlive its replacement)."""
+    resumed or replaced (a lock inside the store would not outlive its replacement). Symlinks are followed, so
+    two spellings of one store share one lock."""
     path = Path(path)
+    path = path.resolve() if path.is_symlink() else path.parent.resolve() / path.name
     return path.parent / f".{path.name}.lock"
 
 
 def writing(path: str | Path):
     """Holds the writer lock of the store at `path` (existing or not; its parent directory is made): no second
-    phrvla-precompute writes into it meanwhile (two writers of one shard lose each other's rows). See
-    `phrvla.locks.exclusive`."""
+    phrvla-precompute writes into it meanwhile (two writers of one shard lose each other's rows). Where the lock
+    file cannot be created, the store's own directory is locked (`phrvla.locks.exclusive`)."""
     try:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
     except OSError:  # nothing can be written there: the run stops on its own, with its own message
         return nullcontext()
-    return exclusive(
-        writer_lock(path),
+    busy = (
         f"another phrvla-precompute is writing to {path} now; let it finish (then re-run to resume), or stop it "
-        "first: two runs writing one store lose each other's rows",
+        "first: two runs writing one store lose each other's rows"
     )
+    return exclusive(writer_lock(path), busy, fallback=Path(path))
 
 
 def being_written(path: str | Path) -> bool:
     """True while a phrvla-precompute holds the writer lock of the store at `path`."""
-    return held(writer_lock(path))
+    return held(writer_lock(path), fallback=Path(path))
 
 
 def is_store(path: str | Path) -> bool:

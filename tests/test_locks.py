@@ -48,3 +48,49 @@ def test_a_file_unlinked_by_its_last_holder_is_not_the_one_locked(tmp_path, monk
         assert len(calls) == 2  # the stale inode was locked, found unlinked, and let go
         assert lock_file.exists() and _held_elsewhere(lock_file)  # was: a lock no one else could see
     assert not lock_file.exists()
+
+
+def test_a_lock_file_that_cannot_be_made_falls_back_to_the_directory_it_guards(tmp_path, monkeypatch):
+    store, lock_file = tmp_path / "s.zarr", tmp_path / ".s.zarr.lock"
+    store.mkdir()
+    real_open = os.open
+
+    def read_only_parent(path, flags, mode=0o777):
+        if Path(path) == lock_file:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, flags, mode)
+
+    monkeypatch.setattr(locks.os, "open", read_only_parent)
+    with locks.exclusive(lock_file, "busy", fallback=store):
+        assert not lock_file.exists()
+        assert _held_elsewhere(store)  # the store's own directory is what is locked
+        with pytest.raises(PhrvlaError, match="^busy$"), locks.exclusive(lock_file, "busy", 0.2, fallback=store):
+            pass
+    assert store.is_dir() and not _held_elsewhere(store)  # released, and a directory is never unlinked
+    with locks.exclusive(lock_file, "busy"):  # no fallback: nothing could be written there, nothing is locked
+        assert not _held_elsewhere(store)
+
+
+def test_an_interrupt_while_locking_leaves_no_lock_held(tmp_path, monkeypatch):
+    lock_file = tmp_path / ".out.lock"
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(locks, "_names", interrupted)  # after flock, before the lock is handed over
+    with pytest.raises(KeyboardInterrupt), locks.exclusive(lock_file, "busy"):
+        pass
+    monkeypatch.undo()
+    assert not _held_elsewhere(lock_file)  # was: the descriptor left open, the lock held until the process ends
+    with locks.exclusive(lock_file, "busy", patience_s=0):
+        pass
+
+
+def test_two_spellings_of_one_store_share_its_writer_lock(tmp_path):
+    from phrvla.store import writer_lock
+
+    (tmp_path / "real.zarr").mkdir()
+    (tmp_path / "link.zarr").symlink_to("real.zarr")
+    (tmp_path / "dir").symlink_to(tmp_path)
+    assert writer_lock(tmp_path / "link.zarr") == writer_lock(tmp_path / "real.zarr") == tmp_path / ".real.zarr.lock"
+    assert writer_lock(tmp_path / "dir" / "new.zarr") == tmp_path / ".new.zarr.lock"
