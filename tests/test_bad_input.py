@@ -411,7 +411,8 @@ def test_a_store_another_run_is_writing_to_is_refused_and_left_intact(
     other = hold_lock(writer_lock(store))  # as a running phrvla-precompute holds it, decode workers forked
     try:
         base = _base(dataset_root, siglip_dir, store) + ["--batch-size", "5"]
-        for extra in ([], ["--overwrite", "--dtype", "float32"]):  # resuming into it, and replacing it
+        # resuming into it, replacing it, and on a Dask cluster (refused before one is started)
+        for extra in ([], ["--overwrite", "--dtype", "float32"], ["--workers", "1"]):
             assert precompute(*base, *extra) == 2  # was: both runs wrote episode 1's shards
             line = _error_line(capsys)
             assert f"another phrvla-precompute is writing to {store} now; let it finish" in line, extra
