@@ -35,6 +35,14 @@ def _drop_in_child() -> None:
 os.register_at_fork(after_in_child=_drop_in_child)
 
 
+def beside(path: str | Path, what: str = "") -> Path:
+    """The lock file guarding `path`: the hidden sibling `.NAME{what}.lock`, named after `path` with symlinks
+    resolved, so two spellings of one output share one lock."""
+    path = Path(path)
+    path = path.resolve() if path.is_symlink() else path.parent.resolve() / path.name
+    return path.parent / f".{path.name}{what}.lock"
+
+
 @contextmanager
 def exclusive(lock_file: Path, busy: str, patience_s: float = 1.0, fallback: Path | None = None) -> Iterator[None]:
     """Holds an exclusive lock on `lock_file`, which exists only while it is held (or after a crash, until the

@@ -35,7 +35,7 @@ from zarr.storage import LocalStore
 from phrvla.dataset import Episode
 from phrvla.errors import PhrvlaError, first_line
 from phrvla.faults import crash_point
-from phrvla.locks import exclusive, held
+from phrvla.locks import beside, exclusive, held
 
 FORMAT = "phrvla-targets"
 FORMAT_VERSION = 2  # 2: Blosc cname recorded in `layout`, lz4 by default (1: zstd only)
@@ -126,9 +126,7 @@ def writer_lock(path: str | Path) -> Path:
     """The file of the store's writer lock: a hidden sibling, so it guards the path while the store is created,
     resumed or replaced (a lock inside the store would not outlive its replacement). Symlinks are followed, so
     two spellings of one store share one lock."""
-    path = Path(path)
-    path = path.resolve() if path.is_symlink() else path.parent.resolve() / path.name
-    return path.parent / f".{path.name}.lock"
+    return beside(path)
 
 
 def writing(path: str | Path):

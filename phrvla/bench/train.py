@@ -346,13 +346,13 @@ def run(args: argparse.Namespace) -> int:
         },
     }
     online = f", online encoder {step['online']:.3f} s" if "online" in step else ""
-    online_ratio = f"online_overhead {result['online_overhead']}  " if "online" in step else ""
+    side_ratios = f"online_overhead {result['online_overhead']}  " if "online" in step else ""
     if "control" in step:
-        online_ratio += f"control_ratio {result['control_ratio']}  "
+        side_ratios += f"control_ratio {result['control_ratio']}  "
     print(
         f"train step (mean of {args.steps} steps, median of {args.rounds} rounds): plain {step['plain']:.3f} s, "
         f"PHR {step['phr']:.3f} s{online}\n"
-        f"  aux_overhead {result['aux_overhead']}  {online_ratio}"
+        f"  aux_overhead {result['aux_overhead']}  {side_ratios}"
         f"loader_cost {result['loader_cost']}  target_read_efficiency {result['target_read_efficiency']} "
         f"({result['target_MBps']} of {result['sequential_MBps']} MB/s)\n"
         f"  one-process window reads: zarr {path_rate['zarr']:.0f}/s, phrvla.shards {path_rate['direct']:.0f}/s "

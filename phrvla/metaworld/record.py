@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from phrvla.errors import PhrvlaError
-from phrvla.locks import exclusive
+from phrvla.locks import beside, exclusive
 from phrvla.metaworld import SIDECAR
 from phrvla.metaworld.env import (
     GRIPPER_KEY,
@@ -62,8 +62,12 @@ class RecordConfig:
             raise PhrvlaError(f"--episodes-per-task {self.num_episodes_per_task}: record at least 1")
         check_image_size(self.image_size)
         check_max_steps(self.max_steps)
-        if self.out.exists():
-            raise PhrvlaError(f"--out {self.out} exists; choose a new directory or delete it")
+        _check_out_free(self.out)
+
+
+def _check_out_free(out: Path) -> None:
+    if out.exists():
+        raise PhrvlaError(f"--out {out} exists; choose a new directory or delete it")
 
 
 @dataclass
@@ -154,7 +158,7 @@ def record(cfg: RecordConfig) -> RecordReport:
     succeeded."""
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     busy = f"another phrvla-make-metaworld is recording {cfg.out} now; let it finish, or stop it first"
-    with exclusive(cfg.out.parent / f".{cfg.out.name}.recording.lock", busy):
+    with exclusive(beside(cfg.out, ".recording"), busy):
         return _record(cfg)
 
 
@@ -162,8 +166,7 @@ def _record(cfg: RecordConfig) -> RecordReport:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
-    if cfg.out.exists():  # recorded by another run meanwhile
-        raise PhrvlaError(f"--out {cfg.out} exists; choose a new directory or delete it")
+    _check_out_free(cfg.out)  # again, under the lock: another run may have recorded it meanwhile
     partial = partial_dir(cfg.out)
     if partial.exists():  # no run holds the lock: a recording of ours that was cut short
         log.warning("removing %s, an interrupted recording of %s, and recording again", partial, cfg.out)
