@@ -1,10 +1,11 @@
 """Advisory file locks that keep two runs off one output (`flock`; the kernel drops one when its process ends).
 
 A lock lives in its own file, never in the output it guards, so it outlasts the output being created,
-replaced or renamed. The holder unlinks the file before it lets go; a process that opened the old file
-meanwhile finds it unlinked once it has the lock, and starts over on the file now at the path. A forked
-child (a DataLoader or decode worker) closes its copies of the locks this process holds: a lock goes
-with the run's own process, not with the last of its children.
+replaced or renamed. Its last holder unlinks the file before it lets go (a shared holder finds out it is the
+last by taking the lock exclusively, without waiting); a process that opened the old file meanwhile finds
+it unlinked once it has the lock, and starts over on the file now at the path. A forked child (a DataLoader
+or decode worker) closes its copies of the locks this process holds: a lock goes with the run's own
+process, not with the last of its children.
 """
 
 from __future__ import annotations
@@ -53,7 +54,21 @@ def exclusive(lock_file: Path, busy: str, patience_s: float = 1.0, fallback: Pat
     locked instead, and with no `fallback` the caller goes on unguarded: there is nothing it could write there.
     Where locking itself fails (some network filesystems) a warning says so and the caller goes on unguarded.
     """
-    fd, owned = _acquire(lock_file, busy, patience_s, fallback)
+    with _locked(lock_file, busy, patience_s, fallback, fcntl.LOCK_EX):
+        yield
+
+
+@contextmanager
+def shared(lock_file: Path, busy: str, patience_s: float = 1.0) -> Iterator[None]:
+    """Holds a shared lock on `lock_file` (any number of processes at once, none while one holds it
+    exclusively); otherwise as `exclusive` with no fallback."""
+    with _locked(lock_file, busy, patience_s, None, fcntl.LOCK_SH):
+        yield
+
+
+@contextmanager
+def _locked(lock_file: Path, busy: str, patience_s: float, fallback: Path | None, mode: int) -> Iterator[None]:
+    fd, owned = _acquire(lock_file, busy, patience_s, fallback, mode)
     try:
         if fd is not None:
             _HELD.add(fd)
@@ -61,7 +76,7 @@ def exclusive(lock_file: Path, busy: str, patience_s: float = 1.0, fallback: Pat
     finally:
         if fd is not None and fd in _HELD:  # a forked child unwinding here closed its copy already: leave it
             _HELD.discard(fd)
-            if owned:
+            if owned and _last_holder(fd, mode):
                 try:
                     os.unlink(lock_file)  # still holding it: a run waiting on this file sees it gone and retries
                 except OSError:
@@ -69,7 +84,21 @@ def exclusive(lock_file: Path, busy: str, patience_s: float = 1.0, fallback: Pat
             os.close(fd)  # releases the lock
 
 
-def _acquire(lock_file: Path, busy: str, patience_s: float, fallback: Path | None) -> tuple[int | None, bool]:
+def _last_holder(fd: int, mode: int) -> bool:
+    """Whether no other process holds the lock open as `fd` (a shared holder converts to exclusive to find out;
+    when that fails its shared lock is gone too, which is what it was about to do)."""
+    if mode == fcntl.LOCK_EX:
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    return True
+
+
+def _acquire(
+    lock_file: Path, busy: str, patience_s: float, fallback: Path | None, mode: int
+) -> tuple[int | None, bool]:
     """(a descriptor holding the lock, whether it is `lock_file`'s); (None, False) when nothing can be locked."""
     deadline = time.monotonic() + patience_s
     while True:
@@ -81,7 +110,7 @@ def _acquire(lock_file: Path, busy: str, patience_s: float, fallback: Path | Non
                 return None, False
             fd, owned = os.open(fallback, os.O_RDONLY), False  # a directory: never unlinked, no inode check
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, mode | fcntl.LOCK_NB)
             if not owned or _names(lock_file, fd):
                 return fd, owned
             busy_now = False  # its holder unlinked it as it let go: lock the file at the path now

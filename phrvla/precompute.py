@@ -40,6 +40,7 @@ from phrvla.store import (
     StoreLayout,
     TargetStore,
     is_store,
+    replacing,
     writing,
 )
 
@@ -504,6 +505,11 @@ def _replace(out: Path, attrs: dict | None, create: Callable[[], TargetStore]) -
     is interrupted, so no error or interrupt before the new store exists loses the old one.
     """
     out = Path(out)
+    with replacing(out):  # no phrvla-train reads the old store meanwhile
+        return _swap(out, attrs, create)
+
+
+def _swap(out: Path, attrs: dict | None, create: Callable[[], TargetStore]) -> TargetStore:
     aside = out.parent / f".{out.name}.replaced-{uuid.uuid4().hex[:8]}"
     busy = PhrvlaError(f"another phrvla-precompute is replacing {out} at the same time; run one at a time")
     try:

@@ -35,7 +35,7 @@ from zarr.storage import LocalStore
 from phrvla.dataset import Episode
 from phrvla.errors import PhrvlaError, first_line
 from phrvla.faults import crash_point
-from phrvla.locks import beside, exclusive, held
+from phrvla.locks import beside, exclusive, held, shared
 
 FORMAT = "phrvla-targets"
 FORMAT_VERSION = 2  # 2: Blosc cname recorded in `layout`, lz4 by default (1: zstd only)
@@ -147,6 +147,28 @@ def writing(path: str | Path):
 def being_written(path: str | Path) -> bool:
     """True while a phrvla-precompute holds the writer lock of the store at `path`."""
     return held(writer_lock(path), fallback=Path(path))
+
+
+def readers_lock(path: str | Path) -> Path:
+    """The file of the store's readers lock: shared by the runs training on the store, exclusive while it is
+    replaced (a resume writes no row a reader reads: it adds episodes, replacing shard files atomically)."""
+    return beside(path, ".readers")
+
+
+def reading(path: str | Path):
+    """Holds the store's readers lock for a run that reads its targets: no `--overwrite` replaces the store under
+    it. Where the lock file cannot be created, nothing is locked: no run could rename the store there either."""
+    busy = f"a phrvla-precompute is replacing {path} now (--overwrite); let it finish, then train on the new store"
+    return shared(readers_lock(path), busy)
+
+
+def replacing(path: str | Path):
+    """Holds the store's readers lock exclusively while the store at `path` is replaced (inside `writing`)."""
+    busy = (
+        f"a phrvla-train is reading {path} now; let it finish before replacing the store, or write the new "
+        "targets to another --out"
+    )
+    return exclusive(readers_lock(path), busy)
 
 
 def is_store(path: str | Path) -> bool:

@@ -34,7 +34,7 @@ from phrvla.errors import PhrvlaError, check_device, first_line
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy
-from phrvla.store import TargetStore
+from phrvla.store import TargetStore, reading
 from phrvla.targets import PHRDataset, TargetReader, TargetSpec, collate
 
 log = logging.getLogger(__name__)
@@ -765,7 +765,13 @@ def _link_last(ckpt: Path) -> None:
 
 
 def train(cfg: TrainConfig) -> list[dict]:
-    """Runs (or resumes) training; returns the metrics of the steps run (on every process)."""
+    """Runs (or resumes) training; returns the metrics of the steps run (on every process). The store's readers
+    lock is held throughout: no phrvla-precompute --overwrite replaces the targets under the run."""
+    with reading(cfg.targets):
+        return _train(cfg)
+
+
+def _train(cfg: TrainConfig) -> list[dict]:
     run = prepare(cfg)
     acc = run.accelerator
     main = acc.is_main_process

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import subprocess
@@ -64,12 +65,22 @@ def copy_tree(src: Path, dst: Path) -> Path:
     return dst
 
 
-def hold_lock(lock_file: Path) -> subprocess.Popen:
-    """Another process holding `phrvla.locks.exclusive(lock_file)`, as a running phrvla CLI holds it, with a
-    forked child (`.child`, its pid) that would outlive it if it were killed, as DataLoader workers can."""
+def tree_digest(path: Path) -> str:
+    """A digest of every file's name and bytes under `path`: equal digests, an untouched tree."""
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(path)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def hold_lock(lock_file: Path, kind: str = "exclusive") -> subprocess.Popen:
+    """Another process holding `phrvla.locks.exclusive(lock_file)` (or `.shared`), as a running phrvla CLI holds
+    it, with a forked child (`.child`, its pid) that would outlive it if it were killed, as DataLoader workers
+    can."""
     code = (
-        "import os, sys, time\nfrom pathlib import Path\nfrom phrvla.locks import exclusive\n"
-        "with exclusive(Path(sys.argv[1]), 'busy'):\n"
+        f"import os, sys, time\nfrom pathlib import Path\nfrom phrvla.locks import {kind}\n"
+        f"with {kind}(Path(sys.argv[1]), 'busy'):\n"
         "    child = os.fork()\n    if child == 0:\n        time.sleep(120)\n        os._exit(0)\n"
         "    print(child, flush=True)\n    time.sleep(120)"
     )

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -14,18 +13,10 @@ from pathlib import Path
 import pytest
 import torch
 import zarr
-from conftest import REPO_ID, WRIST, copy_tree, hold_lock, inspect, precompute
+from conftest import REPO_ID, WRIST, copy_tree, hold_lock, inspect, precompute, tree_digest
 
 from phrvla import tiny
 from phrvla.store import writer_lock
-
-
-def _tree_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    for f in sorted(p for p in path.rglob("*") if p.is_file()):
-        h.update(str(f.relative_to(path)).encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()
 
 
 def _error_line(capsys) -> str:
@@ -143,7 +134,7 @@ def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
     tmp_path, dataset_root, split_dataset_root, siglip_store, siglip_dir, vjepa2_dir, capsys
 ):
     store = copy_tree(siglip_store, tmp_path / "s.zarr")
-    before = _tree_digest(store)
+    before = tree_digest(store)
     other_siglip = tiny.build_siglip(tmp_path / "other_siglip", seed=7)
     cases = [
         (_base(dataset_root, vjepa2_dir, store, encoder="vjepa2"), "encoder siglip"),
@@ -156,7 +147,7 @@ def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
         assert precompute(*args) == 2
         line = _error_line(capsys)
         assert "was made with" in line and what in line and "--overwrite" in line
-        assert _tree_digest(store) == before
+        assert tree_digest(store) == before
     assert precompute(*_base(dataset_root, siglip_dir, store), "--cameras", WRIST, "--overwrite") == 0
     assert zarr.open_group(store, mode="r").attrs["cameras"] == [WRIST]
 
@@ -233,12 +224,12 @@ def test_store_of_a_newer_format_version_is_refused_by_the_clis(
 
     store = copy_tree(siglip_store, tmp_path / "newer.zarr")
     zarr.open_group(store, mode="r+").attrs["format_version"] = 99
-    before = _tree_digest(store)
+    before = tree_digest(store)
     assert precompute(*_base(dataset_root, siglip_dir, store)) == 2
     assert "has format version 99, newer than this phrvla reads (2); upgrade phrvla" in _error_line(capsys)
     assert inspect(store) == 2
     assert "newer than this phrvla reads" in capsys.readouterr().err
-    assert _tree_digest(store) == before
+    assert tree_digest(store) == before
 
 
 def _in_small_filesystem(tmp_path, options: str, args: list) -> subprocess.CompletedProcess:
@@ -328,12 +319,12 @@ def test_overwrite_keeps_the_old_store_until_the_new_one_exists(
     from phrvla.store import TargetStore
 
     store = copy_tree(siglip_store, tmp_path / "s.zarr")
-    before = _tree_digest(store)
+    before = tree_digest(store)
     args = _base(dataset_root, siglip_dir, store) + ["--overwrite"]
     # a bad camera list is refused before anything is deleted (it used to delete the store, then crash)
     assert precompute(*args, "--cameras", f"{WRIST},{WRIST}") == 2
     assert "names camera" in _error_line(capsys)
-    assert _tree_digest(store) == before
+    assert tree_digest(store) == before
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
@@ -341,7 +332,7 @@ def test_overwrite_keeps_the_old_store_until_the_new_one_exists(
     monkeypatch.setattr(TargetStore, "create", interrupted)  # an interrupt while the new store is created
     assert precompute(*args, "--cameras", WRIST) == 130
     assert "interrupted; completed work is kept" in capsys.readouterr().err
-    assert _tree_digest(store) == before and [p.name for p in tmp_path.iterdir()] == ["s.zarr"]
+    assert tree_digest(store) == before and [p.name for p in tmp_path.iterdir()] == ["s.zarr"]
     monkeypatch.undo()
     again = copy_tree(store, tmp_path / "again.zarr")
     assert precompute(*args, "--cameras", WRIST) == 0
@@ -407,7 +398,7 @@ def test_a_store_another_run_is_writing_to_is_refused_and_left_intact(
     store = copy_tree(siglip_store, tmp_path / "s.zarr")
     flags = zarr.open_array(store / "meta" / "complete", mode="r+")
     flags[1] = False  # episode 1 left to do, as in a store being written
-    before = _tree_digest(store)
+    before = tree_digest(store)
     other = hold_lock(writer_lock(store))  # as a running phrvla-precompute holds it, decode workers forked
     try:
         base = _base(dataset_root, siglip_dir, store) + ["--batch-size", "5"]
@@ -416,7 +407,7 @@ def test_a_store_another_run_is_writing_to_is_refused_and_left_intact(
             assert precompute(*base, *extra) == 2  # was: both runs wrote episode 1's shards
             line = _error_line(capsys)
             assert f"another phrvla-precompute is writing to {store} now; let it finish" in line, extra
-            assert _tree_digest(store) == before
+            assert tree_digest(store) == before
         assert inspect(store) == 0
         assert "(a phrvla-precompute is writing to it now)" in capsys.readouterr().out
     finally:
@@ -433,7 +424,7 @@ def test_a_store_another_run_is_writing_to_is_refused_and_left_intact(
 
 def test_resume_with_another_explicit_layout_is_refused(tmp_path, dataset_root, siglip_store, siglip_dir, capsys):
     store = copy_tree(siglip_store, tmp_path / "s.zarr")  # made with --chunk-rows 4 --shard-rows 8, lz4
-    before = _tree_digest(store)
+    before = tree_digest(store)
     for extra, why in [
         (["--compressor", "zstd"], "cname lz4, this run asks for zstd (drop --compressor to resume into it)"),
         (["--shard-rows", "16"], "shard_rows 8, this run asks for 16 (drop --shard-rows"),
@@ -442,7 +433,7 @@ def test_resume_with_another_explicit_layout_is_refused(tmp_path, dataset_root, 
         assert precompute(*_base(dataset_root, siglip_dir, store), *extra) == 2
         line = _error_line(capsys)
         assert f"was made with {why}" in line and "--overwrite" in line
-        assert _tree_digest(store) == before
+        assert tree_digest(store) == before
     for extra in ([], ["--compressor", "lz4", "--shard-rows", "8", "--chunk-rows", "4"]):  # unset or equal: resumed
         assert precompute(*_base(dataset_root, siglip_dir, store), *extra) == 0
         assert "3 already complete" in capsys.readouterr().out

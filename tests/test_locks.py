@@ -31,6 +31,32 @@ def test_a_second_holder_is_refused_and_the_file_goes_with_the_release(tmp_path)
     assert not lock_file.exists() and not _held_elsewhere(lock_file)
 
 
+def test_shared_holders_keep_each_other_and_the_file_and_shut_out_an_exclusive_one(tmp_path):
+    from conftest import hold_lock
+
+    lock_file = tmp_path / ".out.readers.lock"
+    other = hold_lock(lock_file, "shared")  # another reader, with a forked child
+    try:
+        with locks.shared(lock_file, "busy", patience_s=0.2):  # readers do not wait for each other
+            with pytest.raises(PhrvlaError, match="^busy$"), locks.exclusive(lock_file, "busy", patience_s=0.2):
+                pass
+        assert lock_file.exists()  # the other reader still holds it: the file stays
+        with pytest.raises(PhrvlaError, match="^busy$"), locks.exclusive(lock_file, "busy", patience_s=0.2):
+            pass  # the conversion that found it was not the last reader let go of nothing of the other's
+    finally:
+        other.kill()
+        other.wait()
+        os.kill(other.child, 9)
+    with locks.shared(lock_file, "busy"):
+        with pytest.raises(PhrvlaError, match="^busy$"), locks.exclusive(lock_file, "busy", patience_s=0.2):
+            pass  # a reader in this very process shuts out a writer too
+    assert not lock_file.exists()  # the last reader took the file with it
+    with locks.exclusive(lock_file, "busy"):
+        with pytest.raises(PhrvlaError, match="^busy$"), locks.shared(lock_file, "busy", patience_s=0.2):
+            pass
+    assert not lock_file.exists()
+
+
 def test_a_file_unlinked_by_its_last_holder_is_not_the_one_locked(tmp_path, monkeypatch):
     lock_file = tmp_path / ".out.lock"
     lock_file.touch()

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 import torch
-from conftest import REPO_ID, TINY_POLICY, WRIST, copy_tree, precompute
+from conftest import REPO_ID, TINY_POLICY, WRIST, copy_tree, precompute, tree_digest
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
 from phrvla.cli import train as train_cli
@@ -148,6 +148,57 @@ def test_resume_logs_each_step_once_and_a_new_run_cannot_write_into_an_old_ones_
         f.write_bytes(f.read_bytes()[:10])  # cut short
         with pytest.raises(PhrvlaError, match=r"000004 is damaged or incomplete \(.*point checkpoints/last at an"):
             train(_cfg(siglip_store, broken, vlm_dir, steps=6, resume=True))
+
+
+def test_a_running_trainer_keeps_overwrite_from_replacing_its_store_but_not_a_resume_from_adding_episodes(
+    tmp_path, siglip_store, dataset_root, siglip_dir, vlm_dir, monkeypatch, capsys
+):
+    import zarr
+
+    import phrvla.train as tr
+    from phrvla.store import TargetStore, readers_lock
+
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    zarr.open_array(store / "meta" / "complete", mode="r+")[1] = False  # episode 1 still to do
+    base = ["--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir]
+    base += ["--out", store, "--batch-size", 5]
+    real, seen = tr.train_step, []
+
+    def precompute_meanwhile(run, batch, step):
+        if step == 1:  # the trainer reads episodes 0 and 2
+            seen.append(precompute(*base))  # a resume adds episode 1: no row the trainer reads changes
+            before = tree_digest(store)
+            seen.append(precompute(*base, "--overwrite", "--dtype", "float32"))  # would replace the whole store
+            seen.append(capsys.readouterr().err)
+            seen.append(tree_digest(store) == before)
+        return real(run, batch, step)
+
+    monkeypatch.setattr(tr, "train_step", precompute_meanwhile)
+    train(_cfg(store, tmp_path / "run", vlm_dir, steps=2, holdout_episodes=0))
+    monkeypatch.undo()
+    resumed, replaced, err, untouched = seen
+    assert resumed == 0 and TargetStore.open(store).complete().all()
+    assert replaced == 2 and untouched  # was: the targets swapped for float32 ones of an empty store mid-run
+    assert f"phrvla-precompute: error: a phrvla-train is reading {store} now; let it finish before replacing" in err
+    assert not readers_lock(store).exists()  # the trainer took the lock file with it
+    assert precompute(*base, "--overwrite", "--dtype", "float32") == 0  # once it has finished
+    assert TargetStore.open(store).root["observation.images.wrist"]["patch"].dtype == "float32"
+
+
+def test_training_is_refused_while_its_store_is_being_replaced(tmp_path, siglip_store, vlm_dir, capsys):
+    from conftest import hold_lock
+
+    from phrvla.store import readers_lock
+
+    other = hold_lock(readers_lock(siglip_store))  # as a phrvla-precompute --overwrite holds it while replacing
+    try:
+        rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", vlm_dir, "--output-dir", tmp_path / "o")
+    finally:
+        other.kill()
+        other.wait()
+        os.kill(other.child, 9)
+    assert rc == 2 and f"a phrvla-precompute is replacing {siglip_store} now (--overwrite); let it finish" in err
+    assert not (tmp_path / "o").exists()
 
 
 def test_a_store_without_a_complete_episode_and_a_diverging_loss_stop_in_one_line(
