@@ -10,6 +10,7 @@ process, not with the last of its children.
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import logging
 import os
@@ -36,12 +37,13 @@ def _drop_in_child() -> None:
 os.register_at_fork(after_in_child=_drop_in_child)
 
 
-def beside(path: str | Path, what: str = "") -> Path:
-    """The lock file guarding `path`: the hidden sibling `.NAME{what}.lock`, named after `path` with symlinks
-    resolved, so two spellings of one output share one lock."""
+def beside(path: str | Path, kind: str = "") -> Path:
+    """The lock file guarding `path`: the hidden sibling `.NAME.lock` (`.NAME.lock.KIND` for another kind of lock on
+    the same output: no output's name makes one kind's file another's), named after `path` with symlinks resolved,
+    so two spellings of one output share one lock."""
     path = Path(path)
     path = path.resolve() if path.is_symlink() else path.parent.resolve() / path.name
-    return path.parent / f".{path.name}{what}.lock"
+    return path.parent / f".{path.name}.lock{'.' + kind if kind else ''}"
 
 
 @contextmanager
@@ -54,21 +56,24 @@ def exclusive(lock_file: Path, busy: str, patience_s: float = 1.0, fallback: Pat
     locked instead, and with no `fallback` the caller goes on unguarded: there is nothing it could write there.
     Where locking itself fails (some network filesystems) a warning says so and the caller goes on unguarded.
     """
-    with _locked(lock_file, busy, patience_s, fallback, fcntl.LOCK_EX):
+    with _locked(lock_file, busy, patience_s, fallback, fcntl.LOCK_EX, None):
         yield
 
 
 @contextmanager
-def shared(lock_file: Path, busy: str, patience_s: float = 1.0) -> Iterator[None]:
+def shared(lock_file: Path, busy: str, patience_s: float = 1.0, unguarded: str = "") -> Iterator[None]:
     """Holds a shared lock on `lock_file` (any number of processes at once, none while one holds it
-    exclusively); otherwise as `exclusive` with no fallback."""
-    with _locked(lock_file, busy, patience_s, None, fcntl.LOCK_SH):
+    exclusively); otherwise as `exclusive`, with no fallback: where `lock_file` can be neither created nor
+    opened, a warning says what goes unguarded (`unguarded`) and the caller goes on."""
+    with _locked(lock_file, busy, patience_s, None, fcntl.LOCK_SH, unguarded):
         yield
 
 
 @contextmanager
-def _locked(lock_file: Path, busy: str, patience_s: float, fallback: Path | None, mode: int) -> Iterator[None]:
-    fd, owned = _acquire(lock_file, busy, patience_s, fallback, mode)
+def _locked(
+    lock_file: Path, busy: str, patience_s: float, fallback: Path | None, mode: int, unguarded: str | None
+) -> Iterator[None]:
+    fd, owned = _acquire(lock_file, busy, patience_s, fallback, mode, unguarded)
     try:
         if fd is not None:
             _HELD.add(fd)
@@ -76,12 +81,13 @@ def _locked(lock_file: Path, busy: str, patience_s: float, fallback: Path | None
     finally:
         if fd is not None and fd in _HELD:  # a forked child unwinding here closed its copy already: leave it
             _HELD.discard(fd)
-            if owned and _last_holder(fd, mode):
-                try:
+            try:
+                if owned and _last_holder(fd, mode):
                     os.unlink(lock_file)  # still holding it: a run waiting on this file sees it gone and retries
-                except OSError:
-                    pass
-            os.close(fd)  # releases the lock
+            except OSError:  # e.g. another user's lock file in a sticky directory: it stays, unlocked and harmless
+                pass
+            finally:
+                os.close(fd)  # releases the lock, even if interrupted above
 
 
 def _last_holder(fd: int, mode: int) -> bool:
@@ -97,16 +103,19 @@ def _last_holder(fd: int, mode: int) -> bool:
 
 
 def _acquire(
-    lock_file: Path, busy: str, patience_s: float, fallback: Path | None, mode: int
+    lock_file: Path, busy: str, patience_s: float, fallback: Path | None, mode: int, unguarded: str | None
 ) -> tuple[int | None, bool]:
     """(a descriptor holding the lock, whether it is `lock_file`'s); (None, False) when nothing can be locked."""
     deadline = time.monotonic() + patience_s
     while True:
         try:
-            fd, owned = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644), True
+            fd, owned = _open(lock_file), True
         except OSError as e:
             if fallback is None or not fallback.is_dir():
-                log.debug("no lock: cannot create %s (%s)", lock_file, e)
+                if unguarded:
+                    log.warning("cannot create the lock %s (%s); %s", lock_file, e.strerror or e, unguarded)
+                else:
+                    log.debug("no lock: cannot create %s (%s)", lock_file, e)
                 return None, False
             fd, owned = os.open(fallback, os.O_RDONLY), False  # a directory: never unlinked, no inode check
         try:
@@ -128,6 +137,20 @@ def _acquire(
             if time.monotonic() > deadline:
                 raise PhrvlaError(busy)
             time.sleep(0.05)
+
+
+def _open(lock_file: Path) -> int:
+    """A descriptor of `lock_file`, created if missing; read-only where it exists but is another user's (flock
+    needs no write access: one user's run still sees another's lock)."""
+    try:
+        return os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        if e.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise
+        try:
+            return os.open(lock_file, os.O_RDONLY)
+        except OSError:
+            raise e from None  # it does not exist and cannot be created: say why it cannot
 
 
 def _names(lock_file: Path, fd: int) -> bool:

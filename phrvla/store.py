@@ -152,14 +152,15 @@ def being_written(path: str | Path) -> bool:
 def readers_lock(path: str | Path) -> Path:
     """The file of the store's readers lock: shared by the runs training on the store, exclusive while it is
     replaced (a resume writes no row a reader reads: it adds episodes, replacing shard files atomically)."""
-    return beside(path, ".readers")
+    return beside(path, "readers")
 
 
 def reading(path: str | Path):
     """Holds the store's readers lock for a run that reads its targets: no `--overwrite` replaces the store under
-    it. Where the lock file cannot be created, nothing is locked: no run could rename the store there either."""
+    it. Where the lock file can be neither created nor opened (e.g. a read-only mount), a warning says so."""
     busy = f"a phrvla-precompute is replacing {path} now (--overwrite); let it finish, then train on the new store"
-    return shared(readers_lock(path), busy)
+    unguarded = "a phrvla-precompute --overwrite that can write there could replace the store during this run"
+    return shared(readers_lock(path), busy, unguarded=unguarded)
 
 
 def replacing(path: str | Path):
@@ -365,10 +366,10 @@ class TargetStore:
         except Exception as e:  # a truncated or corrupt chunk: zarr raises codec errors of every kind
             raise damaged(self.path, f"reading {group}/{name} failed", e) from e
 
-    def filled_rows(self) -> np.ndarray:
-        """(N,) bool: rows whose episode is complete."""
+    def filled_rows(self, complete: np.ndarray | None = None) -> np.ndarray:
+        """(N,) bool: rows whose episode is complete (by the flags `complete` read before; None: read them now)."""
         done = np.zeros(self.num_frames, dtype=bool)
-        for e, ok in zip(self.episodes(), self.complete(), strict=True):
+        for e, ok in zip(self.episodes(), self.complete() if complete is None else complete, strict=True):
             if ok:
                 done[e.first : e.last + 1] = True
         return done

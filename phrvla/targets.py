@@ -68,11 +68,12 @@ class TargetReader:
         self.last_of_row = np.empty(store.num_frames, dtype=np.int64)  # (N,): last row of each row's episode
         for e in store.episodes():
             self.last_of_row[e.first : e.last + 1] = e.last
+        flags = store.complete()  # one snapshot: a running precompute may complete more episodes meanwhile
         # episode index -> complete in the store when the reader was made
-        self.complete = {e.index: bool(ok) for e, ok in zip(store.episodes(), store.complete(), strict=True)}
+        self.complete = {e.index: bool(ok) for e, ok in zip(store.episodes(), flags, strict=True)}
         patch = spec.granularity == "patch"
         name = ("delta_patch" if patch else "delta_mean") if self._reads_deltas else ("patch" if patch else "mean")
-        filled = store.filled_rows()  # rows of complete episodes: a reader refuses them missing on disk
+        filled = store.filled_rows(flags)  # rows of complete episodes: a reader refuses them missing on disk
         self.arrays = {cam: RowReader(self.store_path / cam / name, filled) for cam in spec.cameras}  # maps lazily
 
     @property

@@ -409,6 +409,7 @@ def prepare(cfg: TrainConfig) -> Run:
             cameras = tuple(json.loads(saved.read_text())["target_cameras"])
     elif cameras is None:
         cameras = (default_target_camera(store.cameras),)
+    episodes = _complete_episodes(store, accelerator)  # before the reader: its own snapshot holds all of them
     reader = TargetReader(store, TargetSpec(cameras, cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride))
     torch.manual_seed(cfg.seed)
     if checkpoint is not None:
@@ -439,11 +440,6 @@ def prepare(cfg: TrainConfig) -> Run:
     _check_resumed_settings(cfg, policy.config, cameras) if checkpoint is not None else None
     _warn_if_untrained(store, policy.config.vlm_model_name)
     policy.to(accelerator.device)
-    episodes = [e.index for e, ok in zip(store.episodes(), store.complete(), strict=True) if ok]
-    if not episodes:
-        raise PhrvlaError(
-            f"target store {cfg.targets} has no complete episode yet; run (or finish) phrvla-precompute on it first"
-        )
     num_held = cfg.holdout_episodes if len(episodes) > cfg.holdout_episodes else 0
     if cfg.holdout_episodes and not num_held:
         log.warning(
@@ -518,6 +514,22 @@ def prepare(cfg: TrainConfig) -> Run:
     return Run(
         cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean, buffers
     )
+
+
+def _complete_episodes(store: TargetStore, accelerator) -> list[int]:
+    """The episodes complete in the store, as the main process reads them once: every process trains on the same
+    ones while a phrvla-precompute resume may complete more (completion only grows: `--overwrite` waits for the
+    run, `store.reading`)."""
+    from accelerate.utils import broadcast_object_list
+
+    episodes = [e.index for e, ok in zip(store.episodes(), store.complete(), strict=True) if ok]
+    if accelerator.num_processes > 1:
+        episodes = broadcast_object_list([episodes], from_process=0)[0]
+    if not episodes:
+        raise PhrvlaError(
+            f"target store {store.path} has no complete episode yet; run (or finish) phrvla-precompute on it first"
+        )
+    return episodes
 
 
 def _check_output_dir(cfg: TrainConfig) -> None:

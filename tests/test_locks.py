@@ -20,6 +20,16 @@ def _held_elsewhere(lock_file: Path) -> bool:
     return out.stdout.strip() == "True"
 
 
+def _taken_elsewhere(lock_file: Path) -> bool:
+    """Whether another process finds `lock_file` locked at all, shared locks included (an exclusive probe)."""
+    code = (
+        "import fcntl, os, sys\nfd = os.open(sys.argv[1], os.O_RDONLY)\n"
+        "try:\n    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)\nexcept BlockingIOError:\n    print('taken')"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(lock_file)], capture_output=True, text=True, check=True)
+    return out.stdout.strip() == "taken"
+
+
 def test_a_second_holder_is_refused_and_the_file_goes_with_the_release(tmp_path):
     lock_file = tmp_path / ".out.lock"
     assert not locks.held(lock_file) and not _held_elsewhere(lock_file)
@@ -34,7 +44,7 @@ def test_a_second_holder_is_refused_and_the_file_goes_with_the_release(tmp_path)
 def test_shared_holders_keep_each_other_and_the_file_and_shut_out_an_exclusive_one(tmp_path):
     from conftest import hold_lock
 
-    lock_file = tmp_path / ".out.readers.lock"
+    lock_file = tmp_path / ".out.lock.readers"
     other = hold_lock(lock_file, "shared")  # another reader, with a forked child
     try:
         with locks.shared(lock_file, "busy", patience_s=0.2):  # readers do not wait for each other
@@ -57,7 +67,8 @@ def test_shared_holders_keep_each_other_and_the_file_and_shut_out_an_exclusive_o
     assert not lock_file.exists()
 
 
-def test_a_file_unlinked_by_its_last_holder_is_not_the_one_locked(tmp_path, monkeypatch):
+@pytest.mark.parametrize("kind", ["exclusive", "shared"])
+def test_a_file_unlinked_by_its_last_holder_is_not_the_one_locked(tmp_path, monkeypatch, kind):
     lock_file = tmp_path / ".out.lock"
     lock_file.touch()
     stale = os.open(lock_file, os.O_RDWR)  # opened just before the holder unlinked it and let go
@@ -69,11 +80,38 @@ def test_a_file_unlinked_by_its_last_holder_is_not_the_one_locked(tmp_path, monk
         return stale if len(calls) == 1 else real_open(path, flags, mode)
 
     monkeypatch.setattr(locks.os, "open", open_stale_first)
-    with locks.exclusive(lock_file, "busy"):
+    with getattr(locks, kind)(lock_file, "busy"):
         monkeypatch.undo()
         assert len(calls) == 2  # the stale inode was locked, found unlinked, and let go
-        assert lock_file.exists() and _held_elsewhere(lock_file)  # was: a lock no one else could see
+        assert lock_file.exists() and _taken_elsewhere(lock_file)  # was: a lock no one else could see
     assert not lock_file.exists()
+
+
+@pytest.mark.parametrize("kind", ["exclusive", "shared"])
+def test_another_users_lock_file_is_locked_read_only_and_a_missing_one_is_said(tmp_path, monkeypatch, caplog, kind):
+    from conftest import hold_lock
+
+    lock_file = tmp_path / ".out.lock.readers"
+    other = hold_lock(lock_file, "exclusive")  # another user's run: its file is not writable for this one
+    real_open = os.open
+
+    def not_writable(path, flags, mode=0o777):
+        if Path(path) == lock_file and flags & (os.O_RDWR | os.O_WRONLY | os.O_CREAT):
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, flags, mode)
+
+    monkeypatch.setattr(locks.os, "open", not_writable)
+    try:  # was: no lock at all (or the fallback directory), and both runs went ahead
+        with pytest.raises(PhrvlaError, match="^busy$"), getattr(locks, kind)(lock_file, "busy", patience_s=0.2):
+            pass
+    finally:
+        other.kill()
+        other.wait()
+        os.kill(other.child, 9)
+    lock_file.unlink()  # the other run was killed: its file is left behind; now none, and none can be made
+    with caplog.at_level("WARNING", logger="phrvla.locks"), locks.shared(lock_file, "busy", unguarded="X goes on"):
+        pass
+    assert f"cannot create the lock {lock_file} (Permission denied); X goes on" in caplog.text
 
 
 def test_a_lock_file_that_cannot_be_made_falls_back_to_the_directory_it_guards(tmp_path, monkeypatch):

@@ -232,7 +232,7 @@ def test_a_recording_another_run_is_making_is_left_alone(tmp_path, monkeypatch, 
 
     out = tmp_path / "reach"
     rec.partial_dir(out).mkdir()  # the other run's recording so far
-    other = hold_lock(tmp_path / ".reach.recording.lock")  # as that run holds it
+    other = hold_lock(tmp_path / ".reach.lock.recording")  # as that run holds it
     try:
         assert _record("--tasks", "reach-v3", "--out", out, "--repo-id", REPO)[0] == 2
         line = _one_line_error(capsys, "phrvla-make-metaworld")

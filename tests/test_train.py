@@ -174,7 +174,7 @@ def test_a_running_trainer_keeps_overwrite_from_replacing_its_store_but_not_a_re
         return real(run, batch, step)
 
     monkeypatch.setattr(tr, "train_step", precompute_meanwhile)
-    train(_cfg(store, tmp_path / "run", vlm_dir, steps=2, holdout_episodes=0))
+    train(_cfg(store, tmp_path / "run", vlm_dir, steps=2, holdout_episodes=0, num_workers=2))
     monkeypatch.undo()
     resumed, replaced, err, untouched = seen
     assert resumed == 0 and TargetStore.open(store).complete().all()
@@ -185,20 +185,46 @@ def test_a_running_trainer_keeps_overwrite_from_replacing_its_store_but_not_a_re
     assert TargetStore.open(store).root["observation.images.wrist"]["patch"].dtype == "float32"
 
 
-def test_training_is_refused_while_its_store_is_being_replaced(tmp_path, siglip_store, vlm_dir, capsys):
+def test_training_is_refused_while_its_store_is_being_replaced_and_not_while_another_run_reads_it(
+    tmp_path, siglip_store, vlm_dir, capsys
+):
     from conftest import hold_lock
 
     from phrvla.store import readers_lock
 
-    other = hold_lock(readers_lock(siglip_store))  # as a phrvla-precompute --overwrite holds it while replacing
-    try:
-        rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", vlm_dir, "--output-dir", tmp_path / "o")
-    finally:
-        other.kill()
-        other.wait()
-        os.kill(other.child, 9)
-    assert rc == 2 and f"a phrvla-precompute is replacing {siglip_store} now (--overwrite); let it finish" in err
-    assert not (tmp_path / "o").exists()
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    args = ["--targets", store, "--vlm-path", vlm_dir, "--steps", 1, "--batch-size", 4, "--horizon", 3]
+    for kind, rc_want in (("exclusive", 2), ("shared", 0)):  # a precompute replacing it; another trainer
+        other = hold_lock(readers_lock(store), kind)
+        try:
+            rc, err = _cli(capsys, *args, "--output-dir", tmp_path / kind, *_policy_set(TINY_POLICY))
+        finally:
+            other.kill()
+            other.wait()
+            os.kill(other.child, 9)
+        assert rc == rc_want, err
+    assert f"a phrvla-precompute is replacing {store} now (--overwrite); let it finish" in err or rc_want == 0
+    assert not (tmp_path / "exclusive").exists()
+    assert (tmp_path / "shared" / "checkpoints" / "last").is_dir()
+
+
+def test_episodes_completed_while_a_run_starts_are_left_for_the_next_run(tmp_path, siglip_store, vlm_dir, monkeypatch):
+    import zarr
+
+    import phrvla.train as tr
+
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    flags = zarr.open_array(store / "meta" / "complete", mode="r+")
+    flags[1] = False  # a precompute resume is computing episode 1
+    real = tr._warn_if_untrained
+
+    def completed_meanwhile(*args):  # after the store is read, while the policy is built
+        flags[1] = True
+        return real(*args)
+
+    monkeypatch.setattr(tr, "_warn_if_untrained", completed_meanwhile)
+    history = train(_cfg(store, tmp_path / "run", vlm_dir, steps=1, holdout_episodes=0))  # was: "episodes [1] are
+    assert len(history) == 1  # not complete in target store": one snapshot of the flags now serves the whole run
 
 
 def test_a_store_without_a_complete_episode_and_a_diverging_loss_stop_in_one_line(

@@ -158,7 +158,7 @@ def record(cfg: RecordConfig) -> RecordReport:
     succeeded."""
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     busy = f"another phrvla-make-metaworld is recording {cfg.out} now; let it finish, or stop it first"
-    with exclusive(beside(cfg.out, ".recording"), busy):
+    with exclusive(beside(cfg.out, "recording"), busy):
         return _record(cfg)
 
 
