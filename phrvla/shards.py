@@ -4,7 +4,8 @@ zarr-python 3.1 reads a chunk through its asyncio event loop and a thread hop pe
 0.6 ms per chunk whatever its size: a trainer's random 5-frame windows of SigLIP-base patch latents
 then arrive at ~250 windows/s per core, whatever the codec. `RowReader` reads the same bytes itself:
 it memory-maps each shard file once, reads the shard index (Zarr v3 `sharding_indexed`, index at
-the end, little-endian uint64 (offset, nbytes) pairs and a crc32c) and decompresses the chunks it
+the end, little-endian uint64 (offset, nbytes) pairs and a crc32c, checked as zarr checks it) and
+decompresses the chunks it
 needs with numcodecs' Blosc, the codec zarr itself uses. That is 5-10x faster
 (docs/performance.md). It handles exactly the codec chain phrvla writes (bytes, optional Blosc);
 anything else is read through zarr. Tests check it against zarr on every layout.
@@ -20,6 +21,7 @@ import json
 import mmap
 from pathlib import Path
 
+import google_crc32c
 import numpy as np
 from numcodecs import Blosc
 
@@ -169,7 +171,10 @@ class RowReader:
             n = self.chunks_per_shard
             index = None  # an unsharded array: the file is one chunk
             if self.sharded:
-                index = np.frombuffer(buf, dtype="<u8", count=2 * n, offset=len(buf) - 4 - 16 * n).reshape(n, 2)
+                at = len(buf) - 4 - 16 * n
+                if google_crc32c.value(buf[at:-4]) != int.from_bytes(buf[-4:], "little"):  # as zarr checks it
+                    raise self._damaged(path, "has a corrupt shard index (its crc32c does not match)")
+                index = np.frombuffer(buf, dtype="<u8", count=2 * n, offset=at).reshape(n, 2)
             self._shards[k] = (buf, index)
         return self._shards[k]
 

@@ -7,6 +7,7 @@ import pytest
 import zarr
 from zarr.codecs import BloscCodec, ZstdCodec
 
+from phrvla.errors import PhrvlaError
 from phrvla.shards import RowReader
 
 ROWS, P, D = 37, 3, 5  # 37 rows: the last shard and the last chunk are partial
@@ -104,6 +105,26 @@ def test_a_missing_or_truncated_shard_of_complete_episodes_is_refused(tmp_path, 
         f"target store {store} is damaged: observation.images.wrist/patch {what}; delete it and re-run "
         "phrvla-precompute (or restore it from a copy)"
     )
+
+
+def _flip_index_byte(f):
+    b = bytearray(f.read_bytes())
+    b[-4 - 16 * 2] ^= 0x01  # the first chunk's offset (2 chunks of 4 rows per 8-row shard), the data untouched
+    f.write_bytes(bytes(b))
+
+
+def test_a_shard_whose_index_fails_its_checksum_is_refused_as_zarr_refuses_it(tmp_path, siglip_store):
+    store = _damaged_copy(tmp_path, siglip_store, _flip_index_byte)
+    arr = store / "observation.images.wrist" / "patch"
+    with pytest.raises(Exception, match="crc32c|checksum"):
+        zarr.open_array(arr, mode="r")[8:16]  # zarr itself refuses it
+    reader = RowReader(arr)
+    with pytest.raises(PhrvlaError) as e:  # was: rows decoded from one byte further into the shard, or garbage
+        reader.read(8, 12)
+    assert "observation.images.wrist/patch file c/1/0/0 has a corrupt shard index (its crc32c does not match)" in str(
+        e.value
+    )
+    np.testing.assert_array_equal(reader.read(0, 8), zarr.open_array(arr, mode="r")[0:8])  # other shards read on
 
 
 def test_rows_of_incomplete_episodes_still_read_as_fill(tmp_path, siglip_store):
