@@ -5,8 +5,7 @@ zarr-python 3.1 reads a chunk through its asyncio event loop and a thread hop pe
 then arrive at ~250 windows/s per core, whatever the codec. `RowReader` reads the same bytes itself:
 it memory-maps each shard file once, reads the shard index (Zarr v3 `sharding_indexed`, index at
 the end, little-endian uint64 (offset, nbytes) pairs and a crc32c, checked as zarr checks it) and
-decompresses the chunks it
-needs with numcodecs' Blosc, the codec zarr itself uses. That is 5-10x faster
+decompresses the chunks it needs with numcodecs' Blosc, the codec zarr itself uses. That is 5-10x faster
 (docs/performance.md). It handles exactly the codec chain phrvla writes (bytes, optional Blosc);
 anything else is read through zarr. Tests check it against zarr on every layout.
 
