@@ -139,18 +139,23 @@ def _acquire(
             time.sleep(0.05)
 
 
-def _open(lock_file: Path) -> int:
+def _open(lock_file: Path, tries: int = 3) -> int:
     """A descriptor of `lock_file`, created if missing; read-only where it exists but is another user's (flock
     needs no write access: one user's run still sees another's lock)."""
-    try:
-        return os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError as e:
-        if e.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
-            raise
+    for _ in range(tries):
+        try:
+            return os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            if e.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+                raise
+            denied = e
         try:
             return os.open(lock_file, os.O_RDONLY)
+        except FileNotFoundError:  # its holder let go and unlinked it meanwhile: try to create it again
+            continue
         except OSError:
-            raise e from None  # it does not exist and cannot be created: say why it cannot
+            break
+    raise denied  # it cannot be created (or opened): say why it cannot
 
 
 def _names(lock_file: Path, fd: int) -> bool:

@@ -522,7 +522,9 @@ def _complete_episodes(store: TargetStore, accelerator) -> list[int]:
     run, `store.reading`)."""
     from accelerate.utils import broadcast_object_list
 
-    episodes = [e.index for e, ok in zip(store.episodes(), store.complete(), strict=True) if ok]
+    episodes = None
+    if accelerator.is_main_process:
+        episodes = [e.index for e, ok in zip(store.episodes(), store.complete(), strict=True) if ok]
     if accelerator.num_processes > 1:
         episodes = broadcast_object_list([episodes], from_process=0)[0]
     if not episodes:

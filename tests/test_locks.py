@@ -108,7 +108,20 @@ def test_another_users_lock_file_is_locked_read_only_and_a_missing_one_is_said(t
         other.kill()
         other.wait()
         os.kill(other.child, 9)
-    lock_file.unlink()  # the other run was killed: its file is left behind; now none, and none can be made
+    monkeypatch.undo()
+    lock_file.write_text("")  # left by the killed run; its last holder lets go just as this run is refused it
+    released = []
+
+    def released_meanwhile(path, flags, mode=0o777):
+        if Path(path) == lock_file and not released:
+            released.append(lock_file.unlink())
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, flags, mode)
+
+    monkeypatch.setattr(locks.os, "open", released_meanwhile)
+    with getattr(locks, kind)(lock_file, "busy"):  # was: no lock ("cannot create"), though one could be made
+        assert released and _taken_elsewhere(lock_file)
+    monkeypatch.setattr(locks.os, "open", not_writable)  # now none exists, and none can be made
     with caplog.at_level("WARNING", logger="phrvla.locks"), locks.shared(lock_file, "busy", unguarded="X goes on"):
         pass
     assert f"cannot create the lock {lock_file} (Permission denied); X goes on" in caplog.text

@@ -203,7 +203,8 @@ def test_training_is_refused_while_its_store_is_being_replaced_and_not_while_ano
             other.wait()
             os.kill(other.child, 9)
         assert rc == rc_want, err
-    assert f"a phrvla-precompute is replacing {store} now (--overwrite); let it finish" in err or rc_want == 0
+        if kind == "exclusive":
+            assert f"a phrvla-precompute is replacing {store} now (--overwrite); let it finish" in err
     assert not (tmp_path / "exclusive").exists()
     assert (tmp_path / "shared" / "checkpoints" / "last").is_dir()
 
@@ -216,13 +217,14 @@ def test_episodes_completed_while_a_run_starts_are_left_for_the_next_run(tmp_pat
     store = copy_tree(siglip_store, tmp_path / "s.zarr")
     flags = zarr.open_array(store / "meta" / "complete", mode="r+")
     flags[1] = False  # a precompute resume is computing episode 1
-    real = tr._warn_if_untrained
+    real = tr.TargetReader
 
-    def completed_meanwhile(*args):  # after the store is read, while the policy is built
+    def completed_meanwhile(*args, **kwargs):  # right after the reader has read the flags
+        reader = real(*args, **kwargs)
         flags[1] = True
-        return real(*args)
+        return reader
 
-    monkeypatch.setattr(tr, "_warn_if_untrained", completed_meanwhile)
+    monkeypatch.setattr(tr, "TargetReader", completed_meanwhile)
     history = train(_cfg(store, tmp_path / "run", vlm_dir, steps=1, holdout_episodes=0))  # was: "episodes [1] are
     assert len(history) == 1  # not complete in target store": one snapshot of the flags now serves the whole run
 
