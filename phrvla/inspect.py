@@ -11,7 +11,7 @@ import numpy as np
 
 from phrvla.dataset import LeRobotSource
 from phrvla.errors import PhrvlaError
-from phrvla.store import ARRAYS, DamagedStoreError, TargetStore, being_written
+from phrvla.store import ARRAYS, DamagedStoreError, TargetStore, being_read, being_written
 
 
 def summarize_dataset(src: LeRobotSource) -> dict:
@@ -88,6 +88,7 @@ def summarize_store(store: TargetStore) -> dict:
             "frames_filled": int(filled.sum()),
             "frames_total": store.num_frames,
             "being_written": being_written(store.path),  # a phrvla-precompute holds its writer lock now
+            "being_read": being_read(store.path),  # a phrvla-train holds its readers lock now
         },
         "bytes_on_disk": _dir_bytes(store.path),
         "bytes_raw": raw,
@@ -292,7 +293,8 @@ def format_summary(summary: dict) -> str:
         f"  dtype {s['dtype']}, chunks of {s['layout']['chunk_rows']} frames, shards of {s['layout']['shard_rows']}",
         f"  coverage: {cov['episodes_complete']}/{cov['episodes_total']} episodes, "
         f"{cov['frames_filled']}/{cov['frames_total']} frames"
-        + (" (a phrvla-precompute is writing to it now)" if cov.get("being_written") else ""),
+        + (" (a phrvla-precompute is writing to it now)" if cov.get("being_written") else "")
+        + (" (a phrvla-train is reading it now)" if cov.get("being_read") else ""),
         f"  on disk {s['bytes_on_disk'] / 1e6:.2f} MB, raw {s['bytes_raw'] / 1e6:.2f} MB, compression "
         f"{s['compression_ratio']}x",
         "  cameras:",

@@ -163,6 +163,12 @@ def reading(path: str | Path):
     return shared(readers_lock(path), busy, unguarded=unguarded)
 
 
+def being_read(path: str | Path) -> bool:
+    """True while a phrvla-train holds the readers lock of the store at `path` (an `--overwrite` is refused)."""
+    lock_file = readers_lock(path)
+    return held(lock_file, shared_too=True) and not held(lock_file)  # held, and not exclusively (a replacement)
+
+
 def replacing(path: str | Path):
     """Holds the store's readers lock exclusively while the store at `path` is replaced (inside `writing`)."""
     busy = (

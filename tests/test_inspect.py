@@ -32,7 +32,8 @@ def test_store_summary(siglip_store, capsys):
     rc, s = _json(capsys, siglip_store)
     assert rc == 0 and s["kind"] == "store"
     assert s["coverage"] == {
-        "episodes_complete": 3, "episodes_total": 3, "frames_filled": 24, "frames_total": 24, "being_written": False
+        "episodes_complete": 3, "episodes_total": 3, "frames_filled": 24, "frames_total": 24, "being_written": False,
+        "being_read": False,
     }  # fmt: skip
     patch = s["cameras"][WRIST]["patch"]
     assert patch["shape"] == [24, 16, 32] and patch["chunks"] == [4, 16, 32] and patch["shards"] == [8, 16, 32]

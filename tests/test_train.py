@@ -10,7 +10,7 @@ import sys
 
 import pytest
 import torch
-from conftest import REPO_ID, TINY_POLICY, WRIST, copy_tree, precompute, tree_digest
+from conftest import REPO_ID, TINY_POLICY, WRIST, copy_tree, inspect, precompute, tree_digest
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
 from phrvla.cli import train as train_cli
@@ -197,6 +197,9 @@ def test_training_is_refused_while_its_store_is_being_replaced_and_not_while_ano
     for kind, rc_want in (("exclusive", 2), ("shared", 0)):  # a precompute replacing it; another trainer
         other = hold_lock(readers_lock(store), kind)
         try:
+            assert inspect(store) == 0
+            reading = "(a phrvla-train is reading it now)" in capsys.readouterr().out
+            assert reading == (kind == "shared")  # phrvla-inspect tells whether an --overwrite would be refused
             rc, err = _cli(capsys, *args, "--output-dir", tmp_path / kind, *_policy_set(TINY_POLICY))
         finally:
             other.kill()
