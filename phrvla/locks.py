@@ -167,10 +167,10 @@ def _names(lock_file: Path, fd: int) -> bool:
     return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
 
 
-def held(lock_file: Path, fallback: Path | None = None, shared_too: bool = False) -> bool:
+def held(lock_file: Path, fallback: Path | None = None) -> bool:
     """True while another process holds `lock_file` (or, where there is no `lock_file`, the directory
-    `fallback`) exclusively, or with `shared_too` in either mode; a probe: a lock taken and released at once
-    (shared, or with `shared_too` exclusive). False when there is nothing to probe or it cannot be locked."""
+    `fallback`) exclusively; a probe: a shared lock taken and released at once. False when there is nothing to
+    probe or it cannot be locked."""
     for path in (lock_file, fallback):
         if path is None:
             continue
@@ -179,11 +179,34 @@ def held(lock_file: Path, fallback: Path | None = None, shared_too: bool = False
         except OSError:
             continue
         try:
-            fcntl.flock(fd, (fcntl.LOCK_EX if shared_too else fcntl.LOCK_SH) | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
         except BlockingIOError:
             return True
         except OSError:
             pass
         finally:
             os.close(fd)
+    return False
+
+
+def held_shared(lock_file: Path) -> bool:
+    """True while other processes hold `lock_file` shared (and none exclusively); a probe: a shared lock taken,
+    converted to exclusive without waiting (refused while another shared holder remains) and released."""
+    try:
+        fd = os.open(lock_file, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:  # an exclusive holder (or no locking here)
+        os.close(fd)
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
     return False

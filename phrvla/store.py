@@ -35,7 +35,7 @@ from zarr.storage import LocalStore
 from phrvla.dataset import Episode
 from phrvla.errors import PhrvlaError, first_line
 from phrvla.faults import crash_point
-from phrvla.locks import beside, exclusive, held, shared
+from phrvla.locks import beside, exclusive, held, held_shared, shared
 
 FORMAT = "phrvla-targets"
 FORMAT_VERSION = 2  # 2: Blosc cname recorded in `layout`, lz4 by default (1: zstd only)
@@ -165,8 +165,7 @@ def reading(path: str | Path):
 
 def being_read(path: str | Path) -> bool:
     """True while a phrvla-train holds the readers lock of the store at `path` (an `--overwrite` is refused)."""
-    lock_file = readers_lock(path)
-    return held(lock_file, shared_too=True) and not held(lock_file)  # held, and not exclusively (a replacement)
+    return held_shared(readers_lock(path))  # not while held exclusively: that is a replacement
 
 
 def replacing(path: str | Path):

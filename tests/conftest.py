@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -87,6 +88,13 @@ def hold_lock(lock_file: Path, kind: str = "exclusive") -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-c", code, str(lock_file)], stdout=subprocess.PIPE, text=True)
     proc.child = int(proc.stdout.readline())
     return proc
+
+
+def stop_holder(proc: subprocess.Popen) -> None:
+    """Kills a `hold_lock` process and its forked child."""
+    for pid in (proc.pid, proc.child):
+        os.kill(pid, signal.SIGKILL)
+    proc.wait()
 
 
 def precompute(*args: str) -> int:

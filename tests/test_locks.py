@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import hold_lock, stop_holder
 
 from phrvla import locks
 from phrvla.errors import PhrvlaError
@@ -42,8 +43,6 @@ def test_a_second_holder_is_refused_and_the_file_goes_with_the_release(tmp_path)
 
 
 def test_shared_holders_keep_each_other_and_the_file_and_shut_out_an_exclusive_one(tmp_path):
-    from conftest import hold_lock
-
     lock_file = tmp_path / ".out.lock.readers"
     other = hold_lock(lock_file, "shared")  # another reader, with a forked child
     try:
@@ -54,9 +53,7 @@ def test_shared_holders_keep_each_other_and_the_file_and_shut_out_an_exclusive_o
         with pytest.raises(PhrvlaError, match="^busy$"), locks.exclusive(lock_file, "busy", patience_s=0.2):
             pass  # the conversion that found it was not the last reader let go of nothing of the other's
     finally:
-        other.kill()
-        other.wait()
-        os.kill(other.child, 9)
+        stop_holder(other)
     with locks.shared(lock_file, "busy"):
         with pytest.raises(PhrvlaError, match="^busy$"), locks.exclusive(lock_file, "busy", patience_s=0.2):
             pass  # a reader in this very process shuts out a writer too
@@ -89,8 +86,6 @@ def test_a_file_unlinked_by_its_last_holder_is_not_the_one_locked(tmp_path, monk
 
 @pytest.mark.parametrize("kind", ["exclusive", "shared"])
 def test_another_users_lock_file_is_locked_read_only_and_a_missing_one_is_said(tmp_path, monkeypatch, caplog, kind):
-    from conftest import hold_lock
-
     lock_file = tmp_path / ".out.lock.readers"
     other = hold_lock(lock_file, "exclusive")  # another user's run: its file is not writable for this one
     real_open = os.open
@@ -105,9 +100,7 @@ def test_another_users_lock_file_is_locked_read_only_and_a_missing_one_is_said(t
         with pytest.raises(PhrvlaError, match="^busy$"), getattr(locks, kind)(lock_file, "busy", patience_s=0.2):
             pass
     finally:
-        other.kill()
-        other.wait()
-        os.kill(other.child, 9)
+        stop_holder(other)
     monkeypatch.undo()
     lock_file.write_text("")  # left by the killed run; its last holder lets go just as this run is refused it
     released = []

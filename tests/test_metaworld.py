@@ -5,15 +5,13 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import os
-import signal
 from pathlib import Path
 
 import av
 import numpy as np
 import pytest
 import torch
-from conftest import hold_lock
+from conftest import hold_lock, stop_holder
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from phrvla import tiny
@@ -239,9 +237,7 @@ def test_a_recording_another_run_is_making_is_left_alone(tmp_path, monkeypatch, 
         assert f"another phrvla-make-metaworld is recording {out} now" in line
         assert rec.partial_dir(out).is_dir() and not out.exists()  # was: deleted as an interrupted recording
     finally:
-        for pid in (other.pid, other.child):
-            os.kill(pid, signal.SIGKILL)
-        other.wait()
+        stop_holder(other)
 
 
 def _one_line_error(capsys, prog: str) -> str:

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 import torch
-from conftest import REPO_ID, TINY_POLICY, WRIST, copy_tree, inspect, precompute, tree_digest
+from conftest import REPO_ID, TINY_POLICY, WRIST, copy_tree, hold_lock, inspect, precompute, stop_holder, tree_digest
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
 from phrvla.cli import train as train_cli
@@ -188,8 +188,6 @@ def test_a_running_trainer_keeps_overwrite_from_replacing_its_store_but_not_a_re
 def test_training_is_refused_while_its_store_is_being_replaced_and_not_while_another_run_reads_it(
     tmp_path, siglip_store, vlm_dir, capsys
 ):
-    from conftest import hold_lock
-
     from phrvla.store import readers_lock
 
     store = copy_tree(siglip_store, tmp_path / "s.zarr")
@@ -202,9 +200,7 @@ def test_training_is_refused_while_its_store_is_being_replaced_and_not_while_ano
             assert reading == (kind == "shared")  # phrvla-inspect tells whether an --overwrite would be refused
             rc, err = _cli(capsys, *args, "--output-dir", tmp_path / kind, *_policy_set(TINY_POLICY))
         finally:
-            other.kill()
-            other.wait()
-            os.kill(other.child, 9)
+            stop_holder(other)
         assert rc == rc_want, err
         if kind == "exclusive":
             assert f"a phrvla-precompute is replacing {store} now (--overwrite); let it finish" in err
