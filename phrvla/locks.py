@@ -127,7 +127,8 @@ def _acquire(
             busy_now = True
         except OSError as e:
             os.close(fd)
-            log.warning("cannot lock %s (%s); make sure no other run writes there meanwhile", lock_file, e)
+            what = unguarded or "make sure no other run writes there meanwhile"
+            log.warning("cannot lock %s (%s); %s", lock_file, e, what)
             return None, False
         except BaseException:  # an interrupt between open and return: no descriptor, no lock left behind
             os.close(fd)

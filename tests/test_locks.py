@@ -120,6 +120,23 @@ def test_another_users_lock_file_is_locked_read_only_and_a_missing_one_is_said(t
     assert f"cannot create the lock {lock_file} (Permission denied); X goes on" in caplog.text
 
 
+def test_a_filesystem_without_flock_is_said_in_the_callers_words(tmp_path, monkeypatch, caplog):
+    lock_file = tmp_path / ".out.lock.readers"
+
+    def no_flock(fd, operation):
+        raise OSError(37, "No locks available")  # ENOLCK: some network filesystems
+
+    monkeypatch.setattr(locks.fcntl, "flock", no_flock)
+    with caplog.at_level("WARNING", logger="phrvla.locks"):
+        with locks.shared(lock_file, "busy", unguarded="a replacement could go unnoticed"):
+            pass  # goes on, unguarded
+        with locks.exclusive(lock_file, "busy"):
+            pass
+    lines = caplog.text.splitlines()
+    assert f"cannot lock {lock_file} ([Errno 37] No locks available); a replacement could go unnoticed" in lines[0]
+    assert lines[1].endswith("; make sure no other run writes there meanwhile")  # was the reader's warning too
+
+
 def test_a_lock_file_that_cannot_be_made_falls_back_to_the_directory_it_guards(tmp_path, monkeypatch):
     store, lock_file = tmp_path / "s.zarr", tmp_path / ".s.zarr.lock"
     store.mkdir()
