@@ -15,10 +15,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.dataset as pads
+import pyarrow.parquet as pq
 import torch
 
-from phrvla.errors import PhrvlaError
+from phrvla.errors import PhrvlaError, first_line
 
 CODEBASE_VERSION = "v3.0"
 TOLERANCE_S = 1e-4  # LeRobotDataset's default timestamp tolerance
@@ -98,6 +100,14 @@ def _read_info(root: Path) -> dict:
     return info
 
 
+def _readable_parquet(path: Path) -> bool:
+    try:
+        pq.read_metadata(path)
+    except (pa.ArrowException, OSError):
+        return False
+    return True
+
+
 class LeRobotSource:
     """Read-only view of a LeRobot v3.0 dataset for precomputing targets.
 
@@ -131,6 +141,14 @@ class LeRobotSource:
                 cols["episode_index"], cols["dataset_from_index"], cols["dataset_to_index"], cols["tasks"], strict=True
             )
         ]
+        listed = [e.index for e in episodes]
+        if listed != list(range(len(episodes))):  # lerobot looks an episode up by position (`meta.episodes[i]`)
+            wrong = next(i for i, index in enumerate(listed) if index != i)
+            raise PhrvlaError(
+                f"dataset {self.root} lists episode {listed[wrong]} in row {wrong} of its episode table; lerobot "
+                f"0.4.4 needs episodes 0..{len(listed) - 1} in order (it finds an episode by its position): "
+                "renumber the episodes and re-run"
+            )
         episodes.sort(key=lambda e: e.first)
         expected = 0
         for e in episodes:
@@ -182,7 +200,14 @@ class LeRobotSource:
         files = sorted((self.root / "data").rglob("*.parquet"))
         if not files:
             raise PhrvlaError(f"dataset {self.root} has no data/*.parquet files; it is incomplete")
-        table = pads.dataset([str(f) for f in files], format="parquet").to_table(columns=["index", "timestamp"])
+        try:
+            table = pads.dataset([str(f) for f in files], format="parquet").to_table(columns=["index", "timestamp"])
+        except (pa.ArrowException, OSError) as e:  # a file cut short or not parquet: say which
+            bad = next((f for f in files if not _readable_parquet(f)), None)
+            where = f"{bad.relative_to(self.root)} cannot be read" if bad else "its data files cannot be read"
+            raise PhrvlaError(
+                f"dataset {self.root} is damaged: {where} ({first_line(e)}); restore or re-download it"
+            ) from e
         index = table.column("index").to_numpy()
         order = np.argsort(index, kind="stable")
         if not np.array_equal(index[order], np.arange(self.total_frames)):
@@ -211,8 +236,14 @@ class LeRobotSource:
         }
 
     def select_cameras(self, keys: list[str] | None) -> list[str]:
-        """Checks requested camera keys (None means every visual feature) and returns them."""
-        keys = list(self.cameras) if keys is None else keys
+        """Checks requested camera keys (None means every video camera) and returns them."""
+        if keys is None:
+            keys = [k for k, c in self.cameras.items() if c.stored_as == "video"]
+            if self.cameras and not keys:
+                raise PhrvlaError(
+                    f"dataset {self.root} stores its cameras ({', '.join(self.cameras)}) as images, not video; "
+                    "phrvla reads video cameras only: re-record or convert the dataset with video cameras"
+                )
         if not keys:
             raise PhrvlaError(f"dataset {self.root} has no camera features")
         for key in keys:

@@ -107,8 +107,15 @@ def plan_tasks(episodes: list[Episode], *, shard_rows: int, task_frames: int) ->
 _ENCODERS: dict[tuple, FrameEncoder] = {}  # this worker process's loaded encoder, kept between tasks and runs
 
 
+def _files_stamp(path: str | None) -> tuple:
+    """(name, size, mtime) of a local checkpoint directory's files: changes when its weights are replaced."""
+    if path is None or not Path(path).is_dir():
+        return ()
+    return tuple((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in sorted(Path(path).iterdir()) if f.is_file())
+
+
 def _worker_encoder(cfg: PrecomputeConfig) -> FrameEncoder:
-    key = (cfg.encoder, cfg.encoder_path, cfg.device)
+    key = (cfg.encoder, cfg.encoder_path, cfg.device, _files_stamp(cfg.encoder_path))  # not an older copy's weights
     if key not in _ENCODERS:
         _ENCODERS.clear()  # one encoder per process
         _ENCODERS[key] = load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
@@ -236,7 +243,14 @@ def _worker_infos(client, cfg: PrecomputeConfig) -> dict:
     """Prepares every worker (`_prepare_worker`); returns the encoder info, refusing workers that disagree on it."""
     workers = list(client.scheduler_info()["workers"])
     if not workers:
-        client.wait_for_workers(1, timeout=cfg.connect_timeout * 6)
+        wait = cfg.connect_timeout * 6
+        try:
+            client.wait_for_workers(1, timeout=wait)
+        except TimeoutError as e:  # distributed's WorkerStartTimeoutError
+            raise PhrvlaError(
+                f"no Dask worker joined the scheduler within {wait:g} s (6 x --scheduler-timeout); start workers "
+                "(`dask worker ADDRESS`) or raise --scheduler-timeout"
+            ) from e
         workers = list(client.scheduler_info()["workers"])
     futures = [client.submit(_prepare_worker, cfg, workers=[w], allow_other_workers=False, pure=False) for w in workers]
     try:
@@ -255,6 +269,13 @@ def _worker_infos(client, cfg: PrecomputeConfig) -> dict:
     return infos[0]
 
 
+def _absolute_if_local(path: str | None) -> str | None:
+    """A checkpoint directory that exists here, absolute (workers may run elsewhere); a hub id as it is."""
+    if path is not None and Path(path).expanduser().exists():
+        return str(Path(path).expanduser().resolve())
+    return path
+
+
 def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
     """Runs stage one on Dask; same store, resumption and refusals as the single-process run.
 
@@ -271,6 +292,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
         cfg,
         out=Path(cfg.out).resolve(),  # workers may run in another directory
         root=Path(cfg.root).expanduser().resolve() if cfg.root is not None else None,
+        encoder_path=_absolute_if_local(cfg.encoder_path),
         progress=False,
         num_workers=None,
         scheduler=None,

@@ -158,6 +158,8 @@ def readers_lock(path: str | Path) -> Path:
 def reading(path: str | Path):
     """Holds the store's readers lock for a run that reads its targets: no `--overwrite` replaces the store under
     it. Where the lock file can be neither created nor opened (e.g. a read-only mount), a warning says so."""
+    if not Path(path).exists():  # said before the lock: its file could not be made beside a missing directory
+        raise PhrvlaError(f"target store {path} does not exist")
     busy = f"a phrvla-precompute is replacing {path} now (--overwrite); let it finish, then train on the new store"
     unguarded = "a phrvla-precompute --overwrite that can write there could replace the store during this run"
     return shared(readers_lock(path), busy, unguarded=unguarded)
@@ -305,8 +307,10 @@ class TargetStore:
             raise PhrvlaError(f"{path} is not a phrvla target store (no zarr.json with format '{FORMAT}')")
         try:
             root = zarr.open_group(store=LocalStore(path, read_only=mode == "r"), mode=mode, zarr_format=3)
-        except Exception as e:
-            raise PhrvlaError(f"cannot open target store {path}: {type(e).__name__}: {e}") from e
+        except PermissionError as e:
+            raise PhrvlaError(f"cannot open target store {path}: {e}") from e
+        except Exception as e:  # e.g. a root zarr.json cut short
+            raise damaged(path, "its root zarr.json cannot be read", e) from e
         return cls(root, path, read_only=mode == "r")
 
     def _validate(self) -> None:
@@ -333,14 +337,14 @@ class TargetStore:
             raise damaged(self.path, "its array metadata cannot be read", e) from e
         num_eps = lengths["episode_index"][0]
         if any(lengths[k] != (num_eps,) for k in META_EPISODE_ARRAYS) or lengths["delta_valid"] != (n,):
-            raise PhrvlaError(f"{where} is corrupt: meta arrays have inconsistent lengths {lengths}")
+            raise damaged(self.path, f"its meta arrays have inconsistent lengths {lengths}")
         for (cam, name), shape in shapes.items():
             want = (n, p, d) if name in PATCH_ARRAYS else (n, d)
             if shape != want:
-                raise PhrvlaError(f"{where} is corrupt: {cam}/{name} has shape {shape}, expected {want}")
+                raise damaged(self.path, f"{cam}/{name} has shape {shape}, expected {want}")
         last = self.read("meta", "last_index")
         if num_eps and int(last[-1]) + 1 != n:
-            raise PhrvlaError(f"{where} is corrupt: episodes end at row {int(last[-1])}, N is {n}")
+            raise damaged(self.path, f"its episodes end at row {int(last[-1])}, but it has {n} rows")
 
     # -- properties -------------------------------------------------------------------------------------------------
     @property

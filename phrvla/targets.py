@@ -62,6 +62,7 @@ class TargetReader:
             )
         self.num_tokens_per_camera = store.attrs["num_patches"] if spec.granularity == "patch" else 1
         self.dim = int(store.attrs["dim"])
+        self.stored_itemsize = np.dtype(store.attrs["dtype"]).itemsize  # bytes per stored value (float16: 2)
         # as stored (float16) when read as stored; float32 when computed (differences of strided frames)
         computed = spec.target_type == "dynamics" and spec.stride > 1
         self.dtype = np.dtype(np.float32 if computed else store.attrs["dtype"])
@@ -86,12 +87,12 @@ class TargetReader:
         """(H, N, D) of one sample's target."""
         return self.spec.horizon, self.num_tokens_per_camera * len(self.spec.cameras), self.dim
 
-    def bytes_per_sample(self, itemsize: int = 2) -> int:
+    def bytes_per_sample(self) -> int:
         """Bytes read from the store for one sample: H stored delta rows per camera for stride-1 dynamics, else
-        the window of absolute rows t .. t + H*S (`_camera` reads it whole and subsamples it)."""
+        the window of absolute rows t .. t + H*S (`_camera` reads it whole and subsamples it), in the store's dtype."""
         h, n, d = self.shape
         rows = h if self._reads_deltas else h * self.spec.stride + 1
-        return rows * n * d * itemsize
+        return rows * n * d * self.stored_itemsize
 
     def __call__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Targets of global frame `index`: ((H, N, D) `self.dtype`, (H,) bool mask of steps inside the episode)."""

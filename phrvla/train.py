@@ -23,7 +23,7 @@ import math
 import os
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import torch
@@ -91,6 +91,9 @@ class TrainConfig:
         check_device(self.device)
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise PhrvlaError(f"--device {self.device} was given but no CUDA device is available; use --device cpu")
+        gpus = torch.cuda.device_count() if self.device.startswith("cuda:") else 0
+        if gpus and torch.device(self.device).index >= gpus:
+            raise PhrvlaError(f"--device {self.device}: this machine has {gpus} GPU(s), cuda:0 to cuda:{gpus - 1}")
         if self.mixed_precision not in (None, *MIXED_PRECISION):
             raise PhrvlaError(f"--mixed-precision must be {' or '.join(MIXED_PRECISION)}, got '{self.mixed_precision}'")
 
@@ -115,6 +118,7 @@ class Run:
     heldout: torch.utils.data.DataLoader | None  # held-out episodes, for the head's R²
     target_mean: torch.Tensor  # (N, D) mean training target: the trivial predictor of the R²
     buffers: BufferPool | None = None  # the loader workers' recycled target buffers; `train_step` releases them
+    record: dict = field(default_factory=dict)  # saved with each checkpoint (RUN_SETTINGS): what a resume repeats
 
 
 class StepBatches(torch.utils.data.Sampler):
@@ -336,6 +340,12 @@ def make_accelerator(device: str, mixed_precision: str):
                     f"{what} '{wanted}' asked for, but an earlier training in this process set accelerate to "
                     f"'{fixed[what]}', which accelerate fixes per process; run this training in its own process"
                 )
+    if device.startswith("cuda:"):  # one GPU of several: the current one, which "cuda" means from here on
+        if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+            raise PhrvlaError(
+                f"--device {device} names one GPU, but accelerate launch gives each process its own; pass --device cuda"
+            )
+        torch.cuda.set_device(torch.device(device))
     try:
         return Accelerator(
             cpu=device == "cpu",
@@ -399,9 +409,10 @@ def prepare(cfg: TrainConfig) -> Run:
     checkpoint = last_checkpoint(cfg.output_dir) if cfg.resume else None
     if cfg.resume and checkpoint is None:
         raise PhrvlaError(f"--resume: no checkpoint in {cfg.output_dir}/checkpoints; start without --resume")
+    resumed = None  # the checkpoint's RUN_SETTINGS
     if checkpoint is not None:
         with _reading_checkpoint(checkpoint):
-            _check_resumable(cfg, accelerator, checkpoint / "training_state")
+            resumed = _check_resumable(cfg, accelerator, checkpoint / "training_state", store)
     cameras = cfg.cameras
     if cameras is None and checkpoint is not None:  # the run's own cameras (the default was another before session 7)
         with _reading_checkpoint(checkpoint):
@@ -439,14 +450,12 @@ def prepare(cfg: TrainConfig) -> Run:
                 raise PhrvlaError(f"weights of {cfg.policy_path} do not fit SmolVLA ({(unexpected or missing)[0]})")
     _check_resumed_settings(cfg, policy.config, cameras) if checkpoint is not None else None
     _warn_if_untrained(store, policy.config.vlm_model_name)
+    # where lerobot's preprocessor puts batches: this run's device (a resumed config holds the one it started on),
+    # as its type, as lerobot_train passes it ("cuda": the GPU accelerate made current for this process)
+    policy.config.device = accelerator.device.type
     policy.to(accelerator.device)
-    num_held = cfg.holdout_episodes if len(episodes) > cfg.holdout_episodes else 0
-    if cfg.holdout_episodes and not num_held:
-        log.warning(
-            "no held-out R² of the head: %d complete episodes, --holdout-episodes %d leaves none to train on",
-            len(episodes), cfg.holdout_episodes,
-        )  # fmt: skip
-    train_eps, held_eps = episodes[: len(episodes) - num_held], episodes[len(episodes) - num_held :]
+    train_eps, held_eps = _split_episodes(cfg, store, episodes, resumed)
+    num_held = len(held_eps)
     delta_timestamps = resolve_delta_timestamps(policy.config, src.meta)
     dataset = LeRobotDataset(src.repo_id, root=src.root, episodes=train_eps, delta_timestamps=delta_timestamps)
     global_batch = cfg.batch_size * accelerator.num_processes
@@ -511,9 +520,12 @@ def prepare(cfg: TrainConfig) -> Run:
     if heldout is not None and with_head:
         target_mean = _mean_target(dataset, reader)
     model, optimizer = accelerator.prepare(policy, optimizer)
+    record = {**_run_settings(cfg, accelerator), "train_episodes": train_eps, "heldout_episodes": held_eps}
+    record["store"] = _store_identity(store)
     return Run(
-        cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean, buffers
-    )
+        cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean, buffers,
+        record,
+    )  # fmt: skip
 
 
 def _complete_episodes(store: TargetStore, accelerator) -> list[int]:
@@ -579,8 +591,18 @@ def _run_settings(cfg: TrainConfig, accelerator) -> dict:
     }  # fmt: skip
 
 
-def _check_resumable(cfg: TrainConfig, accelerator, state: Path) -> None:
-    """Before anything is built: the checkpoint has steps left, and this command repeats its run's settings."""
+def _store_identity(store: TargetStore) -> dict:
+    """What decides the values of a store's targets: its dataset and its encoder."""
+    e = store.attrs["encoder"]
+    return {
+        "fingerprint": store.attrs["dataset"]["fingerprint"],
+        **{k: e[k] for k in ("name", "weights_sha256", "image_size", "num_patches", "dim")},
+    }
+
+
+def _check_resumable(cfg: TrainConfig, accelerator, state: Path, store: TargetStore) -> dict | None:
+    """Before anything is built: the checkpoint has steps left, and this command repeats its run's settings and
+    reads the targets it trained on. Returns the checkpoint's RUN_SETTINGS (None where it predates them)."""
     from lerobot.utils.train_utils import load_training_step
 
     step = load_training_step(state)
@@ -589,13 +611,50 @@ def _check_resumable(cfg: TrainConfig, accelerator, state: Path) -> None:
     saved = state / RUN_SETTINGS
     if not saved.is_file():
         log.warning("the checkpoint predates %s: its batch, seed and held-out episodes are not checked", saved.name)
-        return
-    theirs, ours = json.loads(saved.read_text()), _run_settings(cfg, accelerator)
+        return None
+    record, ours = json.loads(saved.read_text()), _run_settings(cfg, accelerator)
+    theirs = {k: record.get(k) for k in ours}
     if theirs != ours:
         raise PhrvlaError(
             f"--resume: the checkpoint was trained with {theirs}, this command asks for {ours}; a resumed run "
             "must repeat them to see the same samples and batches (or start a new --output-dir)"
         )
+    if "store" not in record:  # written before session 11
+        log.warning("the checkpoint does not record its store and episodes: they are not checked")
+        return None
+    here = _store_identity(store)
+    for key, value in record["store"].items():
+        if here.get(key) != value:
+            what = "dataset fingerprint" if key == "fingerprint" else f"encoder {key}"
+            raise PhrvlaError(
+                f"--resume: the checkpoint was trained on targets of another store ({what} {value}, {store.path} "
+                f"has {here.get(key)}); resume with the --targets it trained on, or start a new --output-dir"
+            )
+    return record
+
+
+def _split_episodes(
+    cfg: TrainConfig, store: TargetStore, episodes: list[int], saved: dict | None
+) -> tuple[list[int], list[int]]:
+    """(training, held-out) episodes: the last `--holdout-episodes` complete ones are held out; a resumed run
+    keeps its own, however many episodes a phrvla-precompute resume has completed since."""
+    if saved is not None:
+        train_eps, held_eps = saved["train_episodes"], saved["heldout_episodes"]
+        missing = sorted(set(train_eps + held_eps) - set(episodes))
+        if missing:
+            raise PhrvlaError(
+                f"--resume: the checkpoint trained on episodes {', '.join(map(str, missing[:5]))}"
+                f"{' ...' if len(missing) > 5 else ''}, which are not complete in {store.path} now; resume with the "
+                "store it trained on, or start a new --output-dir"
+            )
+        return train_eps, held_eps
+    num_held = cfg.holdout_episodes if len(episodes) > cfg.holdout_episodes else 0
+    if cfg.holdout_episodes and not num_held:
+        log.warning(
+            "no held-out R² of the head: %d complete episodes, --holdout-episodes %d leaves none to train on",
+            len(episodes), cfg.holdout_episodes,
+        )  # fmt: skip
+    return episodes[: len(episodes) - num_held], episodes[len(episodes) - num_held :]
 
 
 def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, cameras: tuple[str, ...]) -> None:
@@ -609,6 +668,22 @@ def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, cameras: tup
             f"--resume: the checkpoint was trained with cameras/granularity/target/lambda/horizon/stride {theirs}, "
             f"this command asks for {ours}; use the same settings or a new --output-dir"
         )
+    # the policy comes from the checkpoint: a --policy-set or --policy-cameras it does not have would go unused
+    for name, value in cfg.policy_overrides:
+        if json.loads(json.dumps(getattr(config, name), default=str)) != json.loads(json.dumps(value, default=str)):
+            raise PhrvlaError(
+                f"--resume: the checkpoint's policy has {name}={getattr(config, name)!r}, this command sets "
+                f"--policy-set {name}={value!r}; a resumed run keeps its policy: drop it or start a new --output-dir"
+            )
+    if cfg.policy_cameras is not None:
+        from lerobot.configs.types import FeatureType
+
+        seen = sorted(k for k, f in config.input_features.items() if f.type is FeatureType.VISUAL)
+        if sorted(cfg.policy_cameras) != seen:
+            raise PhrvlaError(
+                f"--resume: the checkpoint's policy sees {', '.join(seen)}, this command asks for --policy-cameras "
+                f"{','.join(cfg.policy_cameras)}; a resumed run keeps its policy: drop it or start a new --output-dir"
+            )
 
 
 def _warn_if_untrained(store: TargetStore, vlm: str) -> None:
@@ -762,7 +837,7 @@ def save(run: Run, step: int) -> Path:
     run.postprocessor.save_pretrained(pretrained)
     save_training_state(ckpt, step, run.optimizer, run.scheduler)
     run.policy.save_pretrained(ckpt / "training_state" / PHR_STATE_DIR)
-    (ckpt / "training_state" / RUN_SETTINGS).write_text(json.dumps(_run_settings(run.cfg, run.accelerator)) + "\n")
+    (ckpt / "training_state" / RUN_SETTINGS).write_text(json.dumps(run.record) + "\n")
     _link_last(ckpt)
     return ckpt
 

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 import torch
 import zarr
-from conftest import REPO_ID, WRIST, copy_tree, hold_lock, inspect, precompute, tree_digest
+from conftest import FRONT, REPO_ID, WRIST, copy_tree, hold_lock, inspect, precompute, tree_digest
 
 from phrvla import tiny
-from phrvla.store import writer_lock
+from phrvla.store import TargetStore, writer_lock
 
 
 def _error_line(capsys) -> str:
@@ -215,6 +215,12 @@ def test_camera_stored_as_images_is_refused(tmp_path, dataset_root, siglip_dir, 
     assert precompute(*_base(images, siglip_dir, tmp_path / "s.zarr"), "--cameras", WRIST) == 2
     line = _error_line(capsys)
     assert f"camera '{WRIST}' is stored as images, not video" in line and "observation.images.front" in line
+    assert precompute(*_base(images, siglip_dir, tmp_path / "s.zarr")) == 0  # no --cameras: every video camera
+    assert TargetStore.open(tmp_path / "s.zarr").cameras == [FRONT]  # was: refused, as if --cameras named the wrist
+    info["features"][FRONT]["dtype"] = "image"
+    (images / "meta" / "info.json").write_text(json.dumps(info))
+    assert precompute(*_base(images, siglip_dir, tmp_path / "t.zarr")) == 2
+    assert f"stores its cameras ({WRIST}, {FRONT}) as images, not video" in _error_line(capsys)
 
 
 def test_store_of_a_newer_format_version_is_refused_by_the_clis(
@@ -356,19 +362,40 @@ def test_overwrite_keeps_the_old_store_until_the_new_one_exists(
     assert zarr.open_group(again, mode="r").attrs["cameras"] == [WRIST]  # the new store is in place
 
 
-def test_overwrite_replaces_a_store_that_cannot_be_opened(tmp_path, dataset_root, siglip_store, siglip_dir, capsys):
+def _cut_root_metadata(store: Path) -> None:
+    text = (store / "zarr.json").read_text()
+    (store / "zarr.json").write_text(text[: len(text) // 2])
+
+
+def _reshape_mean(store: Path) -> None:
+    meta = json.loads((store / WRIST / "mean" / "zarr.json").read_text())
+    meta["shape"][0] -= 1
+    (store / WRIST / "mean" / "zarr.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda store: shutil.rmtree(store / WRIST / "delta_mean"), "is incomplete: missing 'delta_mean'; recreate it"),
+        (_cut_root_metadata, "is damaged: its root zarr.json cannot be read (JSONDecodeError"),
+        (_reshape_mean, f"is damaged: {WRIST}/mean has shape (23, 32), expected (24, 32); delete it"),
+    ],
+    ids=["array-lost", "root-metadata-cut", "array-shape-changed"],
+)
+def test_overwrite_replaces_a_store_that_cannot_be_opened(
+    tmp_path, dataset_root, siglip_store, siglip_dir, capsys, damage, message
+):
     from phrvla.dataset import LeRobotSource
     from phrvla.inspect import check_store
-    from phrvla.store import TargetStore
 
     store = copy_tree(siglip_store, tmp_path / "s.zarr")
-    shutil.rmtree(store / WRIST / "delta_mean")  # an array lost
+    damage(store)
     args = _base(dataset_root, siglip_dir, store)
     assert precompute(*args) == 2
-    assert f"target store {store} is incomplete: missing 'delta_mean'; recreate it with --overwrite" in _error_line(
-        capsys
-    )
-    assert precompute(*args, "--overwrite") == 0  # what the message says (before: the same error again)
+    assert f"target store {store} {message}" in _error_line(capsys)
+    assert inspect(store, "--check") == 1  # a problem listed (was: exit 2 for the last two)
+    assert message in capsys.readouterr().out
+    assert precompute(*args, "--overwrite") == 0  # what the message says (was: the same error again, but the first)
     assert check_store(TargetStore.open(store), LeRobotSource(REPO_ID, dataset_root)) == []
 
 
@@ -449,3 +476,30 @@ def test_malformed_dataset_info_json(tmp_path, dataset_root, siglip_dir, capsys)
     assert inspect(bad) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and "phrvla-inspect: error: cannot read" in err
+
+
+def test_episode_indices_that_are_not_their_positions_are_refused(tmp_path, dataset_root, siglip_dir, capsys):
+    import pyarrow.parquet as pq
+
+    bad = copy_tree(dataset_root, tmp_path / "gap")
+    (table_file,) = (bad / "meta" / "episodes").rglob("*.parquet")
+    table = pq.read_table(table_file)
+    indices = table.column("episode_index").to_pylist()
+    indices[-1] = len(indices) + 2  # e.g. episodes deleted by hand: lerobot would look it up by position
+    column = table.schema.get_field_index("episode_index")
+    pq.write_table(table.set_column(column, "episode_index", [indices]), table_file)
+    assert precompute(*_base(bad, siglip_dir, tmp_path / "s.zarr")) == 2  # was: a store, then a traceback in training
+    line = _error_line(capsys)
+    assert f"lists episode {len(indices) + 2} in row {len(indices) - 1} of its episode table" in line
+    assert f"needs episodes 0..{len(indices) - 1} in order" in line
+    assert not (tmp_path / "s.zarr").exists()
+
+
+def test_a_data_file_cut_short_is_named_in_one_line(tmp_path, dataset_root, siglip_dir, capsys):
+    bad = copy_tree(dataset_root, tmp_path / "cut")
+    (data,) = (bad / "data").rglob("*.parquet")
+    os.truncate(data, 100)
+    assert precompute(*_base(bad, siglip_dir, tmp_path / "s.zarr")) == 2  # was: pyarrow's traceback
+    assert f"dataset {bad} is damaged: {data.relative_to(bad)} cannot be read (" in _error_line(capsys)
+    assert inspect(bad) == 2
+    assert f"phrvla-inspect: error: dataset {bad} is damaged" in capsys.readouterr().err

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from conftest import assert_same_store, precompute
 
@@ -172,3 +173,43 @@ def test_bad_cluster_options(tmp_path, split_dataset_root, siglip_dir, extra, me
     assert precompute(*_args(split_dataset_root, siglip_dir, tmp_path / "s.zarr"), *extra) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
+
+
+@pytest.mark.slow
+def test_workers_elsewhere_find_a_relative_checkpoint_and_reload_replaced_weights(
+    tmp_path, split_dataset_root, reference, loopback_cluster, monkeypatch, capsys
+):
+    from phrvla import tiny
+    from phrvla.encoders.base import weights_sha256
+
+    model = tiny.build_siglip(tmp_path / "models" / "siglip")  # the fixture's encoder (seed 0), at a path of its own
+    monkeypatch.chdir(tmp_path)  # the workers run in the directory the test session started in
+    run = [*_args(split_dataset_root, "models/siglip", tmp_path / "a.zarr"), *LAYOUT, "--scheduler", loopback_cluster]
+    assert precompute(*run) == 0  # was: "encoder path models/siglip does not exist" on the workers
+    first = TargetStore.open(tmp_path / "a.zarr").attrs["encoder"]["weights_sha256"]
+    assert first == TargetStore.open(reference).attrs["encoder"]["weights_sha256"]
+    _check(split_dataset_root, tmp_path / "a.zarr")
+    tiny.build_siglip(tmp_path / "seed1", seed=1)
+    for f in (tmp_path / "seed1").iterdir():  # the same checkpoint directory, retrained meanwhile
+        os.replace(f, model / f.name)
+    run[run.index("--out") + 1] = tmp_path / "b.zarr"
+    assert precompute(*run) == 0
+    capsys.readouterr()
+    recorded = TargetStore.open(tmp_path / "b.zarr").attrs["encoder"]["weights_sha256"]
+    assert recorded == weights_sha256(model) != first  # was: the workers' cached encoder of the old weights
+    a, b = (
+        TargetStore.open(tmp_path / name).read("observation.images.wrist", "patch") for name in ("a.zarr", "b.zarr")
+    )
+    assert not np.array_equal(a, b)  # the new weights' latents, not the cached encoder's
+
+
+def test_a_scheduler_without_workers_is_one_line(tmp_path, split_dataset_root, siglip_dir, capsys):
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster:
+        args = [*_args(split_dataset_root, siglip_dir, tmp_path / "s.zarr"), "--scheduler", cluster.scheduler_address]
+        assert precompute(*args, "--scheduler-timeout", "0.5") == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err  # was: distributed's WorkerStartTimeoutError
+    assert "error: no Dask worker joined the scheduler within 3 s (6 x --scheduler-timeout); start workers" in err
+    assert not (tmp_path / "s.zarr").exists()

@@ -55,7 +55,7 @@ def test_absolute_mean_multicam_concatenates_cameras(siglip_store):
     assert not mask.any()
 
 
-def test_bytes_per_sample(siglip_store):
+def test_bytes_per_sample(siglip_store, tmp_path, dataset_root, siglip_dir):
     dyn = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=5))
     assert dyn.bytes_per_sample() == 5 * 16 * 32 * 2  # five stored delta rows of float16
     both = TargetReader(siglip_store, TargetSpec(cameras=(WRIST, FRONT), target_type="absolute", horizon=5))
@@ -67,6 +67,11 @@ def test_bytes_per_sample(siglip_store):
     strided.arrays[WRIST].read = lambda a, b, **kw: read.append(b - a) or real(a, b, **kw)
     strided(7)  # episode 1 (rows 7-18) holds the whole window
     assert read == [10]  # what the reader really reads
+    wide = tmp_path / "f32.zarr"
+    args = ["--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir]
+    assert precompute(*args, "--out", wide, "--dtype", "float32", "--episodes", "0") == 0
+    dyn32 = TargetReader(wide, TargetSpec(cameras=(WRIST,), horizon=5))
+    assert dyn32.bytes_per_sample() == 5 * 16 * 32 * 4  # was: counted as float16, half the bytes read
 
 
 def test_dataset_join_adds_the_targets_of_each_sample(siglip_store, dataset_root):

@@ -10,7 +10,18 @@ import sys
 
 import pytest
 import torch
-from conftest import REPO_ID, TINY_POLICY, WRIST, copy_tree, hold_lock, inspect, precompute, stop_holder, tree_digest
+from conftest import (
+    FRONT,
+    REPO_ID,
+    TINY_POLICY,
+    WRIST,
+    copy_tree,
+    hold_lock,
+    inspect,
+    precompute,
+    stop_holder,
+    tree_digest,
+)
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
 from phrvla.cli import train as train_cli
@@ -80,6 +91,54 @@ def test_resume_reproduces_the_uninterrupted_losses(tmp_path, siglip_store, vlm_
         assert (a["loss"], a["loss_vla"], a["loss_align"]) == pytest.approx(
             (b["loss"], b["loss_vla"], b["loss_align"]), rel=1e-6
         )
+
+
+def test_a_resume_keeps_its_episodes_while_a_precompute_resume_completes_more(
+    tmp_path, siglip_store, vlm_dir, monkeypatch
+):
+    import zarr
+
+    import phrvla.train as tr
+
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    flags = zarr.open_array(store / "meta" / "complete", mode="r+")
+    flags[1] = False  # episodes 0 and 2 complete when both runs start: train on 0, hold out 2
+    full = train(_cfg(store, tmp_path / "full", vlm_dir, eval_every=2))
+    real, calls = tr.train_step, []
+
+    def interrupted(run, batch, step):
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return real(run, batch, step)
+
+    monkeypatch.setattr(tr, "train_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(store, tmp_path / "cut", vlm_dir, save_every=2, eval_every=2))
+    monkeypatch.undo()
+    flags[1] = True  # a phrvla-precompute resume completes episode 1 meanwhile
+    record = json.loads((tmp_path / "cut" / "checkpoints" / "last" / "training_state" / "phrvla_run.json").read_text())
+    assert (record["train_episodes"], record["heldout_episodes"]) == ([0], [2])
+    resumed = train(_cfg(store, tmp_path / "cut", vlm_dir, resume=True, eval_every=2))
+    for a, b in zip(full[2:], resumed, strict=True):  # was: trained on episodes 0 and 1, and scored on 2
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-6) and a.get("heldout_r2") == b.get("heldout_r2")
+    assert "heldout_r2" in resumed[-1]
+
+
+def test_a_resume_on_other_targets_is_refused(tmp_path, siglip_store, vlm_dir):
+    import zarr
+
+    train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1))
+    other = copy_tree(siglip_store, tmp_path / "other.zarr")  # another encoder of the same shape
+    root = json.loads((other / "zarr.json").read_text())
+    root["attributes"]["encoder"]["weights_sha256"] = "sha256:0123"
+    (other / "zarr.json").write_text(json.dumps(root))
+    with pytest.raises(PhrvlaError, match=r"trained on targets of another store \(encoder weights_sha256 sha256:"):
+        train(_cfg(other, tmp_path / "run", vlm_dir, steps=2, resume=True))  # was: went on, on other targets
+    fewer = copy_tree(siglip_store, tmp_path / "fewer.zarr")
+    zarr.open_array(fewer / "meta" / "complete", mode="r+")[0] = False
+    with pytest.raises(PhrvlaError, match="the checkpoint trained on episodes 0, which are not complete in"):
+        train(_cfg(fewer, tmp_path / "run", vlm_dir, steps=2, resume=True))
 
 
 def _crash_linking_last(real):
@@ -327,6 +386,10 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "cannot load a SmolVLM config (model type none: the directory has no config.json)" in err
     rc, err = _cli(capsys, "--targets", siglip_store, "--policy-path", opt, "--output-dir", tmp_path / "o")
     assert rc == 2 and "--policy-path takes a SmolVLA checkpoint, e.g. OUTPUT_DIR/checkpoints/last" in err
+    rc, err = _cli(capsys, "--targets", tmp_path / "none" / "s.zarr", *base[2:])
+    assert rc == 2 and err.splitlines() == [
+        f"phrvla-train: error: target store {tmp_path / 'none' / 's.zarr'} does not exist"
+    ]
     rc, err = _cli(capsys, *base, "--batch-size", 1000)
     assert rc == 2 and "fewer than the global batch of 1000 (--batch-size 1000 x 1 processes)" in err
     for bad in ("gpu", "cuda:", "cpu:0"):
@@ -477,6 +540,12 @@ def test_resume_with_other_target_settings_is_refused(tmp_path, siglip_store, vl
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, seed=3))
     with pytest.raises(PhrvlaError, match="the checkpoint is at step 1, --steps 1 leaves nothing to run"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, resume=True))
+    # the policy is the checkpoint's: options that would build another one are refused, not silently unused
+    other_lr = (*TINY_POLICY, ("optimizer_lr", 1e-3))
+    with pytest.raises(PhrvlaError, match="policy has optimizer_lr=0.0001, this command sets --policy-set opti"):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, policy_overrides=other_lr))
+    with pytest.raises(PhrvlaError, match=f"policy sees {FRONT}, {WRIST}, this command asks for --policy-cameras"):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, policy_cameras=(FRONT,)))
 
 
 def test_resume_from_a_checkpoint_of_another_head_is_refused_not_randomly_filled(tmp_path, siglip_store, vlm_dir):
@@ -691,6 +760,14 @@ def test_another_device_in_the_same_process_is_refused_in_one_line(monkeypatch):
         match = f"device '{then}' asked for, but an earlier training in this process set accelerate to '{first}'"
         with pytest.raises(PhrvlaError, match=match):
             make_accelerator(then, "no")
+
+
+def test_a_gpu_index_the_machine_lacks_is_refused_in_one_line(tmp_path, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    with pytest.raises(PhrvlaError, match=r"^--device cuda:2: this machine has 2 GPU\(s\), cuda:0 to cuda:1$"):
+        _cfg(tmp_path / "s.zarr", tmp_path / "o", tmp_path, device="cuda:2")  # was: a CUDA traceback at the first step
+    assert _cfg(tmp_path / "s.zarr", tmp_path / "o", tmp_path, device="cuda:1").device == "cuda:1"
 
 
 def test_a_precision_the_device_lacks_is_refused_in_one_line(monkeypatch):
