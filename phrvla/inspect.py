@@ -90,7 +90,8 @@ def summarize_store(store: TargetStore) -> dict:
             "being_written": being_written(store.path),  # a phrvla-precompute holds its writer lock now
             "being_read": being_read(store.path),  # a phrvla-train holds its readers lock now
         },
-        "bytes_on_disk": _dir_bytes(store.path),
+        "bytes_on_disk": _dir_bytes(store.path),  # the whole store, meta/ and metadata included
+        "bytes_targets_on_disk": disk,  # the cameras' arrays: what `compression_ratio` divides by
         "bytes_raw": raw,
         "compression_ratio": round(raw / disk, 3) if disk else None,
     }
@@ -295,8 +296,8 @@ def format_summary(summary: dict) -> str:
         f"{cov['frames_filled']}/{cov['frames_total']} frames"
         + (" (a phrvla-precompute is writing to it now)" if cov.get("being_written") else "")
         + (" (a phrvla-train is reading it now)" if cov.get("being_read") else ""),
-        f"  on disk {s['bytes_on_disk'] / 1e6:.2f} MB, raw {s['bytes_raw'] / 1e6:.2f} MB, compression "
-        f"{s['compression_ratio']}x",
+        f"  on disk {s['bytes_on_disk'] / 1e6:.2f} MB in all; targets {s['bytes_targets_on_disk'] / 1e6:.2f} MB, "
+        f"raw {s['bytes_raw'] / 1e6:.2f} MB, compression {s['compression_ratio']}x",
         "  cameras:",
     ]
     for cam, arrays in s["cameras"].items():

@@ -209,8 +209,8 @@ def overview_figure(summary: dict, complete: np.ndarray) -> Figure:
     bottom.set_xlabel("MB")
     bottom.legend(loc="lower right")
     bottom.set_title(
-        f"sizes: {summary['bytes_on_disk'] / 1e6:.2f} MB on disk, {summary['bytes_raw'] / 1e6:.2f} MB raw, "
-        f"compression {summary['compression_ratio']}x ({summary['dtype']})"
+        f"sizes: targets {summary['bytes_targets_on_disk'] / 1e6:.2f} MB on disk, "
+        f"{summary['bytes_raw'] / 1e6:.2f} MB raw, compression {summary['compression_ratio']}x ({summary['dtype']})"
     )
     return fig
 

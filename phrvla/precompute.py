@@ -353,7 +353,13 @@ class _Pipeline:
         parts.append(latents)
         if sum(len(p) for p in parts) < ep.length:
             return
-        rows = _segment_rows(torch.cat(self.segments.pop((ep.index, cam))), self.store.layout.dtype)
+        latents = torch.cat(self.segments.pop((ep.index, cam)))  # (T, P, D) float32
+        rows = _segment_rows(latents, self.store.layout.dtype)
+        if rows is None and not bool(torch.isfinite(latents).all()):
+            raise PhrvlaError(
+                f"episode {ep.index}, camera {cam}: the encoder's latents are not finite (NaN or inf) even in "
+                "float32; check the encoder checkpoint and its frames"
+            )
         if rows is None:
             raise PhrvlaError(
                 f"episode {ep.index}, camera {cam}: latents are not finite in {self.store.layout.dtype}; "

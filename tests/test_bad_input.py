@@ -503,3 +503,18 @@ def test_a_data_file_cut_short_is_named_in_one_line(tmp_path, dataset_root, sigl
     assert f"dataset {bad} is damaged: {data.relative_to(bad)} cannot be read (" in _error_line(capsys)
     assert inspect(bad) == 2
     assert f"phrvla-inspect: error: dataset {bad} is damaged" in capsys.readouterr().err
+
+
+def test_an_encoder_giving_nan_is_told_apart_from_a_dtype_overflow(
+    tmp_path, dataset_root, siglip_dir, monkeypatch, capsys
+):
+    from phrvla.encoders.siglip import SiglipEncoder
+
+    real = SiglipEncoder.forward
+    monkeypatch.setattr(SiglipEncoder, "forward", lambda self, pixels: real(self, pixels) * float("nan"))
+    out = tmp_path / "s.zarr"
+    assert precompute(*_base(dataset_root, siglip_dir, out), "--dtype", "float32") == 2
+    line = _error_line(capsys)
+    assert "the encoder's latents are not finite (NaN or inf) even in float32; check the encoder" in line
+    assert "re-run with --dtype float32" not in line  # was the advice, though the store already was float32
+    assert not TargetStore.open(out).complete().any()

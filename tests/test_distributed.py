@@ -206,7 +206,7 @@ def test_workers_elsewhere_find_a_relative_checkpoint_and_reload_replaced_weight
 def test_a_scheduler_without_workers_is_one_line(tmp_path, split_dataset_root, siglip_dir, capsys):
     from distributed import LocalCluster
 
-    with LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=0, processes=False, dashboard_address=":0") as cluster:
         args = [*_args(split_dataset_root, siglip_dir, tmp_path / "s.zarr"), "--scheduler", cluster.scheduler_address]
         assert precompute(*args, "--scheduler-timeout", "0.5") == 2
     err = capsys.readouterr().err

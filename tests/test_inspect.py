@@ -41,6 +41,10 @@ def test_store_summary(siglip_store, capsys):
     on_disk = sum(f.stat().st_size for f in (siglip_store / WRIST / "patch").rglob("*") if f.is_file())
     assert patch["bytes_on_disk"] == on_disk
     assert patch["compression_ratio"] == round(patch["bytes_raw"] / on_disk, 3)
+    arrays = [v for c in s["cameras"].values() for v in c.values()]
+    targets = sum(v["bytes_on_disk"] for v in arrays)
+    assert s["bytes_targets_on_disk"] == targets < s["bytes_on_disk"]  # the whole store holds meta/ too
+    assert s["compression_ratio"] == round(sum(v["bytes_raw"] for v in arrays) / targets, 3)
     assert s["encoder"]["random_init"] is True and s["dtype"] == "float16"
     assert inspect(siglip_store) == 0
     assert "WARNING: randomly initialised encoder" in capsys.readouterr().out
