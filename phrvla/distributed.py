@@ -260,12 +260,12 @@ def _worker_infos(client, cfg: PrecomputeConfig) -> dict:
     except Exception as e:
         raise PhrvlaError(f"preparing the Dask workers failed ({type(e).__name__}: {first_line(e)})") from e
     for w, info in zip(workers[1:], infos[1:], strict=True):
-        if info["weights_sha256"] != infos[0]["weights_sha256"]:
-            raise PhrvlaError(
-                f"Dask workers {workers[0]} and {w} load different weights for {cfg.encoder_path or cfg.encoder} "
-                f"({infos[0]['weights_sha256'][:19]} vs {info['weights_sha256'][:19]}); give every worker the same "
-                "checkpoint"
-            )
+        for key, what in (("weights_sha256", "weights"), ("config_sha256", "model or preprocessing configs")):
+            if info[key] != infos[0][key]:
+                raise PhrvlaError(
+                    f"Dask workers {workers[0]} and {w} load different {what} for {cfg.encoder_path or cfg.encoder} "
+                    f"({infos[0][key][:19]} vs {info[key][:19]}); give every worker the same checkpoint"
+                )
     return infos[0]
 
 

@@ -374,7 +374,7 @@ def _store_mismatch(store, src, args) -> str | None:
     weight files, a hub one by its id: no encoder is loaded); None when it does not."""
     from phrvla.cli.precompute import config_from_args
     from phrvla.encoders import ENCODERS
-    from phrvla.encoders.base import weights_sha256
+    from phrvla.encoders.base import config_sha256, weights_sha256
     from phrvla.precompute import _identity_mismatch
 
     cfg = config_from_args(args)  # as phrvla-precompute would run
@@ -386,6 +386,8 @@ def _store_mismatch(store, src, args) -> str | None:
     path = args.encoder_path or ENCODERS[args.encoder].default_checkpoint
     if Path(path).is_dir() and weights_sha256(Path(path)) != enc["weights_sha256"]:
         return f"other encoder weights (from {enc['checkpoint']}) than those in {path}"
+    if Path(path).is_dir() and enc.get("config_sha256", config_sha256(Path(path))) != config_sha256(Path(path)):
+        return f"other encoder configs (from {enc['checkpoint']}) than those in {path}"
     if not Path(path).is_dir() and path != enc["checkpoint"]:
         return f"encoder weights from {enc['checkpoint']}, the config asks for {path}"
     return None

@@ -149,7 +149,9 @@ def _identity_mismatch(store: TargetStore, dataset: dict, cameras: list[str], cf
 
 def _encoder_mismatch(store: TargetStore, info: dict) -> str | None:
     e = store.attrs["encoder"]
-    for key in ("name", "weights_sha256", "image_size", "num_patches", "dim"):
+    for key in ("name", "weights_sha256", "config_sha256", "image_size", "num_patches", "dim"):
+        if key not in e:  # config_sha256: stores made before session 11 lack it
+            continue
         if e[key] != info[key]:
             return (
                 f"encoder {e['name']} from {e['checkpoint']} ({key} {e[key]}), "

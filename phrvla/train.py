@@ -596,7 +596,7 @@ def _store_identity(store: TargetStore) -> dict:
     e = store.attrs["encoder"]
     return {
         "fingerprint": store.attrs["dataset"]["fingerprint"],
-        **{k: e[k] for k in ("name", "weights_sha256", "image_size", "num_patches", "dim")},
+        **{k: e.get(k) for k in ("name", "weights_sha256", "config_sha256", "image_size", "num_patches", "dim")},
     }
 
 

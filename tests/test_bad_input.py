@@ -136,9 +136,14 @@ def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
     store = copy_tree(siglip_store, tmp_path / "s.zarr")
     before = tree_digest(store)
     other_siglip = tiny.build_siglip(tmp_path / "other_siglip", seed=7)
+    other_norm = copy_tree(siglip_dir, tmp_path / "other_norm")  # the same weights, frames normalised otherwise
+    processor = json.loads((other_norm / "preprocessor_config.json").read_text())
+    processor["image_mean"] = [0.0, 0.0, 0.0]
+    (other_norm / "preprocessor_config.json").write_text(json.dumps(processor))
     cases = [
         (_base(dataset_root, vjepa2_dir, store, encoder="vjepa2"), "encoder siglip"),
         (_base(dataset_root, other_siglip, store), "weights_sha256"),
+        (_base(dataset_root, other_norm, store), "config_sha256"),  # was: resumed, mixing two encoders' latents
         (_base(dataset_root, siglip_dir, store) + ["--cameras", WRIST], "cameras"),
         (["--dataset", "phrvla/split", "--root", split_dataset_root, "--encoder", "siglip",
           "--encoder-path", siglip_dir, "--out", store], "dataset"),
@@ -150,6 +155,12 @@ def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
         assert tree_digest(store) == before
     assert precompute(*_base(dataset_root, siglip_dir, store), "--cameras", WRIST, "--overwrite") == 0
     assert zarr.open_group(store, mode="r").attrs["cameras"] == [WRIST]
+    older = copy_tree(siglip_store, tmp_path / "older.zarr")  # made before stores recorded config_sha256
+    root = json.loads((older / "zarr.json").read_text())
+    del root["attributes"]["encoder"]["config_sha256"]
+    (older / "zarr.json").write_text(json.dumps(root))
+    zarr.open_array(older / "meta" / "complete", mode="r+")[2] = False
+    assert precompute(*_base(dataset_root, other_norm, older)) == 0  # resumed: nothing recorded to compare
 
 
 @pytest.mark.parametrize(

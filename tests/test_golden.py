@@ -19,7 +19,7 @@ VERSIONS = range(1, FORMAT_VERSION + 1)
 # attributes that name this run rather than the format
 VOLATILE = {"created", "phrvla_version"}
 VOLATILE_DATASET = {"root", "fingerprint"}
-VOLATILE_ENCODER = {"checkpoint", "resolved_path", "weights_sha256"}
+VOLATILE_ENCODER = {"checkpoint", "resolved_path", "weights_sha256", "config_sha256"}
 
 
 def _metadata(store: Path) -> dict[str, dict]:

@@ -27,6 +27,7 @@ class EncoderInfo:
     resolved_path: str  # directory the weights were read from
     revision: str | None  # hub commit for hub checkpoints, None for local directories
     weights_sha256: str  # sha256 over the checkpoint's weight files, in name order
+    config_sha256: str  # sha256 over its model and preprocessing configs (CONFIG_FILES), in name order
     random_init: bool  # True when the checkpoint was built untrained (tests, demos)
     model_class: str  # transformers class used
     preprocessing: str  # processor class applied to decoded RGB frames
@@ -110,6 +111,19 @@ def resolve_checkpoint(path: str) -> tuple[Path, str, str | None]:
     return Path(local), "hub", Path(local).name
 
 
+CONFIG_FILES = ("config.json", "preprocessor_config.json", "processor_config.json", "video_preprocessor_config.json")
+
+
+def config_sha256(directory: Path) -> str:
+    """sha256 over the model and preprocessing config files a checkpoint has (`CONFIG_FILES`), in name order: two
+    checkpoints of the same weights that normalise or resize frames differently give different latents."""
+    h = hashlib.sha256()
+    for name in sorted(CONFIG_FILES):
+        if (directory / name).is_file():
+            h.update(name.encode() + b"\0" + (directory / name).read_bytes())
+    return "sha256:" + h.hexdigest()
+
+
 def weights_sha256(directory: Path) -> str:
     """sha256 over the weight files of a checkpoint (safetensors preferred), in name order."""
     files = sorted(directory.glob("*.safetensors")) or sorted(directory.glob("*.bin"))
@@ -133,7 +147,9 @@ class Frozen:
     model: torch.nn.Module  # eval mode, requires_grad False
     config: object  # the checkpoint's transformers config
     directory: Path
-    provenance: dict  # EncoderInfo's checkpoint, source, resolved_path, revision, weights_sha256, random_init
+    provenance: (
+        dict  # EncoderInfo's checkpoint, source, resolved_path, revision, weights and config sha256, random_init
+    )
 
     def describe(self, *, name: str, processor, **geometry) -> EncoderInfo:
         """The EncoderInfo of this model; `geometry` gives image_size, patch_size, patch_grid, dim, frame_latent."""
@@ -193,6 +209,7 @@ def load_frozen(model_cls, checkpoint: str, *, accepted_types: tuple[str, ...], 
         "resolved_path": str(directory),
         "revision": revision,
         "weights_sha256": digest,
+        "config_sha256": config_sha256(directory),
         "random_init": random_init,
     }
     return Frozen(model=model, config=config, directory=directory, provenance=provenance)
