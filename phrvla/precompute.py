@@ -20,7 +20,7 @@ import uuid
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -643,6 +643,9 @@ def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None
         encoder: an already loaded encoder (benchmarks reuse one; single-process runs only); None
             loads `cfg.encoder`.
     """
+    if Path(cfg.out).is_symlink():  # create, resume and replace the store the link points to, never the link
+        cfg = replace(cfg, out=Path(cfg.out).resolve())
+        log.info("--out is a link: writing %s", cfg.out)
     if cfg.num_workers is not None or cfg.scheduler is not None:
         if encoder is not None:
             raise ValueError("a preloaded encoder cannot be used on a Dask cluster")

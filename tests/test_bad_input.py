@@ -529,3 +529,27 @@ def test_an_encoder_giving_nan_is_told_apart_from_a_dtype_overflow(
     assert "the encoder's latents are not finite (NaN or inf) even in float32; check the encoder" in line
     assert "re-run with --dtype float32" not in line  # was the advice, though the store already was float32
     assert not TargetStore.open(out).complete().any()
+
+
+def test_an_out_that_is_a_link_writes_the_store_it_points_to(tmp_path, dataset_root, siglip_dir, capsys):
+    from phrvla.dataset import LeRobotSource
+    from phrvla.inspect import check_store
+
+    big = tmp_path / "big"
+    big.mkdir()
+    link = tmp_path / "s.zarr"
+    link.symlink_to(big / "s.zarr")  # the store is to live on another disk; it does not exist yet
+    assert precompute(*_base(dataset_root, siglip_dir, link)) == 0  # was: a NotADirectoryError traceback
+    assert link.is_symlink() and (big / "s.zarr" / "zarr.json").is_file()
+    assert precompute(*_base(dataset_root, siglip_dir, link), "--dtype", "float32", "--overwrite") == 0
+    err = capsys.readouterr().err
+    assert "could not delete the replaced store" not in err  # was: the link renamed and the store left behind
+    assert link.is_symlink() and sorted(p.name for p in tmp_path.iterdir()) == ["big", "s.zarr"]
+    assert sorted(p.name for p in big.iterdir()) == ["s.zarr"]  # no hidden old store left beside it
+    assert TargetStore.open(link).attrs["dtype"] == "float32"
+    assert check_store(TargetStore.open(link), LeRobotSource(REPO_ID, dataset_root)) == []
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (tmp_path / "e.zarr").symlink_to(empty)  # a link to an empty directory
+    assert precompute(*_base(dataset_root, siglip_dir, tmp_path / "e.zarr")) == 0  # was: NotADirectoryError
+    assert (empty / "zarr.json").is_file()
