@@ -1,8 +1,9 @@
 """Crash injection for the resume tests: `PHRVLA_CRASH_AT=point:n` kill -9s the process at the n-th hit.
 
 Points: `decode` (after a decode call), `encode` (after an encoder forward), `write` (between two
-arrays of one row write), `mark` (just before episodes are marked complete). Unset, it costs one
-dictionary lookup.
+arrays of one row write), `mark` (just before episodes are marked complete), `aside` and `replaced`
+(an `--overwrite` after moving the old store aside, and after creating the new one). Unset, it
+costs one dictionary lookup.
 """
 
 from __future__ import annotations

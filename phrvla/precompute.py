@@ -464,6 +464,7 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
         cameras: the selected camera keys.
         info: the encoder's `EncoderInfo.to_json()`.
     """
+    _recover_killed_replacement(Path(cfg.out))
     dataset = src.identity()
 
     def create() -> TargetStore:
@@ -505,6 +506,24 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
     return _replace(cfg.out, store.attrs, create)
 
 
+def _recover_killed_replacement(out: Path) -> None:
+    """What a run killed (kill -9, power loss) while it replaced or created the store left beside `out`, under the
+    writer lock (no other run is replacing or creating it now): the old store moved aside (`_swap`) goes back where
+    no store took its place, and is otherwise kept and named; a creation's temporary directory is deleted (it never
+    became a store)."""
+    for aside in sorted(out.parent.glob(f".{out.name}.replaced-*")):
+        if not out.exists() and is_store(aside):
+            os.rename(aside, out)
+            log.warning("an --overwrite of %s was killed before its new store existed; the old store is back", out)
+        else:
+            log.warning(
+                "an --overwrite of %s was killed after its new store existed; the old store is still at %s: delete it "
+                "once you no longer need it", out, aside,
+            )  # fmt: skip
+    for tmp in out.parent.glob(f".{out.name}.creating-*"):
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def _replace(out: Path, attrs: dict | None, create: Callable[[], TargetStore]) -> TargetStore:
     """Replaces the store at `out` (root attributes `attrs`; None: a damaged one) by `create()`; the old one is
     deleted only after.
@@ -524,10 +543,12 @@ def _swap(out: Path, attrs: dict | None, create: Callable[[], TargetStore]) -> T
         os.rename(out, aside)
     except FileNotFoundError:
         raise busy from None
+    crash_point("aside")  # a kill here: the next run moves the old store back (`_recover_killed_replacement`)
     try:
         if attrs is not None and dict(TargetStore.open(aside).attrs) != attrs:  # another run's new store
             raise busy
         store = create()
+        crash_point("replaced")
     except BaseException:
         try:
             os.rename(aside, out)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -11,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 import zarr
-from conftest import assert_same_store
+from conftest import assert_same_store, tree_digest
 
 from phrvla.dataset import LeRobotSource
 from phrvla.inspect import check_store
@@ -20,14 +21,14 @@ from phrvla.store import ARRAYS, TargetStore
 CAM = "observation.images.wrist"
 
 
-def _run(root, model, out, crash_at: str | None = None) -> subprocess.CompletedProcess:
+def _run(root, model, out, crash_at: str | None = None, *extra: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k != "PHRVLA_CRASH_AT"}
     if crash_at:
         env["PHRVLA_CRASH_AT"] = crash_at
     cmd = [
         sys.executable, "-m", "phrvla.cli.precompute", "--no-progress", "--dataset", "phrvla/split",
         "--root", str(root), "--encoder", "siglip", "--encoder-path", str(model), "--out", str(out),
-        "--batch-size", "4", "--chunk-rows", "4", "--shard-rows", "8",
+        "--batch-size", "4", "--chunk-rows", "4", "--shard-rows", "8", *extra,
     ]  # fmt: skip
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
 
@@ -142,3 +143,29 @@ def test_readers_during_a_run_see_only_complete_episodes(tmp_path, split_dataset
     assert proc.returncode == 0, stderr
     assert "6 episodes written" in stdout
     assert_same_store(out, reference_store)
+
+
+@pytest.mark.parametrize("crash_at", ["aside", "replaced"])
+def test_an_overwrite_killed_midway_loses_neither_store(
+    tmp_path, split_dataset_root, siglip_dir, reference_store, crash_at
+):
+    out = tmp_path / "s.zarr"
+    shutil.copytree(reference_store, out)
+    before = tree_digest(out)
+    overwrite = ("--overwrite", "--dtype", "float32")
+    r = _run(split_dataset_root, siglip_dir, out, crash_at, *overwrite)
+    assert r.returncode == -signal.SIGKILL, r.stderr
+    if crash_at == "aside":  # killed before the new store existed; the user thinks better of replacing it
+        (tmp_path / ".s.zarr.creating-0badf00d").mkdir()  # as a creation killed before its rename leaves it
+        r = _run(split_dataset_root, siglip_dir, out)
+        assert r.returncode == 0 and "the old store is back" in r.stderr, r.stderr  # was: hidden, a new one made
+        assert "0 episodes written, 6 already complete" in r.stdout
+        assert tree_digest(out) == before and not [
+            *tmp_path.glob(".s.zarr.replaced-*"),
+            *tmp_path.glob(".s.zarr.creat*"),
+        ]
+    else:  # killed after the new (float32, empty) store existed: the command run again resumes it
+        r = _run(split_dataset_root, siglip_dir, out, None, *overwrite)
+        (aside,) = tmp_path.glob(".s.zarr.replaced-*")
+        assert r.returncode == 0 and f"the old store is still at {aside}" in r.stderr, r.stderr  # was: not said
+        assert tree_digest(aside) == before and TargetStore.open(out).complete().all()
