@@ -400,12 +400,47 @@ class TargetStore:
             self._open(camera, name)[start : start + len(rows[name])] = rows[name]
 
     def mark_complete(self, positions: list[int]) -> None:
-        """Marks episodes (positions in `episodes()`) complete; call only after their rows are written."""
+        """Marks episodes (positions in `episodes()`) complete; call only after their rows are written. Their
+        shard files reach the disk first (fsync), then the flags do: after a power loss or an OS crash too, a
+        complete episode's rows are on disk."""
         self._check_writable()
         crash_point("mark")
+        episodes = self.episodes()
+        self._sync([(episodes[i].first, episodes[i].last) for i in positions])
         flags = self.complete()
         flags[positions] = True
         self._open("meta", "complete")[:] = flags
+        self._sync_files([self.path / "meta" / "complete" / "c" / "0"])
+
+    def _sync(self, row_ranges: list[tuple[int, int]]) -> None:
+        """fsync of every shard (or chunk) file that holds a row of `row_ranges` (inclusive), in every array."""
+        files = set()
+        for cam in self.cameras:
+            for name in ARRAYS:
+                arr = self._open(cam, name)
+                rows, rest = (arr.shards or arr.chunks)[0], ["0"] * (arr.ndim - 1)
+                for first, last in row_ranges:
+                    files |= {
+                        self.path / cam / name / "/".join(["c", str(k), *rest])
+                        for k in range(first // rows, last // rows + 1)
+                    }
+        self._sync_files(sorted(files))
+
+    @staticmethod
+    def _sync_files(files: list[Path]) -> None:
+        """fsync of `files` that exist, then of their directories (which hold the renames that replaced them)."""
+        for f in [*files, *sorted({f.parent for f in files})]:
+            try:
+                fd = os.open(f, os.O_RDONLY)
+            except FileNotFoundError:  # a shard of rows all NaN fill is never written
+                continue
+            try:
+                os.fsync(fd)
+            except OSError as e:  # a filesystem that cannot sync (a directory, e.g.) says so; a failed write raises
+                if e.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+                    raise
+            finally:
+                os.close(fd)
 
     def _open(self, group: str, name: str) -> zarr.Array:
         key = (group, name)

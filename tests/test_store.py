@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import dask.array as da
 import numpy as np
@@ -143,3 +144,48 @@ def test_a_new_store_writes_its_completion_flags(tmp_path, dataset_root):
     )  # fmt: skip
     assert (store.path / "meta" / "complete" / "c" / "0").is_file()  # all False, yet written: a lost one is damage
     assert check_store(store, src) == []
+
+
+def test_an_episode_is_marked_complete_only_after_its_rows_reach_the_disk(
+    tmp_path, dataset_root, siglip_dir, monkeypatch
+):
+    import os
+
+    events, real_fsync, real_setitem = [], os.fsync, zarr.Array.__setitem__
+
+    def fsync(fd):
+        events.append(("fsync", Path(os.readlink(f"/proc/self/fd/{fd}"))))
+        return real_fsync(fd)
+
+    def setitem(array, key, value):
+        if array.path == "meta/complete":
+            events.append(("flags", set(np.flatnonzero(value).tolist())))
+        return real_setitem(array, key, value)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(zarr.Array, "__setitem__", setitem)
+    out = tmp_path / "s.zarr"
+    args = ["--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir]
+    assert precompute(*args, "--out", out, "--chunk-rows", "4", "--shard-rows", "8") == 0
+    monkeypatch.undo()
+    store = TargetStore.open(out)
+
+    def shards(episode) -> set[Path]:  # the shard files holding the episode's rows, in every array
+        return {
+            out / cam / name / "c" / str(k) / "0" / ("0" if name.endswith("patch") else "")
+            for cam in store.cameras
+            for name in ("patch", "mean", "delta_patch", "delta_mean")
+            for k in range(episode.first // 8, episode.last // 8 + 1)
+        }
+
+    synced, done = set(), set()
+    for kind, what in events:
+        if kind == "fsync":
+            synced.add(what)
+            continue
+        for position in what - done:  # was: flags written with the rows still in the page cache only
+            assert shards(store.episodes()[position]) <= synced, position
+        done |= what
+    assert done == {0, 1, 2}
+    flags = out / "meta" / "complete" / "c" / "0"
+    assert [what for _, what in events[-2:]] == [flags, flags.parent]  # then the flags, and the rename's directory
