@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
+from phrvla.encoders.base import config_sha256, weights_sha256
 from phrvla.errors import PhrvlaError, first_line
 from phrvla.precompute import (
     PrecomputeConfig,
@@ -107,19 +108,24 @@ def plan_tasks(episodes: list[Episode], *, shard_rows: int, task_frames: int) ->
 _ENCODERS: dict[tuple, FrameEncoder] = {}  # this worker process's loaded encoder, kept between tasks and runs
 
 
-def _files_stamp(path: str | None) -> tuple:
-    """(name, size, mtime) of a local checkpoint directory's files: changes when its weights are replaced."""
-    if path is None or not Path(path).is_dir():
-        return ()
-    return tuple((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in sorted(Path(path).iterdir()) if f.is_file())
-
-
-def _worker_encoder(cfg: PrecomputeConfig) -> FrameEncoder:
-    key = (cfg.encoder, cfg.encoder_path, cfg.device, _files_stamp(cfg.encoder_path))  # not an older copy's weights
-    if key not in _ENCODERS:
+def _worker_encoder(cfg: PrecomputeConfig, *, recheck: bool = False) -> FrameEncoder:
+    """This process's encoder, loaded once; `recheck` (once per run, `_prepare_worker`): loaded again when a local
+    checkpoint's weights or configs no longer hash to the loaded ones (replaced at the same path since)."""
+    key = (cfg.encoder, cfg.encoder_path, cfg.device)
+    encoder = _ENCODERS.get(key)
+    if encoder is not None and recheck and _replaced(encoder, cfg.encoder_path):
+        encoder = None
+    if encoder is None:
         _ENCODERS.clear()  # one encoder per process
-        _ENCODERS[key] = load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
-    return _ENCODERS[key]
+        encoder = _ENCODERS[key] = load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
+    return encoder
+
+
+def _replaced(encoder: FrameEncoder, path: str | None) -> bool:
+    if path is None or not Path(path).is_dir():  # a hub id: its revision is resolved when it is loaded
+        return False
+    info = encoder.info
+    return (weights_sha256(Path(path)), config_sha256(Path(path))) != (info.weights_sha256, info.config_sha256)
 
 
 def _prepare_worker(cfg: PrecomputeConfig) -> dict:
@@ -127,7 +133,7 @@ def _prepare_worker(cfg: PrecomputeConfig) -> dict:
 
     Opening the dataset once also pays lerobot's first-use imports before any task is timed.
     """
-    info = _worker_encoder(cfg).info.to_json()
+    info = _worker_encoder(cfg, recheck=True).info.to_json()
     LeRobotSource(cfg.dataset, cfg.root).close()
     return info
 
@@ -301,6 +307,8 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
     try:
         with writing(cfg.out), nullcontext(client) if client is not None else connect(cfg) as client:
             info = _worker_infos(client, task_cfg)
+            if cfg.encoder_path is not None:  # recorded as given, as a single-process run records it
+                info = {**info, "checkpoint": cfg.encoder_path}
             store = open_or_create_store(cfg, src, cameras, info)
             todo = episodes_to_do(store, episodes)
             threads = max(1, _num_threads(client))

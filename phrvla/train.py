@@ -228,17 +228,22 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
         target_num_patches=int(store.attrs["num_patches"]),
         target_dim=int(store.attrs["dim"]),
     )
+    kwargs.update(_policy_overrides(cfg))
+    try:
+        return PHRVLAConfig(**kwargs)
+    except ValueError as e:
+        raise PhrvlaError(str(e)) from e
+
+
+def _policy_overrides(cfg: TrainConfig) -> dict:
+    """`--policy-set` as config fields, each checked (the last of a field given twice wins)."""
     known = {f.name for f in fields(PHRVLAConfig) if f.init}
     unknown = [k for k, _ in cfg.policy_overrides if k not in known]
     if unknown:
         raise PhrvlaError(f"--policy-set: '{unknown[0]}' is not a SmolVLA/PHR config field; see PHRVLAConfig")
     for name, value in cfg.policy_overrides:
         _check_override(name, value)
-    kwargs.update(dict(cfg.policy_overrides))
-    try:
-        return PHRVLAConfig(**kwargs)
-    except ValueError as e:
-        raise PhrvlaError(str(e)) from e
+    return dict(cfg.policy_overrides)
 
 
 def _check_override(name: str, value) -> None:
@@ -331,6 +336,11 @@ def make_accelerator(device: str, mixed_precision: str):
     from accelerate.state import AcceleratorState
     from accelerate.utils import DistributedDataParallelKwargs
 
+    if device.startswith("cuda:") and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise PhrvlaError(
+            f"--device {device} names one GPU, but accelerate launch gives each process its own; pass --device cuda"
+        )
+
     state = AcceleratorState._shared_state  # accelerate keeps one state per process, fixed by its first Accelerator
     if state:
         fixed = {"mixed precision": state.get("_mixed_precision"), "device": getattr(state.get("device"), "type", None)}
@@ -341,10 +351,6 @@ def make_accelerator(device: str, mixed_precision: str):
                     f"'{fixed[what]}', which accelerate fixes per process; run this training in its own process"
                 )
     if device.startswith("cuda:"):  # one GPU of several: the current one, which "cuda" means from here on
-        if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-            raise PhrvlaError(
-                f"--device {device} names one GPU, but accelerate launch gives each process its own; pass --device cuda"
-            )
         torch.cuda.set_device(torch.device(device))
     try:
         return Accelerator(
@@ -413,11 +419,12 @@ def prepare(cfg: TrainConfig) -> Run:
     if checkpoint is not None:
         with _reading_checkpoint(checkpoint):
             resumed = _check_resumable(cfg, accelerator, checkpoint / "training_state", store)
-    cameras = cfg.cameras
-    if cameras is None and checkpoint is not None:  # the run's own cameras (the default was another before session 7)
+    cameras, saved_config = cfg.cameras, None
+    if checkpoint is not None:  # the run's own policy config, as saved
         with _reading_checkpoint(checkpoint):
-            saved = checkpoint / "training_state" / PHR_STATE_DIR / "config.json"
-            cameras = tuple(json.loads(saved.read_text())["target_cameras"])
+            saved_config = json.loads((checkpoint / "training_state" / PHR_STATE_DIR / "config.json").read_text())
+    if cameras is None and checkpoint is not None:  # the run's own cameras (the default was another before session 7)
+        cameras = tuple(saved_config["target_cameras"])
     elif cameras is None:
         cameras = (default_target_camera(store.cameras),)
     episodes = _complete_episodes(store, accelerator)  # before the reader: its own snapshot holds all of them
@@ -448,7 +455,7 @@ def prepare(cfg: TrainConfig) -> Run:
                 raise PhrvlaError(f"weights of {cfg.policy_path} do not fit this SmolVLA config ({first})") from e
             if unexpected or any(not k.startswith("future_head.") for k in missing):
                 raise PhrvlaError(f"weights of {cfg.policy_path} do not fit SmolVLA ({(unexpected or missing)[0]})")
-    _check_resumed_settings(cfg, policy.config, cameras) if checkpoint is not None else None
+    _check_resumed_settings(cfg, policy.config, saved_config, cameras) if checkpoint is not None else None
     _warn_if_untrained(store, policy.config.vlm_model_name)
     # where lerobot's preprocessor puts batches: this run's device (a resumed config holds the one it started on),
     # as its type, as lerobot_train passes it ("cuda": the GPU accelerate made current for this process)
@@ -657,7 +664,9 @@ def _split_episodes(
     return episodes[: len(episodes) - num_held], episodes[len(episodes) - num_held :]
 
 
-def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, cameras: tuple[str, ...]) -> None:
+def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, saved: dict, cameras: tuple[str, ...]) -> None:
+    """This command repeats the checkpoint's target settings, and asks for no other policy (`saved`: the policy's
+    config.json as the checkpoint holds it)."""
     ours = (cameras, cfg.granularity, cfg.target_type, cfg.lambda_align, cfg.horizon, cfg.stride)
     theirs = (
         tuple(config.target_cameras), config.target_granularity, config.target_type,
@@ -668,17 +677,25 @@ def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, cameras: tup
             f"--resume: the checkpoint was trained with cameras/granularity/target/lambda/horizon/stride {theirs}, "
             f"this command asks for {ours}; use the same settings or a new --output-dir"
         )
-    # the policy comes from the checkpoint: a --policy-set or --policy-cameras it does not have would go unused
-    for name, value in cfg.policy_overrides:
-        if json.loads(json.dumps(getattr(config, name), default=str)) != json.loads(json.dumps(value, default=str)):
+    # the policy comes from the checkpoint: a --policy-set or --policy-cameras it does not have would go unused.
+    # Compared as JSON, as the checkpoint saved them (nested configs and enums included); not the device, which
+    # is this run's (--device)
+    for name, value in _policy_overrides(cfg).items():
+        theirs = saved.get(name)
+        if name != "device" and theirs != json.loads(json.dumps(value)):
             raise PhrvlaError(
-                f"--resume: the checkpoint's policy has {name}={getattr(config, name)!r}, this command sets "
-                f"--policy-set {name}={value!r}; a resumed run keeps its policy: drop it or start a new --output-dir"
+                f"--resume: the checkpoint's policy has {name}={json.dumps(theirs)}, this command sets "
+                f"--policy-set {name}={json.dumps(value)}; a resumed run keeps its policy: drop it or start a new "
+                "--output-dir"
             )
     if cfg.policy_cameras is not None:
         from lerobot.configs.types import FeatureType
 
-        seen = sorted(k for k, f in config.input_features.items() if f.type is FeatureType.VISUAL)
+        seen = sorted(  # SmolVLA's placeholder cameras (`empty_cameras`) are its own, not the dataset's
+            k
+            for k, f in config.input_features.items()
+            if f.type is FeatureType.VISUAL and not k.startswith("observation.images.empty_camera_")
+        )
         if sorted(cfg.policy_cameras) != seen:
             raise PhrvlaError(
                 f"--resume: the checkpoint's policy sees {', '.join(seen)}, this command asks for --policy-cameras "

@@ -187,6 +187,7 @@ def test_workers_elsewhere_find_a_relative_checkpoint_and_reload_replaced_weight
     run = [*_args(split_dataset_root, "models/siglip", tmp_path / "a.zarr"), *LAYOUT, "--scheduler", loopback_cluster]
     assert precompute(*run) == 0  # was: "encoder path models/siglip does not exist" on the workers
     first = TargetStore.open(tmp_path / "a.zarr").attrs["encoder"]["weights_sha256"]
+    assert TargetStore.open(tmp_path / "a.zarr").attrs["encoder"]["checkpoint"] == "models/siglip"  # as given
     assert first == TargetStore.open(reference).attrs["encoder"]["weights_sha256"]
     _check(split_dataset_root, tmp_path / "a.zarr")
     tiny.build_siglip(tmp_path / "seed1", seed=1)

@@ -546,6 +546,22 @@ def test_resume_with_other_target_settings_is_refused(tmp_path, siglip_store, vl
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, policy_overrides=other_lr))
     with pytest.raises(PhrvlaError, match=f"policy sees {FRONT}, {WRIST}, this command asks for --policy-cameras"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, policy_cameras=(FRONT,)))
+    with pytest.raises(PhrvlaError, match="--policy-set: 'no_such_field' is not a SmolVLA/PHR config field"):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True,  # was: an AttributeError
+                   policy_overrides=(*TINY_POLICY, ("no_such_field", 1))))  # fmt: skip
+    # what the first run was given is accepted: a field given twice (the last wins), its own cameras, and the
+    # placeholder cameras SmolVLA adds for `empty_cameras` (were: refused as other values and cameras)
+    twice = (*TINY_POLICY, ("optimizer_lr", 1e-3), ("optimizer_lr", dict(TINY_POLICY).get("optimizer_lr", 1e-4)))
+    cams = (WRIST, FRONT)
+    assert train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, policy_overrides=twice,
+                      policy_cameras=cams))[-1]["step"] == 2  # fmt: skip
+    empty = (*TINY_POLICY, ("empty_cameras", 1))
+    train(_cfg(siglip_store, tmp_path / "empty", vlm_dir, steps=1, policy_overrides=empty, policy_cameras=(FRONT,)))
+    resumed = train(
+        _cfg(siglip_store, tmp_path / "empty", vlm_dir, steps=2, resume=True, policy_overrides=empty,
+             policy_cameras=(FRONT,))
+    )  # fmt: skip
+    assert [m["step"] for m in resumed] == [2]
 
 
 def test_resume_from_a_checkpoint_of_another_head_is_refused_not_randomly_filled(tmp_path, siglip_store, vlm_dir):
@@ -760,6 +776,14 @@ def test_another_device_in_the_same_process_is_refused_in_one_line(monkeypatch):
         match = f"device '{then}' asked for, but an earlier training in this process set accelerate to '{first}'"
         with pytest.raises(PhrvlaError, match=match):
             make_accelerator(then, "no")
+
+
+def test_one_gpu_named_for_several_processes_is_refused_in_one_line(monkeypatch):
+    from phrvla.train import make_accelerator
+
+    monkeypatch.setenv("WORLD_SIZE", "2")  # as accelerate launch sets it for each of its processes
+    with pytest.raises(PhrvlaError, match="^--device cuda:1 names one GPU, but accelerate launch gives each process"):
+        make_accelerator("cuda:1", "no")
 
 
 def test_a_gpu_index_the_machine_lacks_is_refused_in_one_line(tmp_path, monkeypatch):
