@@ -126,6 +126,7 @@ class LeRobotSource:
         self.cameras = self._read_cameras()
         self._timestamps = self._read_timestamps()
         self._video_offsets, self._video_paths = self._read_videos()
+        self._heads: dict[Path, str] = {}  # sha256 of each video file's first 64 KiB (`frames_digest`)
         self._local = threading.local()  # one decoder cache per thread: torchcodec decoders are not shared
         self._caches: list = []
         self._caches_lock = threading.Lock()
@@ -222,6 +223,26 @@ class LeRobotSource:
         table = [[e.index, e.first, e.last, list(e.tasks)] for e in self.episodes]
         blob = json.dumps({"info": info, "episodes": table}, sort_keys=True).encode()
         return "sha256:" + hashlib.sha256(blob).hexdigest()
+
+    def frames_digest(self, episode: int, cameras: list[str]) -> int:
+        """A 64-bit digest (never 0) of where an episode's frames are: for each camera its video file (relative
+        to the root), its start in that file, and the sha256 of the file's first 64 KiB. Videos re-encoded or
+        re-recorded in place change it; a moved or copied dataset, and a truncated file restored, do not."""
+        h = hashlib.sha256()
+        for cam in cameras:
+            path = self._video_paths[(episode, cam)]
+            start = self._video_offsets[(episode, cam)]
+            h.update(json.dumps([str(path.relative_to(self.root)), start, self._head_sha(path)]).encode())
+        return int.from_bytes(h.digest()[:8], "little") | 1
+
+    def _head_sha(self, path: Path) -> str:
+        if path not in self._heads:
+            try:
+                with path.open("rb") as f:
+                    self._heads[path] = hashlib.sha256(f.read(1 << 16)).hexdigest()
+            except OSError:  # missing or unreadable: decoding it fails and says so
+                self._heads[path] = "unreadable"
+        return self._heads[path]
 
     def identity(self) -> dict:
         """JSON-serialisable identity of the dataset, as recorded in a target store."""

@@ -38,6 +38,7 @@ from phrvla.precompute import (
     encode_episodes,
     episodes_to_do,
     finish_report,
+    mark_with_frames,
     open_or_create_store,
     open_source,
 )
@@ -351,7 +352,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                     if fut.status == "finished":
                         result = fut.result()
                         if result["durable"]:
-                            store.mark_complete(sorted(result["durable"]))
+                            mark_with_frames(store, src, sorted(result["durable"]))
                         num_done += len(result["durable"])
                         encoded += result["frames"]
                         failures += result["failures"]

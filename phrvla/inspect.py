@@ -129,6 +129,12 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
     for cam in store.cameras:
         if cam not in src.cameras:
             problems.append(f"camera {cam} of the store is not in the dataset")
+    changed = store.changed_frames(src)
+    if changed:
+        problems.append(
+            f"episodes {', '.join(map(str, changed))} were computed from other frames: their video files have "
+            "changed since (re-encoded or re-recorded); make the store again with phrvla-precompute --overwrite"
+        )
     expected_mask = np.ones(store.num_frames, dtype=bool)
     expected_mask[[e.last for e in src.episodes]] = False
     if not np.array_equal(store.read("meta", "delta_valid"), expected_mask):

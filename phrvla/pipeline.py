@@ -379,7 +379,7 @@ def _store_mismatch(store, src, args) -> str | None:
 
     cfg = config_from_args(args)  # as phrvla-precompute would run
     cameras = src.select_cameras(list(cfg.cameras) if cfg.cameras is not None else None)
-    why = _identity_mismatch(store, src.identity(), cameras, cfg)
+    why = _identity_mismatch(store, src, cameras, cfg)
     enc = store.attrs["encoder"]
     if why or enc["name"] != args.encoder:
         return why or f"encoder {enc['name']}, the config asks for {args.encoder}"

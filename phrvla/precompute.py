@@ -11,6 +11,7 @@ at any moment resumes by recomputing just the incomplete episodes.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
@@ -132,8 +133,8 @@ def _layout_mismatch(store: TargetStore, layout: StoreLayout, given: tuple[str, 
     return None
 
 
-def _identity_mismatch(store: TargetStore, dataset: dict, cameras: list[str], cfg: PrecomputeConfig) -> str | None:
-    a = store.attrs
+def _identity_mismatch(store: TargetStore, src: LeRobotSource, cameras: list[str], cfg: PrecomputeConfig) -> str | None:
+    a, dataset = store.attrs, src.identity()
     if a["dataset"]["fingerprint"] != dataset["fingerprint"]:
         old = a["dataset"]
         return (
@@ -144,7 +145,21 @@ def _identity_mismatch(store: TargetStore, dataset: dict, cameras: list[str], cf
         return f"cameras {', '.join(a['cameras'])}, this run asks for {', '.join(cameras)}"
     if a["dtype"] != cfg.layout.dtype:
         return f"dtype {a['dtype']}, this run asks for {cfg.layout.dtype}"
-    return _layout_mismatch(store, cfg.layout, cfg.layout_given)
+    return _layout_mismatch(store, cfg.layout, cfg.layout_given) or _frames_mismatch(store, src)
+
+
+def _frames_mismatch(store: TargetStore, src: LeRobotSource) -> str | None:
+    changed = store.changed_frames(src)
+    if not changed:
+        return None
+    listed = ", ".join(map(str, changed[:5])) + (" ..." if len(changed) > 5 else "")
+    return f"other frames of episodes {listed}: their video files have changed since (re-encoded or re-recorded)"
+
+
+def mark_with_frames(store: TargetStore, src: LeRobotSource, positions: list[int]) -> None:
+    """Marks episodes complete, recording the frames they were computed from (`LeRobotSource.frames_digest`)."""
+    episodes = store.episodes()
+    store.mark_complete(positions, [src.frames_digest(episodes[p].index, store.cameras) for p in positions])
 
 
 def _encoder_mismatch(store: TargetStore, info: dict) -> str | None:
@@ -294,7 +309,7 @@ class _Pipeline:
         mark: Callable[[list[int]], None] | None = None,
     ):
         self.src, self.encoder, self.store, self.cfg = src, encoder, store, cfg
-        self.mark = mark or store.mark_complete  # called with positions whose rows are all durable
+        self.mark = mark or functools.partial(mark_with_frames, store, src)  # positions whose rows are durable
         self.cameras = store.cameras
         self.position = {e.index: i for i, e in enumerate(store.episodes())}
         self.writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="phrvla-write")
@@ -497,7 +512,7 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
             raise
         log.info("--overwrite: replacing %s (%s)", cfg.out, e)
         return _replace(cfg.out, None, create)
-    why = _identity_mismatch(store, dataset, cameras, cfg) or _encoder_mismatch(store, info)
+    why = _identity_mismatch(store, src, cameras, cfg) or _encoder_mismatch(store, info)
     if why is None:
         return store
     if not cfg.overwrite:
@@ -575,7 +590,7 @@ def open_source(cfg: PrecomputeConfig) -> tuple[LeRobotSource, list[str], list[E
         out = Path(cfg.out)
         _check_out_path(out)
         if is_store(out) and not cfg.overwrite:  # fail before loading a large encoder
-            why = _identity_mismatch(TargetStore.open(out), src.identity(), cameras, cfg)
+            why = _identity_mismatch(TargetStore.open(out), src, cameras, cfg)
             if why:
                 raise _refuse(out, why)
     except BaseException:

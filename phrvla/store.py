@@ -38,7 +38,8 @@ from phrvla.faults import crash_point
 from phrvla.locks import beside, exclusive, held, held_shared, shared
 
 FORMAT = "phrvla-targets"
-FORMAT_VERSION = 2  # 2: Blosc cname recorded in `layout`, lz4 by default (1: zstd only)
+FORMAT_VERSION = 3  # 3: meta/frames_digest; 2: Blosc cname recorded in `layout`, lz4 by default (1: zstd only)
+FRAMES_DIGEST = "frames_digest"  # meta array (E,) uint64: the frames a complete episode was computed from (v3)
 PATCH_ARRAYS = ("patch", "delta_patch")
 MEAN_ARRAYS = ("mean", "delta_mean")
 ARRAYS = PATCH_ARRAYS + MEAN_ARRAYS
@@ -257,6 +258,7 @@ class TargetStore:
                 "first_index": np.array([e.first for e in episodes], dtype=np.int64),
                 "last_index": np.array([e.last for e in episodes], dtype=np.int64),
                 "complete": np.zeros(len(episodes), dtype=bool),
+                FRAMES_DIGEST: np.zeros(len(episodes), dtype=np.uint64),  # 0: not computed yet
             }
             for name, data in columns.items():
                 # written even when all False, so a missing chunk file is damage (`phrvla-inspect --check`)
@@ -291,6 +293,10 @@ class TargetStore:
                 if e.errno not in (errno.EEXIST, errno.ENOTEMPTY) or not is_store(path):
                     raise
                 raise StoreExistsError(f"another run created the store {path} meanwhile") from e
+        except OSError as e:  # e.g. a full disk while its metadata is written
+            raise PhrvlaError(
+                f"cannot create the store at {path} ({e.strerror or e}); choose an --out with room"
+            ) from e
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         return cls.open(path, mode="r+")
@@ -399,18 +405,43 @@ class TargetStore:
                 crash_point("write")
             self._open(camera, name)[start : start + len(rows[name])] = rows[name]
 
-    def mark_complete(self, positions: list[int]) -> None:
+    def mark_complete(self, positions: list[int], digests: list[int] | None = None) -> None:
         """Marks episodes (positions in `episodes()`) complete; call only after their rows are written. Their
         shard files reach the disk first (fsync), then the flags do: after a power loss or an OS crash too, a
-        complete episode's rows are on disk."""
+        complete episode's rows are on disk. `digests`: the episodes' `LeRobotSource.frames_digest`, recorded
+        before the flags (stores of format version 3)."""
         self._check_writable()
         crash_point("mark")
         episodes = self.episodes()
         self._sync([(episodes[i].first, episodes[i].last) for i in positions])
+        synced = [self.path / "meta" / "complete" / "c" / "0"]
+        if digests is not None and self.records_frames:
+            recorded = self.read("meta", FRAMES_DIGEST)
+            recorded[positions] = digests
+            self._open("meta", FRAMES_DIGEST)[:] = recorded
+            synced.insert(0, self.path / "meta" / FRAMES_DIGEST / "c" / "0")
         flags = self.complete()
         flags[positions] = True
         self._open("meta", "complete")[:] = flags
-        self._sync_files([self.path / "meta" / "complete" / "c" / "0"])
+        self._sync_files(synced)
+
+    @property
+    def records_frames(self) -> bool:
+        """Whether the store records each complete episode's frames digest (format version 3 on)."""
+        return FRAMES_DIGEST in self.root["meta"]
+
+    def changed_frames(self, src, positions: list[int] | None = None) -> list[int]:
+        """Episode indices among the complete ones (`positions` in `episodes()`; None: all) whose frames in `src`
+        are not those their rows were computed from (re-encoded or re-recorded in place); [] for older stores."""
+        if not self.records_frames or any(c not in getattr(src, "cameras", {}) for c in self.cameras):
+            return []  # an older store; or another dataset, which its fingerprint tells
+        recorded, done, episodes = self.read("meta", FRAMES_DIGEST), self.complete(), self.episodes()
+        positions = range(len(episodes)) if positions is None else positions
+        return [
+            episodes[i].index
+            for i in positions
+            if done[i] and recorded[i] and int(recorded[i]) != src.frames_digest(episodes[i].index, self.cameras)
+        ]
 
     def _sync(self, row_ranges: list[tuple[int, int]]) -> None:
         """fsync of every shard (or chunk) file that holds a row of `row_ranges` (inclusive), in every array."""

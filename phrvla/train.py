@@ -175,6 +175,14 @@ def _check_store_matches_dataset(store: TargetStore, src) -> None:
             f"{d['fingerprint'][:19]}) than {src.root} ({src.total_frames} frames, {src.fingerprint()[:19]}); "
             "precompute a store for this dataset"
         )
+    changed = store.changed_frames(src)
+    if changed:
+        raise PhrvlaError(
+            f"target store {store.path} holds the latents of other frames of episodes "
+            f"{', '.join(map(str, changed[:5]))}{' ...' if len(changed) > 5 else ''}: their video files in "
+            f"{src.root} have changed since (re-encoded or re-recorded); make the store again with "
+            "phrvla-precompute --overwrite"
+        )
 
 
 WRIST_LIKE = ("wrist", "gripper", "hand", "eye_in_hand")  # camera key parts of a wrist-mounted camera

@@ -243,7 +243,7 @@ def test_store_of_a_newer_format_version_is_refused_by_the_clis(
     zarr.open_group(store, mode="r+").attrs["format_version"] = 99
     before = tree_digest(store)
     assert precompute(*_base(dataset_root, siglip_dir, store)) == 2
-    assert "has format version 99, newer than this phrvla reads (2); upgrade phrvla" in _error_line(capsys)
+    assert "has format version 99, newer than this phrvla reads (3); upgrade phrvla" in _error_line(capsys)
     assert inspect(store) == 2
     assert "newer than this phrvla reads" in capsys.readouterr().err
     assert tree_digest(store) == before
@@ -263,14 +263,19 @@ def _in_small_filesystem(tmp_path, options: str, args: list) -> subprocess.Compl
 
 
 def test_full_disk_fails_with_one_line_and_keeps_completed_work(tmp_path, dataset_root, siglip_dir):
-    # 96 KiB: the empty store fits, the first shards of latents do not
+    # 104 KiB: the empty store fits, the first shards of latents do not
     out = tmp_path / "mnt" / "s.zarr"
-    r = _in_small_filesystem(tmp_path, "size=96k", _base(dataset_root, siglip_dir, out) + ["--shard-rows", "8"])
+    r = _in_small_filesystem(tmp_path, "size=104k", _base(dataset_root, siglip_dir, out) + ["--shard-rows", "8"])
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr
     lines = [line for line in r.stderr.splitlines() if line.startswith("phrvla-precompute: error:")]
     assert len(lines) == 1, r.stderr
     assert "No space left on device" in lines[0] and "completed episodes are kept" in lines[0]
+    (tmp_path / "smaller").mkdir()  # 48 KiB: not even the empty store fits
+    out = tmp_path / "smaller" / "mnt" / "s.zarr"
+    r = _in_small_filesystem(tmp_path / "smaller", "size=48k", _base(dataset_root, siglip_dir, out))
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr  # was: zarr's OSError traceback
+    assert f"error: cannot create the store at {out} (No space left on device); choose an --out" in r.stderr
 
 
 def test_read_only_output_location(tmp_path, dataset_root, siglip_dir):

@@ -19,7 +19,7 @@ from phrvla.store import StoreLayout, TargetStore
 def test_store_opens_with_plain_zarr_and_dask(siglip_store):
     g = zarr.open_group(siglip_store, mode="r")
     n = sum(LENGTHS)
-    assert g.attrs["format"] == "phrvla-targets" and g.attrs["format_version"] == 2
+    assert g.attrs["format"] == "phrvla-targets" and g.attrs["format_version"] == 3
     assert sorted(g.attrs["cameras"]) == sorted([WRIST, FRONT])
     for cam in (WRIST, FRONT):
         assert g[cam]["patch"].shape == g[cam]["delta_patch"].shape == (n, 16, 32)
@@ -188,4 +188,6 @@ def test_an_episode_is_marked_complete_only_after_its_rows_reach_the_disk(
         done |= what
     assert done == {0, 1, 2}
     flags = out / "meta" / "complete" / "c" / "0"
-    assert [what for _, what in events[-2:]] == [flags, flags.parent]  # then the flags, and the rename's directory
+    last = max(i for i, (kind, _) in enumerate(events) if kind == "flags")
+    after = [what for _, what in events[last + 1 :]]
+    assert flags in after and flags.parent in after  # then the flags, and the directory of the rename

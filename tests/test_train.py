@@ -27,6 +27,7 @@ from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 from phrvla.cli import train as train_cli
 from phrvla.errors import PhrvlaError, run_cli
 from phrvla.policy.modeling_phrvla import PHRVLAPolicy
+from phrvla.store import TargetStore
 from phrvla.train import TrainConfig, train
 
 
@@ -909,3 +910,29 @@ def test_the_export_with_its_saved_processors_acts_as_the_trained_policy(tmp_pat
     got = post(loaded.predict_action_chunk(pre(dict(raw)), noise=noise))
     assert want.shape == (2, 10, 4) and torch.equal(want, got)
     assert not torch.equal(got, loaded.predict_action_chunk(pre(dict(raw)), noise=noise))  # the stats were applied
+
+
+def test_frames_changed_in_place_are_refused_a_moved_dataset_is_not(
+    tmp_path, siglip_store, dataset_root, siglip_dir, vlm_dir, capsys
+):
+    import zarr
+    from conftest import LENGTHS
+
+    from phrvla import tiny
+
+    redone = tmp_path / "redone"  # the same episodes, lengths, tasks and info.json; its videos re-recorded
+    tiny.make_dataset(redone, repo_id=REPO_ID, spec=tiny.SyntheticSpec(episode_lengths=LENGTHS, seed=1))
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    zarr.open_array(store / "meta" / "complete", mode="r+")[2] = False
+    base = ["--dataset", REPO_ID, "--encoder", "siglip", "--encoder-path", siglip_dir, "--out", store]
+    assert precompute(*base, "--root", redone) == 2  # was: resumed, episode 2's latents from the other frames
+    err = capsys.readouterr().err
+    assert "was made with other frames of episodes 0, 1: their video files have changed since" in err
+    with pytest.raises(PhrvlaError, match="holds the latents of other frames of episodes 0, 1, 2: their video files"):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, root=str(redone)))  # was: trained on them
+    assert inspect(siglip_store, "--check", "--root", redone) == 1
+    assert "episodes 0, 1, 2 were computed from other frames" in capsys.readouterr().out
+    moved = copy_tree(dataset_root, tmp_path / "moved")  # the same files elsewhere: the same frames
+    assert precompute(*base, "--root", moved) == 0
+    assert TargetStore.open(store).complete().all()
+    assert inspect(store, "--check", "--root", moved) == 0
