@@ -100,6 +100,34 @@ def _read_info(root: Path) -> dict:
     return info
 
 
+def mp4_header_sha(path: Path) -> str | None:
+    """sha256 of an MP4 file's `ftyp` and `moov` boxes: its sample tables, which any re-encode changes. lerobot
+    writes them first (faststart), so a file cut short after them keeps them. None when the file cannot be read
+    or its `moov` box is not there whole (cut short inside it, or not an MP4)."""
+    try:
+        with path.open("rb") as f:
+            total, pos, h = os.fstat(f.fileno()).st_size, 0, hashlib.sha256()
+            while pos + 8 <= total:
+                f.seek(pos)
+                size, kind = int.from_bytes(f.read(4), "big"), f.read(4)
+                head = 8
+                if size == 1:  # a 64-bit box size follows
+                    size, head = int.from_bytes(f.read(8), "big"), 16
+                elif size == 0:  # the box runs to the end of the file
+                    size = total - pos
+                if size < head or pos + size > total:
+                    return None
+                if kind in (b"ftyp", b"moov"):
+                    f.seek(pos)
+                    h.update(f.read(size))
+                    if kind == b"moov":
+                        return h.hexdigest()
+                pos += size
+    except OSError:
+        return None
+    return None
+
+
 def _readable_parquet(path: Path) -> bool:
     try:
         pq.read_metadata(path)
@@ -126,7 +154,7 @@ class LeRobotSource:
         self.cameras = self._read_cameras()
         self._timestamps = self._read_timestamps()
         self._video_offsets, self._video_paths = self._read_videos()
-        self._heads: dict[Path, str] = {}  # sha256 of each video file's first 64 KiB (`frames_digest`)
+        self._headers: dict[Path, str | None] = {}  # each video file's `mp4_header_sha` (`frames_digest`)
         self._local = threading.local()  # one decoder cache per thread: torchcodec decoders are not shared
         self._caches: list = []
         self._caches_lock = threading.Lock()
@@ -225,24 +253,20 @@ class LeRobotSource:
         return "sha256:" + hashlib.sha256(blob).hexdigest()
 
     def frames_digest(self, episode: int, cameras: list[str]) -> int:
-        """A 64-bit digest (never 0) of where an episode's frames are: for each camera its video file (relative
-        to the root), its start in that file, and the sha256 of the file's first 64 KiB. Videos re-encoded or
-        re-recorded in place change it; a moved or copied dataset, and a truncated file restored, do not."""
+        """A 64-bit digest of where an episode's frames are: for each camera its video file (relative to the
+        root), its start in that file, and the sha256 of the file's `ftyp` and `moov` boxes (`mp4_header_sha`).
+        Videos re-encoded or re-recorded in place change it; a moved or copied dataset, and a video cut short
+        past its header and restored, do not. 0 (cannot tell) when a file's header cannot be read whole."""
         h = hashlib.sha256()
         for cam in cameras:
             path = self._video_paths[(episode, cam)]
+            if path not in self._headers:
+                self._headers[path] = mp4_header_sha(path)
+            if self._headers[path] is None:
+                return 0
             start = self._video_offsets[(episode, cam)]
-            h.update(json.dumps([str(path.relative_to(self.root)), start, self._head_sha(path)]).encode())
+            h.update(json.dumps([path.relative_to(self.root).as_posix(), start, self._headers[path]]).encode())
         return int.from_bytes(h.digest()[:8], "little") | 1
-
-    def _head_sha(self, path: Path) -> str:
-        if path not in self._heads:
-            try:
-                with path.open("rb") as f:
-                    self._heads[path] = hashlib.sha256(f.read(1 << 16)).hexdigest()
-            except OSError:  # missing or unreadable: decoding it fails and says so
-                self._heads[path] = "unreadable"
-        return self._heads[path]
 
     def identity(self) -> dict:
         """JSON-serialisable identity of the dataset, as recorded in a target store."""

@@ -11,7 +11,7 @@ import numpy as np
 
 from phrvla.dataset import LeRobotSource
 from phrvla.errors import PhrvlaError
-from phrvla.store import ARRAYS, DamagedStoreError, TargetStore, being_read, being_written
+from phrvla.store import ARRAYS, FRAMES_DIGEST, DamagedStoreError, TargetStore, being_read, being_written
 
 
 def summarize_dataset(src: LeRobotSource) -> dict:
@@ -131,8 +131,9 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
             problems.append(f"camera {cam} of the store is not in the dataset")
     changed = store.changed_frames(src)
     if changed:
+        listed = ", ".join(map(str, changed[:10])) + (f" and {len(changed) - 10} more" if len(changed) > 10 else "")
         problems.append(
-            f"episodes {', '.join(map(str, changed))} were computed from other frames: their video files have "
+            f"episodes {listed} were computed from other frames: their video files have "
             "changed since (re-encoded or re-recorded); make the store again with phrvla-precompute --overwrite"
         )
     expected_mask = np.ones(store.num_frames, dtype=bool)
@@ -145,6 +146,12 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
         problems.append(
             "meta/complete has lost its chunk file: every episode reads as incomplete, complete ones included; "
             "re-run phrvla-precompute to recompute them"
+        )
+    digests = store.root["meta"][FRAMES_DIGEST] if store.records_frames else None
+    if digests is not None and digests.nchunks_initialized < digests.nchunks:
+        problems.append(
+            f"meta/{FRAMES_DIGEST} has lost its chunk file: the frames of complete episodes can no longer be "
+            "checked against the dataset; make the store again with phrvla-precompute --overwrite"
         )
     complete = store.complete()
     work = [(e, cam) for e, ok in zip(src.episodes, complete, strict=True) if ok for cam in store.cameras]

@@ -12,6 +12,7 @@ at any moment resumes by recomputing just the incomplete episodes.
 from __future__ import annotations
 
 import functools
+import glob
 import logging
 import math
 import os
@@ -526,16 +527,18 @@ def _recover_killed_replacement(out: Path) -> None:
     writer lock (no other run is replacing or creating it now): the old store moved aside (`_swap`) goes back where
     no store took its place, and is otherwise kept and named; a creation's temporary directory is deleted (it never
     became a store)."""
-    for aside in sorted(out.parent.glob(f".{out.name}.replaced-*")):
-        if not out.exists() and is_store(aside):
-            os.rename(aside, out)
-            log.warning("an --overwrite of %s was killed before its new store existed; the old store is back", out)
-        else:
+    name = glob.escape(out.name)  # a name like run[1].zarr is not a pattern matching another store's
+    asides = sorted(out.parent.glob(f".{name}.replaced-*"))
+    if len(asides) == 1 and not out.exists() and is_store(asides[0]):
+        os.rename(asides[0], out)
+        log.warning("an --overwrite of %s was killed before its new store existed; the old store is back", out)
+    else:  # a new store in place, or several killed replacements: which one to keep is the user's call
+        for aside in asides:
             log.warning(
-                "an --overwrite of %s was killed after its new store existed; the old store is still at %s: delete it "
-                "once you no longer need it", out, aside,
+                "an --overwrite of %s was killed midway; a store it had moved aside is still at %s: move it back or "
+                "delete it", out, aside,
             )  # fmt: skip
-    for tmp in out.parent.glob(f".{out.name}.creating-*"):
+    for tmp in out.parent.glob(f".{name}.creating-*"):
         shutil.rmtree(tmp, ignore_errors=True)
 
 

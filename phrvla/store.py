@@ -294,9 +294,9 @@ class TargetStore:
                     raise
                 raise StoreExistsError(f"another run created the store {path} meanwhile") from e
         except OSError as e:  # e.g. a full disk while its metadata is written
-            raise PhrvlaError(
-                f"cannot create the store at {path} ({e.strerror or e}); choose an --out with room"
-            ) from e
+            full = e.errno in (errno.ENOSPC, errno.EDQUOT)
+            advice = "free space or choose another --out" if full else "choose another --out"
+            raise PhrvlaError(f"cannot create the store at {path} ({e.strerror or e}); {advice}") from e
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         return cls.open(path, mode="r+")
@@ -332,6 +332,10 @@ class TargetStore:
         missing = [k for k in ("cameras", "num_frames", "num_patches", "dim", "dtype", "layout") if k not in a]
         if missing:
             raise damaged(self.path, f"its root attributes lack {', '.join(missing)}")
+        if version >= 3 and FRAMES_DIGEST not in self.root.get("meta", {}):
+            raise DamagedStoreError(
+                f"{where} is incomplete: missing 'meta/{FRAMES_DIGEST}'; recreate it with --overwrite"
+            )
         n, p, d = a["num_frames"], a["num_patches"], a["dim"]
         try:
             meta = self.root["meta"]
@@ -398,32 +402,37 @@ class TargetStore:
 
     # -- writing ------------------------------------------------------------------------------------------------------
     def write_rows(self, camera: str, start: int, rows: dict[str, np.ndarray]) -> None:
-        """Writes rows `start..start+T-1` of every array of a camera (each shard file is replaced atomically)."""
+        """Writes rows `start..start+T-1` of every array of a camera (each shard file is replaced atomically), and
+        syncs the files written to the disk (fsync), so that a flag set after it never outlives its rows."""
         self._check_writable()
         for i, name in enumerate(ARRAYS):
             if i == 2:
                 crash_point("write")
             self._open(camera, name)[start : start + len(rows[name])] = rows[name]
+        self._sync_rows(camera, start, start + len(rows[ARRAYS[0]]) - 1)
 
     def mark_complete(self, positions: list[int], digests: list[int] | None = None) -> None:
-        """Marks episodes (positions in `episodes()`) complete; call only after their rows are written. Their
-        shard files reach the disk first (fsync), then the flags do: after a power loss or an OS crash too, a
-        complete episode's rows are on disk. `digests`: the episodes' `LeRobotSource.frames_digest`, recorded
-        before the flags (stores of format version 3)."""
+        """Marks episodes (positions in `episodes()`) complete; call only after their rows are written
+        (`write_rows` syncs them). `digests`: the episodes' `LeRobotSource.frames_digest`, synced before the flags
+        (stores of format version 3); the flags are synced last: after a power loss or an OS crash too, a
+        complete episode's rows and digest are on disk."""
         self._check_writable()
         crash_point("mark")
-        episodes = self.episodes()
-        self._sync([(episodes[i].first, episodes[i].last) for i in positions])
-        synced = [self.path / "meta" / "complete" / "c" / "0"]
-        if digests is not None and self.records_frames:
-            recorded = self.read("meta", FRAMES_DIGEST)
-            recorded[positions] = digests
-            self._open("meta", FRAMES_DIGEST)[:] = recorded
-            synced.insert(0, self.path / "meta" / FRAMES_DIGEST / "c" / "0")
-        flags = self.complete()
-        flags[positions] = True
-        self._open("meta", "complete")[:] = flags
-        self._sync_files(synced)
+        try:
+            if digests is not None and self.records_frames:  # on the disk before the flags that vouch for them
+                recorded = self.read("meta", FRAMES_DIGEST)
+                recorded[positions] = digests
+                self._open("meta", FRAMES_DIGEST)[:] = recorded
+                self._sync_files([self.path / "meta" / FRAMES_DIGEST / "c" / "0"], self.path / "meta")
+            flags = self.complete()
+            flags[positions] = True
+            self._open("meta", "complete")[:] = flags
+            self._sync_files([self.path / "meta" / "complete" / "c" / "0"], self.path / "meta")
+        except OSError as e:
+            raise PhrvlaError(
+                f"marking episodes complete in {self.path} failed ({e.strerror or e}); completed episodes are kept, "
+                "fix the cause and re-run the same command"
+            ) from e
 
     @property
     def records_frames(self) -> bool:
@@ -433,34 +442,38 @@ class TargetStore:
     def changed_frames(self, src, positions: list[int] | None = None) -> list[int]:
         """Episode indices among the complete ones (`positions` in `episodes()`; None: all) whose frames in `src`
         are not those their rows were computed from (re-encoded or re-recorded in place); [] for older stores."""
-        if not self.records_frames or any(c not in getattr(src, "cameras", {}) for c in self.cameras):
+        videos = {k for k, c in src.cameras.items() if c.stored_as == "video"}
+        if not self.records_frames or not set(self.cameras) <= videos:
             return []  # an older store; or another dataset, which its fingerprint tells
         recorded, done, episodes = self.read("meta", FRAMES_DIGEST), self.complete(), self.episodes()
         positions = range(len(episodes)) if positions is None else positions
-        return [
-            episodes[i].index
-            for i in positions
-            if done[i] and recorded[i] and int(recorded[i]) != src.frames_digest(episodes[i].index, self.cameras)
-        ]
+        changed = []
+        for i in positions:
+            if done[i] and recorded[i]:  # 0: not recorded (a header that could not be read whole)
+                now = src.frames_digest(episodes[i].index, self.cameras)
+                if now and now != int(recorded[i]):  # 0 now: a video missing or cut short, which decoding says
+                    changed.append(episodes[i].index)
+        return changed
 
-    def _sync(self, row_ranges: list[tuple[int, int]]) -> None:
-        """fsync of every shard (or chunk) file that holds a row of `row_ranges` (inclusive), in every array."""
-        files = set()
-        for cam in self.cameras:
-            for name in ARRAYS:
-                arr = self._open(cam, name)
-                rows, rest = (arr.shards or arr.chunks)[0], ["0"] * (arr.ndim - 1)
-                for first, last in row_ranges:
-                    files |= {
-                        self.path / cam / name / "/".join(["c", str(k), *rest])
-                        for k in range(first // rows, last // rows + 1)
-                    }
-        self._sync_files(sorted(files))
+    def _sync_rows(self, camera: str, first: int, last: int) -> None:
+        """fsync of every shard (or chunk) file of a camera's arrays that holds a row of `first..last`."""
+        for name in ARRAYS:
+            arr = self._open(camera, name)
+            rows, rest = (arr.shards or arr.chunks)[0], ["0"] * (arr.ndim - 1)
+            files = [
+                self.path / camera / name / "/".join(["c", str(k), *rest])
+                for k in range(first // rows, last // rows + 1)
+            ]
+            self._sync_files(files, self.path / camera / name)
 
     @staticmethod
-    def _sync_files(files: list[Path]) -> None:
-        """fsync of `files` that exist, then of their directories (which hold the renames that replaced them)."""
-        for f in [*files, *sorted({f.parent for f in files})]:
+    def _sync_files(files: list[Path], top: Path) -> None:
+        """fsync of `files` that exist, then of the directories from theirs up to `top` (the renames that replaced
+        the files, the directories made for new ones)."""
+        dirs = set()
+        for f in files:
+            dirs |= {d for d in f.parents if d == top or top in d.parents}
+        for f in [*files, *sorted(dirs, key=lambda d: -len(d.parts))]:
             try:
                 fd = os.open(f, os.O_RDONLY)
             except FileNotFoundError:  # a shard of rows all NaN fill is never written

@@ -134,7 +134,7 @@ def assert_same_store(a_path, b_path) -> None:
     from phrvla.store import ARRAYS
 
     a, b = zarr.open_group(a_path, mode="r"), zarr.open_group(b_path, mode="r")
-    for name in ("episode_index", "first_index", "last_index", "complete", "delta_valid"):
+    for name in ("episode_index", "first_index", "last_index", "complete", "delta_valid", "frames_digest"):
         np.testing.assert_array_equal(a["meta"][name][:], b["meta"][name][:])
     for name in ARRAYS:
         np.testing.assert_allclose(a[WRIST][name][:], b[WRIST][name][:], rtol=1e-3, atol=1e-3)

@@ -275,7 +275,7 @@ def test_full_disk_fails_with_one_line_and_keeps_completed_work(tmp_path, datase
     out = tmp_path / "smaller" / "mnt" / "s.zarr"
     r = _in_small_filesystem(tmp_path / "smaller", "size=48k", _base(dataset_root, siglip_dir, out))
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr  # was: zarr's OSError traceback
-    assert f"error: cannot create the store at {out} (No space left on device); choose an --out" in r.stderr
+    assert f"error: cannot create the store at {out} (No space left on device); free space or choose" in r.stderr
 
 
 def test_read_only_output_location(tmp_path, dataset_root, siglip_dir):
@@ -558,3 +558,48 @@ def test_an_out_that_is_a_link_writes_the_store_it_points_to(tmp_path, dataset_r
     (tmp_path / "e.zarr").symlink_to(empty)  # a link to an empty directory
     assert precompute(*_base(dataset_root, siglip_dir, tmp_path / "e.zarr")) == 0  # was: NotADirectoryError
     assert (empty / "zarr.json").is_file()
+
+
+def test_a_shared_video_cut_short_and_restored_resumes_its_store(tmp_path, dataset_root, siglip_dir, capsys):
+    root = copy_tree(dataset_root, tmp_path / "data")
+    (video,) = (root / "videos" / FRONT).rglob("*.mp4")  # every episode of the camera in one file
+    good = video.read_bytes()
+    video.write_bytes(good[: len(good) * 6 // 10])  # its header intact: the first episode still decodes
+    out = tmp_path / "s.zarr"
+    assert precompute(*_base(root, siglip_dir, out)) == 1
+    done = TargetStore.open(out).complete()
+    assert done.any() and not done.all()
+    video.write_bytes(good)  # restored
+    assert precompute(*_base(root, siglip_dir, out)) == 0  # was: "made with other frames of episodes 0"
+    assert TargetStore.open(out).complete().all()
+    capsys.readouterr()
+    video.unlink()  # gone (e.g. not downloaded yet): which frames it held cannot be told, so nothing is refused
+    from phrvla.dataset import LeRobotSource
+
+    assert TargetStore.open(out).changed_frames(LeRobotSource(REPO_ID, root)) == []  # was: every episode "changed"
+
+
+def test_recovery_of_a_killed_overwrite_touches_only_its_own_store(tmp_path, siglip_store, caplog):
+    from phrvla.precompute import _recover_killed_replacement
+
+    other = copy_tree(siglip_store, tmp_path / ".run1.zarr.replaced-0000abcd")  # another store's, run1.zarr
+    creating = tmp_path / ".run1.zarr.creating-0000abcd"
+    creating.mkdir()
+    _recover_killed_replacement(tmp_path / "run[1].zarr")  # was: a glob pattern that matched run1.zarr's
+    assert other.is_dir() and creating.is_dir() and not (tmp_path / "run[1].zarr").exists()
+    first = copy_tree(siglip_store, tmp_path / ".s.zarr.replaced-00000001")  # two killed replacements of s.zarr
+    second = copy_tree(siglip_store, tmp_path / ".s.zarr.replaced-00000002")
+    with caplog.at_level("WARNING", logger="phrvla.precompute"):
+        _recover_killed_replacement(tmp_path / "s.zarr")
+    assert first.is_dir() and second.is_dir() and not (tmp_path / "s.zarr").exists()  # was: one moved back, by name
+    assert f"still at {first}" in caplog.text and f"still at {second}" in caplog.text
+
+
+def test_check_of_a_store_whose_camera_became_images_is_one_report(tmp_path, dataset_root, siglip_store, capsys):
+    images = copy_tree(dataset_root, tmp_path / "images")
+    info = json.loads((images / "meta" / "info.json").read_text())
+    info["features"][FRONT]["dtype"] = "image"
+    (images / "meta" / "info.json").write_text(json.dumps(info))
+    assert inspect(siglip_store, "--check", "--root", images) == 1  # was: a KeyError traceback
+    out = capsys.readouterr()
+    assert "Traceback" not in out.err and "dataset fingerprint differs" in out.out

@@ -167,5 +167,5 @@ def test_an_overwrite_killed_midway_loses_neither_store(
     else:  # killed after the new (float32, empty) store existed: the command run again resumes it
         r = _run(split_dataset_root, siglip_dir, out, None, *overwrite)
         (aside,) = tmp_path.glob(".s.zarr.replaced-*")
-        assert r.returncode == 0 and f"the old store is still at {aside}" in r.stderr, r.stderr  # was: not said
+        assert r.returncode == 0 and f"a store it had moved aside is still at {aside}" in r.stderr, r.stderr
         assert tree_digest(aside) == before and TargetStore.open(out).complete().all()
