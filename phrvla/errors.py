@@ -30,6 +30,12 @@ def check_device(device: str) -> None:
         raise PhrvlaError(f"--device must be cpu, cuda or cuda:N, got '{device}'")
 
 
+def listed(items: Sequence, limit: int = 5) -> str:
+    """`items` for a one-line message: "0, 1, 2", or the first `limit` and "and N more"."""
+    more = f" and {len(items) - limit} more" if len(items) > limit else ""
+    return ", ".join(map(str, items[:limit])) + more
+
+
 def first_line(error: BaseException) -> str:
     """The first line of an exception's message ("" when it has none), for one-line errors that name a cause."""
     text = str(error).strip()

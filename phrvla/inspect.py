@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from phrvla.dataset import LeRobotSource
-from phrvla.errors import PhrvlaError
+from phrvla.errors import PhrvlaError, listed
 from phrvla.store import ARRAYS, FRAMES_DIGEST, DamagedStoreError, TargetStore, being_read, being_written
 
 
@@ -131,9 +131,8 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
             problems.append(f"camera {cam} of the store is not in the dataset")
     changed = store.changed_frames(src)
     if changed:
-        listed = ", ".join(map(str, changed[:10])) + (f" and {len(changed) - 10} more" if len(changed) > 10 else "")
         problems.append(
-            f"episodes {listed} were computed from other frames: their video files have "
+            f"episodes {listed(changed, 10)} were computed from other frames: their video files have "
             "changed since (re-encoded or re-recorded); make the store again with phrvla-precompute --overwrite"
         )
     expected_mask = np.ones(store.num_frames, dtype=bool)

@@ -386,7 +386,7 @@ def _store_mismatch(store, src, args) -> str | None:
     path = args.encoder_path or ENCODERS[args.encoder].default_checkpoint
     if Path(path).is_dir() and weights_sha256(Path(path)) != enc["weights_sha256"]:
         return f"other encoder weights (from {enc['checkpoint']}) than those in {path}"
-    if Path(path).is_dir() and enc.get("config_sha256", config_sha256(Path(path))) != config_sha256(Path(path)):
+    if Path(path).is_dir() and "config_sha256" in enc and config_sha256(Path(path)) != enc["config_sha256"]:
         return f"other encoder configs (from {enc['checkpoint']}) than those in {path}"
     if not Path(path).is_dir() and path != enc["checkpoint"]:
         return f"encoder weights from {enc['checkpoint']}, the config asks for {path}"

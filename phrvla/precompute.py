@@ -33,7 +33,7 @@ from tqdm import tqdm
 from phrvla import __version__
 from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
-from phrvla.errors import PhrvlaError, check_device, first_line
+from phrvla.errors import PhrvlaError, check_device, first_line, listed
 from phrvla.faults import crash_point
 from phrvla.store import (
     ARRAYS,
@@ -153,8 +153,9 @@ def _frames_mismatch(store: TargetStore, src: LeRobotSource) -> str | None:
     changed = store.changed_frames(src)
     if not changed:
         return None
-    listed = ", ".join(map(str, changed[:5])) + (" ..." if len(changed) > 5 else "")
-    return f"other frames of episodes {listed}: their video files have changed since (re-encoded or re-recorded)"
+    return (
+        f"other frames of episodes {listed(changed)}: their video files have changed since (re-encoded or re-recorded)"
+    )
 
 
 def mark_with_frames(store: TargetStore, src: LeRobotSource, positions: list[int]) -> None:

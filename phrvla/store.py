@@ -439,16 +439,15 @@ class TargetStore:
         """Whether the store records each complete episode's frames digest (format version 3 on)."""
         return FRAMES_DIGEST in self.root["meta"]
 
-    def changed_frames(self, src, positions: list[int] | None = None) -> list[int]:
-        """Episode indices among the complete ones (`positions` in `episodes()`; None: all) whose frames in `src`
-        are not those their rows were computed from (re-encoded or re-recorded in place); [] for older stores."""
+    def changed_frames(self, src) -> list[int]:
+        """Indices of the complete episodes whose frames in `src` are not those their rows were computed from
+        (re-encoded or re-recorded in place); [] for older stores."""
         videos = {k for k, c in src.cameras.items() if c.stored_as == "video"}
         if not self.records_frames or not set(self.cameras) <= videos:
             return []  # an older store; or another dataset, which its fingerprint tells
         recorded, done, episodes = self.read("meta", FRAMES_DIGEST), self.complete(), self.episodes()
-        positions = range(len(episodes)) if positions is None else positions
         changed = []
-        for i in positions:
+        for i in range(len(episodes)):
             if done[i] and recorded[i]:  # 0: not recorded (a header that could not be read whole)
                 now = src.frames_digest(episodes[i].index, self.cameras)
                 if now and now != int(recorded[i]):  # 0 now: a video missing or cut short, which decoding says

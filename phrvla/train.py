@@ -30,7 +30,7 @@ import torch
 from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
-from phrvla.errors import PhrvlaError, check_device, first_line
+from phrvla.errors import PhrvlaError, check_device, first_line, listed
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy
@@ -178,9 +178,8 @@ def _check_store_matches_dataset(store: TargetStore, src) -> None:
     changed = store.changed_frames(src)
     if changed:
         raise PhrvlaError(
-            f"target store {store.path} holds the latents of other frames of episodes "
-            f"{', '.join(map(str, changed[:5]))}{' ...' if len(changed) > 5 else ''}: their video files in "
-            f"{src.root} have changed since (re-encoded or re-recorded); make the store again with "
+            f"target store {store.path} holds the latents of other frames of episodes {listed(changed)}: their "
+            f"video files in {src.root} have changed since (re-encoded or re-recorded); make the store again with "
             "phrvla-precompute --overwrite"
         )
 
@@ -423,14 +422,12 @@ def prepare(cfg: TrainConfig) -> Run:
     checkpoint = last_checkpoint(cfg.output_dir) if cfg.resume else None
     if cfg.resume and checkpoint is None:
         raise PhrvlaError(f"--resume: no checkpoint in {cfg.output_dir}/checkpoints; start without --resume")
-    resumed = None  # the checkpoint's RUN_SETTINGS
+    resumed = saved_config = None  # the checkpoint's RUN_SETTINGS, and its policy's config as saved
     if checkpoint is not None:
         with _reading_checkpoint(checkpoint):
             resumed = _check_resumable(cfg, accelerator, checkpoint / "training_state", store)
-    cameras, saved_config = cfg.cameras, None
-    if checkpoint is not None:  # the run's own policy config, as saved
-        with _reading_checkpoint(checkpoint):
             saved_config = json.loads((checkpoint / "training_state" / PHR_STATE_DIR / "config.json").read_text())
+    cameras = cfg.cameras
     if cameras is None and checkpoint is not None:  # the run's own cameras (the default was another before session 7)
         cameras = tuple(saved_config["target_cameras"])
     elif cameras is None:
@@ -658,8 +655,8 @@ def _split_episodes(
         missing = sorted(set(train_eps + held_eps) - set(episodes))
         if missing:
             raise PhrvlaError(
-                f"--resume: the checkpoint trained on episodes {', '.join(map(str, missing[:5]))}"
-                f"{' ...' if len(missing) > 5 else ''}, which are not complete in {store.path} now; resume with the "
+                f"--resume: the checkpoint trained on episodes {listed(missing)}, which are not complete in "
+                f"{store.path} now; resume with the "
                 "store it trained on, or start a new --output-dir"
             )
         return train_eps, held_eps

@@ -69,23 +69,26 @@ def test_training_writes_lerobot_checkpoints_metrics_and_a_plain_smolvla(tmp_pat
     )
 
 
-def test_resume_reproduces_the_uninterrupted_losses(tmp_path, siglip_store, vlm_dir, monkeypatch):
-    full = train(_cfg(siglip_store, tmp_path / "full", vlm_dir))
-
+def _interrupted_after(steps: int, cfg: TrainConfig, monkeypatch) -> None:
+    """Trains `cfg` and interrupts it (Ctrl-C) as step `steps + 1` starts."""
     import phrvla.train as tr
 
     real, calls = tr.train_step, []
 
     def interrupted(run, batch, step):
-        if len(calls) == 2:
-            raise KeyboardInterrupt  # the run dies after step 2's checkpoint
+        if len(calls) == steps:
+            raise KeyboardInterrupt
         calls.append(1)
         return real(run, batch, step)
 
-    monkeypatch.setattr(tr, "train_step", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        train(_cfg(siglip_store, tmp_path / "cut", vlm_dir, save_every=2))
-    monkeypatch.undo()
+    with monkeypatch.context() as m, pytest.raises(KeyboardInterrupt):
+        m.setattr(tr, "train_step", interrupted)
+        train(cfg)
+
+
+def test_resume_reproduces_the_uninterrupted_losses(tmp_path, siglip_store, vlm_dir, monkeypatch):
+    full = train(_cfg(siglip_store, tmp_path / "full", vlm_dir))
+    _interrupted_after(2, _cfg(siglip_store, tmp_path / "cut", vlm_dir, save_every=2), monkeypatch)  # after step 2's
     resumed = train(_cfg(siglip_store, tmp_path / "cut", vlm_dir, resume=True))
     assert [m["step"] for m in resumed] == [3, 4]
     for a, b in zip(full[2:], resumed, strict=True):
@@ -99,24 +102,11 @@ def test_a_resume_keeps_its_episodes_while_a_precompute_resume_completes_more(
 ):
     import zarr
 
-    import phrvla.train as tr
-
     store = copy_tree(siglip_store, tmp_path / "s.zarr")
     flags = zarr.open_array(store / "meta" / "complete", mode="r+")
     flags[1] = False  # episodes 0 and 2 complete when both runs start: train on 0, hold out 2
     full = train(_cfg(store, tmp_path / "full", vlm_dir, eval_every=2))
-    real, calls = tr.train_step, []
-
-    def interrupted(run, batch, step):
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        calls.append(1)
-        return real(run, batch, step)
-
-    monkeypatch.setattr(tr, "train_step", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        train(_cfg(store, tmp_path / "cut", vlm_dir, save_every=2, eval_every=2))
-    monkeypatch.undo()
+    _interrupted_after(2, _cfg(store, tmp_path / "cut", vlm_dir, save_every=2, eval_every=2), monkeypatch)
     flags[1] = True  # a phrvla-precompute resume completes episode 1 meanwhile
     record = json.loads((tmp_path / "cut" / "checkpoints" / "last" / "training_state" / "phrvla_run.json").read_text())
     assert (record["train_episodes"], record["heldout_episodes"]) == ([0], [2])
@@ -156,19 +146,9 @@ def test_resume_logs_each_step_once_and_a_new_run_cannot_write_into_an_old_ones_
 ):
     import phrvla.train as tr
 
-    real, calls = tr.train_step, []
-
-    def interrupted(run, batch, step):
-        if len(calls) == 3:
-            raise KeyboardInterrupt  # step 3 ran and was logged, its checkpoint (at 4) never came
-        calls.append(1)
-        return real(run, batch, step)
-
     out = tmp_path / "cut"
-    monkeypatch.setattr(tr, "train_step", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        train(_cfg(siglip_store, out, vlm_dir, save_every=2))
-    monkeypatch.undo()
+    # step 3 ran and was logged, its checkpoint (at 4) never came
+    _interrupted_after(3, _cfg(siglip_store, out, vlm_dir, save_every=2), monkeypatch)
     log = out / "metrics.jsonl"
     with log.open("a") as f:
         f.write('{"step": 3, "loss": 0.1')  # a line cut short by a crash

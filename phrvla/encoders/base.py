@@ -147,9 +147,7 @@ class Frozen:
     model: torch.nn.Module  # eval mode, requires_grad False
     config: object  # the checkpoint's transformers config
     directory: Path
-    provenance: (
-        dict  # EncoderInfo's checkpoint, source, resolved_path, revision, weights and config sha256, random_init
-    )
+    provenance: dict  # EncoderInfo's checkpoint, source, resolved_path, revision, two sha256s, random_init
 
     def describe(self, *, name: str, processor, **geometry) -> EncoderInfo:
         """The EncoderInfo of this model; `geometry` gives image_size, patch_size, patch_grid, dim, frame_latent."""
