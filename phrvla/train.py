@@ -298,7 +298,7 @@ def _check_pretrained_fits(path: str, base, inputs: dict, outputs: dict) -> None
         log.info("pretrained policy %s saw cameras %s; it is fine-tuned on the dataset's %s", path, theirs, ours)
 
 
-def _check_vlm(name: str, what: str) -> None:
+def _check_vlm(name: str, what: str, todo: str = "") -> None:
     """The VLM's config loads (SmolVLA builds its architecture from it), else one line instead of a traceback."""
     from transformers import AutoConfig
 
@@ -310,8 +310,8 @@ def _check_vlm(name: str, what: str) -> None:
         kind = "none: the directory has no config.json"  # not the type AutoConfig guessed from its name
     if kind not in ("smolvlm", "idefics3"):  # AutoConfig also guesses a type from the name of an empty directory
         raise PhrvlaError(
-            f"{what} {name}: cannot load a SmolVLM config (model type {kind}); give a SmolVLM directory, or a hub id "
-            "that is cached or reachable from here"
+            f"{what} {name}: cannot load a SmolVLM config (model type {kind}); "
+            + (todo or "give a SmolVLM directory, or a hub id that is cached or reachable from here")
         )
 
 
@@ -436,6 +436,13 @@ def prepare(cfg: TrainConfig) -> Run:
     reader = TargetReader(store, TargetSpec(cameras, cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride))
     torch.manual_seed(cfg.seed)
     if checkpoint is not None:
+        # its architecture, tokenizer and processor come from the VLM it was built around (every weight from the
+        # checkpoint): a VLM moved or deleted since is named here, not read as a damaged checkpoint
+        _check_vlm(
+            saved_config["vlm_model_name"],
+            "--resume: the checkpoint's policy was built around the VLM",
+            "put it back there to resume (its config, tokenizer and processor are read from it)",
+        )
         with _reading_checkpoint(checkpoint):
             policy = _resume_policy(checkpoint / "training_state" / PHR_STATE_DIR)
     else:
@@ -534,6 +541,7 @@ def prepare(cfg: TrainConfig) -> Run:
     model, optimizer = accelerator.prepare(policy, optimizer)
     record = {**_run_settings(cfg, accelerator), "train_episodes": train_eps, "heldout_episodes": held_eps}
     record["store"] = _store_identity(store)
+    record["start"] = _start(cfg)
     return Run(
         cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean, buffers,
         record,
@@ -612,6 +620,15 @@ def _store_identity(store: TargetStore) -> dict:
     }
 
 
+def _start(cfg: TrainConfig) -> dict:
+    """What the run's policy was built from: `--vlm-path` or `--policy-path`, a directory as its resolved path."""
+
+    def where(path: str | None) -> str | None:
+        return str(Path(path).resolve()) if path is not None and Path(path).exists() else path
+
+    return {"vlm_path": where(cfg.vlm_path), "policy_path": where(cfg.policy_path)}
+
+
 def _check_resumable(cfg: TrainConfig, accelerator, state: Path, store: TargetStore) -> dict | None:
     """Before anything is built: the checkpoint has steps left, and this command repeats its run's settings and
     reads the targets it trained on. Returns the checkpoint's RUN_SETTINGS (None where it predates them)."""
@@ -634,6 +651,15 @@ def _check_resumable(cfg: TrainConfig, accelerator, state: Path, store: TargetSt
     if "store" not in record:  # written before session 11
         log.warning("the checkpoint does not record its store and episodes: they are not checked")
         return None
+    theirs, ours = record.get("start"), _start(cfg)  # written since session 12
+    if theirs is not None and theirs != ours:
+        flag = "--vlm-path" if theirs["vlm_path"] is not None else "--policy-path"
+        asked = "--vlm-path" if ours["vlm_path"] is not None else "--policy-path"
+        raise PhrvlaError(
+            f"--resume: the checkpoint's policy was built from {flag} {theirs['vlm_path'] or theirs['policy_path']}, "
+            f"this command gives {asked} {ours['vlm_path'] or ours['policy_path']}; a resumed run keeps its policy: "
+            "give the same, or start a new --output-dir"
+        )
     here = _store_identity(store)
     for key, value in record["store"].items():
         if here.get(key) != value:

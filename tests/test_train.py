@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -543,6 +544,25 @@ def test_resume_with_other_target_settings_is_refused(tmp_path, siglip_store, vl
              policy_cameras=(FRONT,))
     )  # fmt: skip
     assert [m["step"] for m in resumed] == [2]
+
+
+def test_a_resume_from_another_start_is_refused_and_a_moved_vlm_is_named(tmp_path, siglip_store, vlm_dir):
+    vlm = copy_tree(vlm_dir, tmp_path / "vlm")  # the run's own VLM, which is moved away below
+    train(_cfg(siglip_store, tmp_path / "run", vlm, steps=1))
+    # the policy is the checkpoint's: another starting point would go unused (was: ignored without a word)
+    with pytest.raises(
+        PhrvlaError, match=re.escape(f"built from --vlm-path {vlm}, this command gives --vlm-path {vlm_dir};")
+    ):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True))
+    export = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
+    with pytest.raises(PhrvlaError, match=re.escape(f"gives --policy-path {export.resolve()}; a resumed run keeps")):
+        train(_cfg(siglip_store, tmp_path / "run", vlm, steps=2, resume=True, vlm_path=None, policy_path=str(export)))
+    # the same directory by another path (a symlink, relative) is the same start
+    (tmp_path / "link").symlink_to(vlm)
+    assert train(_cfg(siglip_store, tmp_path / "run", tmp_path / "link", steps=2, resume=True))[-1]["step"] == 2
+    vlm.rename(tmp_path / "moved")  # the checkpoint reads the VLM's config and tokenizer from where it was
+    with pytest.raises(PhrvlaError, match=re.escape(f"built around the VLM {vlm}: cannot load a SmolVLM config")):
+        train(_cfg(siglip_store, tmp_path / "run", vlm, steps=3, resume=True))  # was: "checkpoint is damaged"
 
 
 def test_resume_from_a_checkpoint_of_another_head_is_refused_not_randomly_filled(tmp_path, siglip_store, vlm_dir):
