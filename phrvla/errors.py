@@ -42,6 +42,15 @@ def first_line(error: BaseException) -> str:
     return text.splitlines()[0] if text else ""
 
 
+def out_of_memory(error: BaseException) -> bool:
+    """A failed torch allocation: CUDA's `OutOfMemoryError`, or the CPU allocator's RuntimeError."""
+    import torch
+
+    return isinstance(error, torch.OutOfMemoryError) or (
+        isinstance(error, RuntimeError) and "can't allocate memory" in str(error)
+    )
+
+
 def _message(e: PhrvlaError) -> str:
     """The error's line; for one raised in a DataLoader worker, the original line, not torch's re-raise text
     ("Caught PhrvlaError in DataLoader worker process 0. Original Traceback ...", which ends with it)."""

@@ -30,7 +30,7 @@ import torch
 from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
-from phrvla.errors import PhrvlaError, check_device, first_line, listed
+from phrvla.errors import PhrvlaError, check_device, first_line, listed, out_of_memory
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy
@@ -944,6 +944,14 @@ def _train(cfg: TrainConfig) -> list[dict]:
                     save(run, step)
                 acc.wait_for_everyone()
             t_data = time.perf_counter()
+    except RuntimeError as e:  # in a step or its held-out check
+        if not out_of_memory(e):
+            raise
+        raise PhrvlaError(
+            f"out of {acc.device.type} memory at step {run.start_step + len(history) + 1} with --batch-size "
+            f"{cfg.batch_size} ({first_line(e)[:120]}); checkpoints saved are kept: resume with more processes at the "
+            "same global batch (accelerate launch), or lower --batch-size in a new --output-dir"
+        ) from e
     finally:
         bar.close()
         if metrics_file is not None:

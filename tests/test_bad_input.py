@@ -218,6 +218,32 @@ def test_a_decode_worker_that_dies_gives_a_clear_error(tmp_path, dataset_root, s
     assert zarr.open_group(out, mode="r")["meta"]["complete"][:].all()
 
 
+def test_an_encoder_out_of_memory_is_one_line_and_the_run_resumes(
+    tmp_path, dataset_root, siglip_dir, monkeypatch, capsys
+):
+    from phrvla.dataset import LeRobotSource
+    from phrvla.encoders.base import FrameEncoder
+    from phrvla.inspect import check_store
+
+    real, calls = FrameEncoder.encode, []
+
+    def exhausted(self, pixels):
+        calls.append(len(pixels))
+        if len(calls) == 3:  # as CUDA raises it (the CPU allocator's RuntimeError is told apart the same way)
+            raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB. GPU 0 has 1.5 GiB free.")
+        return real(self, pixels)
+
+    monkeypatch.setattr(FrameEncoder, "encode", exhausted)
+    out = tmp_path / "s.zarr"
+    assert precompute(*_base(dataset_root, siglip_dir, out), "--batch-size", "4") == 2  # was: a traceback
+    line = _error_line(capsys)
+    assert "the encoder ran out of cpu memory on a batch of 4 frames (CUDA out of memory. Tried" in line
+    assert "lower --batch-size and re-run to resume" in line
+    monkeypatch.undo()
+    assert precompute(*_base(dataset_root, siglip_dir, out), "--batch-size", "4") == 0
+    assert check_store(TargetStore.open(out), LeRobotSource(REPO_ID, dataset_root)) == []
+
+
 def test_camera_stored_as_images_is_refused(tmp_path, dataset_root, siglip_dir, capsys):
     images = copy_tree(dataset_root, tmp_path / "images")
     info = json.loads((images / "meta" / "info.json").read_text())

@@ -393,6 +393,32 @@ def test_an_interrupted_run_is_told_to_resume_with_the_flag(monkeypatch, capsys)
     assert "interrupted; checkpoints already saved are kept; re-run with --resume" in capsys.readouterr().err
 
 
+def test_out_of_memory_in_a_step_is_one_line_and_keeps_the_checkpoints(
+    tmp_path, siglip_store, vlm_dir, monkeypatch, capsys
+):
+    from phrvla.policy.future_head import FutureHead
+
+    real, calls = FutureHead.forward, []
+
+    def exhausted(self, z):
+        calls.append(z.shape)
+        if len(calls) == 3:  # step 2 (after step 1 and its held-out check)
+            raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 20.00 GiB. GPU 0 has 2.1 GiB free.")
+        return real(self, z)
+
+    monkeypatch.setattr(FutureHead, "forward", exhausted)
+    out = tmp_path / "run"
+    args = ["--targets", siglip_store, "--vlm-path", vlm_dir, "--output-dir", out, "--steps", 3, "--horizon", 3,
+            "--num-workers", 0, "--save-every", 1, "--eval-every", 1, *_policy_set(TINY_POLICY)]  # fmt: skip
+    rc, err = _cli(capsys, *args)  # was: a traceback
+    assert rc == 2 and "out of cpu memory at step 2 with --batch-size 8 (CUDA out of memory. Tried" in err
+    assert "checkpoints saved are kept" in err
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000001", "last"]
+    monkeypatch.undo()
+    rc, _ = _cli(capsys, *args, "--resume")
+    assert rc == 0 and [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines()] == [1, 2, 3]
+
+
 class _Damaged(torch.utils.data.Dataset):
     def __len__(self):
         return 4
