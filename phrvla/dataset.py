@@ -24,6 +24,12 @@ from phrvla.errors import PhrvlaError, first_line
 
 CODEBASE_VERSION = "v3.0"
 TOLERANCE_S = 1e-4  # LeRobotDataset's default timestamp tolerance
+WRIST_LIKE = ("wrist", "gripper", "hand", "eye_in_hand")  # camera key parts of a wrist-mounted camera
+
+
+def wrist_like(camera: str) -> bool:
+    """The camera key names a wrist-mounted (gripper, hand, eye-in-hand) camera: the paper's target camera."""
+    return any(w in camera.lower() for w in WRIST_LIKE)
 
 
 @dataclass(frozen=True)

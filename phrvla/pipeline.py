@@ -318,7 +318,7 @@ def plan(p: Pipeline) -> list[Step]:
                 result = res / "results.json"
             else:
                 continue
-            todo = partial(_eval_todo, result, policy / "config.json")
+            todo = partial(_eval_todo, result, policy / "config.json", _reader(p))
             steps.append(Step(f"evaluate {tag}", cli, argv, todo, after=train))
     plots = out / "plots"
     run_dirs = [str(out / "runs" / f"{r['name']}-s{seed}") for r in p.runs for seed in p.seeds]
@@ -471,10 +471,15 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
     return step, None
 
 
-def _eval_todo(result: Path, policy_config: Path) -> list[str] | None:
-    """None (done) when the result is there and not older than the checkpoint it evaluates (by modification time):
-    a run trained on, or again, is evaluated again (`Step.after` covers a dry run, before the training)."""
+def _eval_todo(result: Path, policy_config: Path, read: Callable[[Path], dict]) -> list[str] | None:
+    """None (done) when the result is there, reads (`read`: the results step's reader), and is not older than the
+    checkpoint it evaluates (by modification time): a run trained on, or again, is evaluated again (`Step.after`
+    covers a dry run, before the training), and so is one whose result file is malformed (cut short)."""
     if not result.is_file():
+        return []
+    try:
+        read(result.parent)
+    except PhrvlaError:
         return []
     stale = policy_config.is_file() and policy_config.stat().st_mtime > result.stat().st_mtime
     return [] if stale else None

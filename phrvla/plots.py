@@ -17,7 +17,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from matplotlib.ticker import MaxNLocator
 
-from phrvla.dataset import Episode, LeRobotSource
+from phrvla.dataset import Episode, LeRobotSource, wrist_like
 from phrvla.errors import PhrvlaError
 from phrvla.store import TargetStore
 
@@ -60,8 +60,9 @@ def camera_label(key: str) -> str:
 
 
 def camera_order(cameras: list[str]) -> list[str]:
-    """Wrist cameras first, then the others (third-person), each group in store order."""
-    return sorted(cameras, key=lambda c: "wrist" not in c)
+    """Wrist-like cameras first (`wrist_like`: wrist, gripper, hand, eye-in-hand), then the others
+    (third-person), each group in store order."""
+    return sorted(cameras, key=lambda c: not wrist_like(c))
 
 
 # -- store figures --------------------------------------------------------------------------------------------------

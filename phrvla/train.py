@@ -30,6 +30,7 @@ import torch
 from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
+from phrvla.dataset import wrist_like
 from phrvla.errors import PhrvlaError, check_device, first_line, listed, out_of_memory
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
@@ -53,7 +54,7 @@ class TrainConfig:
     policy_path: str | None = None  # or: a pretrained SmolVLA (hub id or directory) to start from
     dataset: str | None = None  # repo id; None: the one recorded in the store
     root: Path | None = None  # dataset directory; None: the one recorded in the store
-    cameras: tuple[str, ...] | None = None  # target cameras; None: the store's first camera
+    cameras: tuple[str, ...] | None = None  # target cameras; None: the store's first wrist-like one (or first)
     policy_cameras: tuple[str, ...] | None = None  # cameras the policy sees; None: every dataset camera
     granularity: str = "patch"
     target_type: str = "dynamics"
@@ -184,12 +185,9 @@ def _check_store_matches_dataset(store: TargetStore, src) -> None:
         )
 
 
-WRIST_LIKE = ("wrist", "gripper", "hand", "eye_in_hand")  # camera key parts of a wrist-mounted camera
-
-
 def default_target_camera(cameras: list[str]) -> str:
     """The paper's reference target camera: the first wrist-like key of the store, else its first camera."""
-    wrist = [c for c in cameras if any(w in c.lower() for w in WRIST_LIKE)]
+    wrist = [c for c in cameras if wrist_like(c)]
     choice = (wrist or cameras)[0]
     if not wrist and len(cameras) > 1:
         log.warning("no wrist-like camera among the store's %s; targets from %s (--camera)", cameras, choice)

@@ -252,6 +252,7 @@ def test_a_missing_or_malformed_eval_info_is_one_line_naming_the_file(tmp_path):
     assert "\n" not in msg and msg.startswith(f"{missing} does not exist")
     assert f"lerobot-eval ... --output_dir {missing.parent}" in msg
 
+    evaluate = next(s for s in p.steps if s.name == "evaluate phr-s0")
     no_successes = {"per_task": [{"task_group": "a", "task_id": 0, "metrics": {}}]}
     for text, why in [
         ("{not json", "JSONDecodeError"),
@@ -264,3 +265,6 @@ def test_a_missing_or_malformed_eval_info_is_one_line_naming_the_file(tmp_path):
             read_eval_info(missing.parent)
         msg = str(e.value)
         assert "\n" not in msg and msg.startswith(f"{missing} is not lerobot-eval's eval_info.json") and why in msg
+        assert evaluate.todo() == []  # so re-running the pipeline evaluates again (was: "skip (done)" for ever)
+    _dump(_eval_info({"libero_spatial": [[True, False]]}), missing.parent)
+    assert evaluate.todo() is None

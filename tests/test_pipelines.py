@@ -315,6 +315,13 @@ def test_results_put_runs_side_by_side_with_the_spread_over_seeds(tmp_path):
     assert "| phr | 0.750 ± 0.354 | 2 |" in md
     header = next(line for line in md.splitlines() if "phr-s0" in line)
     assert all(tag in header for tag in rates)  # one column per run and seed
+    evaluate = next(s for s in p.steps if s.name == "evaluate phr-s0")
+    assert evaluate.todo() is None
+    results = tmp_path / "eval" / "phr-s0" / "results.json"
+    results.write_text(results.read_text()[:40])  # cut short (a full disk): evaluated again, and the table says so
+    assert evaluate.todo() == []
+    with pytest.raises(PhrvlaError, match=f"^{results} is not phrvla-eval's results.json \\(JSONDecodeError: .*again$"):
+        pipeline_results(p)  # was: a JSONDecodeError traceback
 
 
 def test_a_recording_is_done_only_once_its_bookkeeping_is_written(tmp_path):

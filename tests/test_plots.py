@@ -214,3 +214,15 @@ def test_grid_extent_is_where_the_encoders_processor_puts_its_input(name):
         y, x = np.unravel_index(int(pixels.argmax()), pixels.shape)
         want = ((r - top) / (bottom - top) * size, (c - left) / (right - left) * size)
         assert abs(y + 0.5 - want[0]) <= 1 and abs(x + 0.5 - want[1]) <= 1, (y, x, want)
+
+
+def test_figures_put_wrist_like_cameras_first_as_the_trainer_picks_them():
+    from phrvla.plots import camera_order
+
+    # Meta-World's gripper camera (was: left after the third-person one, which only "wrist" moved)
+    assert camera_order(["observation.image", "observation.images.gripper"]) == [
+        "observation.images.gripper",
+        "observation.image",
+    ]
+    cams = ["observation.images.top", "observation.images.Eye_in_hand", "observation.images.front", "o.wrist"]
+    assert camera_order(cams) == ["observation.images.Eye_in_hand", "o.wrist", "observation.images.top", cams[2]]

@@ -1,1 +1,1 @@
-"""Console entry points: `phrvla-precompute` and `phrvla-inspect`."""
+"""Console entry points: phrvla-precompute, -train, -inspect, -pipeline, -eval and -make-metaworld."""

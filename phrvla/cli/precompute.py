@@ -27,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", help="episodes to compute, e.g. '0-9,15,20-' (default: all)")
     p.add_argument("--out", type=Path, required=True, help="target store directory, e.g. stores/NAME.zarr")
     p.add_argument("--batch-size", type=int, default=32, help="frames per encoder forward (default: 32)")
-    p.add_argument("--device", default="cpu", help="cpu or cuda (bf16 autocast on cuda)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (bf16 autocast on cuda)")
     p.add_argument(
         "--workers",
         type=int,

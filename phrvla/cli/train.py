@@ -32,25 +32,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lambda", dest="lambda_align", type=float, default=0.02, help="alignment weight (default 0.02)")
     p.add_argument("--horizon", type=int, default=5, help="supervised future steps H (default 5)")
     p.add_argument("--stride", type=int, default=1, help="frames between supervised steps (default 1)")
-    p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--num-workers", type=int, default=2)
+    p.add_argument("--steps", type=int, default=100, help="optimisation steps in all (default 100)")
+    p.add_argument("--batch-size", type=int, default=8, help="samples per step and process (default 8)")
+    p.add_argument("--num-workers", type=int, default=2, help="DataLoader worker processes (default 2)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default: cpu)")
     p.add_argument(
         "--mixed-precision",
         help="bf16 (autocast) or no (default: bf16 on cuda, no on cpu; 'no' for GPUs without bf16)",
     )
-    p.add_argument("--output-dir", type=Path, default=Path("outputs/train"))
+    p.add_argument("--output-dir", type=Path, default=Path("outputs/train"), help="default: outputs/train")
     p.add_argument("--save-every", type=int, default=0, help="checkpoint every N steps (default: at the end)")
     p.add_argument("--resume", action="store_true", help="continue from OUTPUT_DIR/checkpoints/last")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="decides batches, noise and init (default 0)")
     p.add_argument(
         "--threads",
         type=int,
         help="torch threads of each training process (default: torch's, one per core); on a few CPU cores with "
         "--num-workers W, cores - W keeps the workers' cores free (docs/method.md)",
     )
-    p.add_argument("--holdout-episodes", type=int, default=1, help="last episodes kept out for the head's R²")
+    p.add_argument(
+        "--holdout-episodes", type=int, default=1, help="last episodes kept out for the head's R² (default 1)"
+    )
     p.add_argument("--eval-every", type=int, default=0, help="held-out R² every N steps (default: at the end)")
     p.add_argument("--shuffle-targets", action="store_true", help="control: train on other samples' targets")
     p.add_argument(
@@ -60,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FIELD=VALUE",
         help="set a SmolVLA/PHR config field, e.g. chunk_size=10 or resize_imgs_with_padding=[64,64] (JSON values)",
     )
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs and metrics.jsonl only)")
     return p
 
 

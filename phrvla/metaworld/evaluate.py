@@ -239,4 +239,13 @@ def read_results(out: str | Path) -> dict:
     path = Path(out) / "results.json"
     if not path.is_file():
         raise PhrvlaError(f"{path} does not exist; run phrvla-eval --out {out} first")
-    return json.loads(path.read_text())
+    try:
+        results = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:  # e.g. cut short by a full disk
+        why = f"{type(e).__name__}: {first_line(e)}"
+    else:
+        missing = [k for k in ("tasks", "tiers", "average") if not isinstance(results, dict) or k not in results]
+        if not missing:
+            return results
+        why = f"no {missing[0]}"
+    raise PhrvlaError(f"{path} is not phrvla-eval's results.json ({why}); run phrvla-eval --out {out} again")
