@@ -483,7 +483,7 @@ def prepare(cfg: TrainConfig) -> Run:
             + (f" or hold out fewer than {num_held} episodes (--holdout-episodes)" if num_held else "")
         )
     heldout = None
-    if held_eps:
+    if _has_target_steps(cfg, store, train_eps, held_eps):  # and refuses training samples that have none
         held = LeRobotDataset(src.repo_id, root=src.root, episodes=held_eps, delta_timestamps=delta_timestamps)
         heldout = torch.utils.data.DataLoader(
             PHRDataset(held, reader), batch_size=cfg.batch_size, num_workers=0, collate_fn=collate
@@ -693,6 +693,30 @@ def _split_episodes(
     return episodes[: len(episodes) - num_held], episodes[len(episodes) - num_held :]
 
 
+def _has_target_steps(cfg: TrainConfig, store: TargetStore, train_eps: list[int], held_eps: list[int]) -> bool:
+    """Refuses a run whose training samples have no target step inside their episode (the head would learn
+    nothing: every step masked); False, with a warning, when the held-out ones have none (no R² to report)."""
+    if cfg.lambda_align == 0:
+        return bool(held_eps)
+    length = {e.index: e.length for e in store.episodes()}
+    longest = max(length[e] for e in train_eps)  # step k of frame t is inside its episode when t + k·S <= last
+    if longest <= cfg.stride:
+        raise PhrvlaError(
+            f"no training sample has a target step inside its episode: the longest training episode has {longest} "
+            f"frame(s), and --stride {cfg.stride} needs at least {cfg.stride + 1}; lower --stride, or train on "
+            "longer episodes"
+        )
+    held = max((length[e] for e in held_eps), default=0)
+    if held_eps and held <= cfg.stride:
+        log.warning(
+            "no held-out R² of the head: the held-out episodes %s have at most %d frame(s), no target step inside "
+            "them at --stride %d; they stay out of training (raise --holdout-episodes to score longer ones)",
+            listed(held_eps), held, cfg.stride,
+        )  # fmt: skip
+        return False
+    return bool(held_eps)
+
+
 def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, saved: dict, cameras: tuple[str, ...]) -> None:
     """This command repeats the checkpoint's target settings, and asks for no other policy (`saved`: the policy's
     config.json as the checkpoint holds it)."""
@@ -781,8 +805,10 @@ def heldout_r2(run: Run) -> dict:
     gen = torch.Generator().manual_seed(cfg.seed)
     mean = run.target_mean.to(run.accelerator.device)
     sse = sse_mean = sse_zero = 0.0
+    valid = 0
     for raw in run.heldout:
         batch, t = _split_targets(run, raw)
+        valid += int(t[TARGET_MASK].sum())
         b = t[TARGET].shape[0]
         noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=gen).to(
             run.accelerator.device
@@ -794,6 +820,8 @@ def heldout_r2(run: Run) -> dict:
                 (sse, sse_mean, sse_zero), squared_errors(pred, t[TARGET], t[TARGET_MASK], mean), strict=True
             )
         )
+    if valid == 0:  # no step inside its episode: nothing was scored (was: R² 1.0, from 0 / 0)
+        return {}
     vs_zero, vs_mean = 1 - sse / max(sse_zero, 1e-12), 1 - sse / max(sse_mean, 1e-12)
     main = vs_zero if policy.config.target_type == "dynamics" else vs_mean
     return {"heldout_r2": main, "heldout_r2_vs_zero": vs_zero, "heldout_r2_vs_mean": vs_mean}

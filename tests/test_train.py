@@ -962,3 +962,16 @@ def test_frames_changed_in_place_are_refused_a_moved_dataset_is_not(
     assert precompute(*base, "--root", moved) == 0
     assert TargetStore.open(store).complete().all()
     assert inspect(store, "--check", "--root", moved) == 0
+
+
+def test_episodes_too_short_for_the_stride_are_not_scored_and_a_run_they_leave_no_signal_is_refused(
+    tmp_path, siglip_store, vlm_dir, caplog
+):
+    # held out: episode 2, of 5 frames, holds no step inside itself at stride 5 (was: held-out R² 1.0, from 0 / 0)
+    history = train(_cfg(siglip_store, tmp_path / "a", vlm_dir, steps=1, horizon=1, stride=5))
+    assert "heldout_r2" not in history[-1] and history[-1]["loss_align"] > 0  # the training samples have steps
+    assert "no held-out R² of the head: the held-out episodes 2 have at most 5 frame(s)" in caplog.text
+    # no training sample has one (episodes of 7 and 12 frames, stride 12): refused (was: trained on, loss_align 0)
+    long_chunk = (*TINY_POLICY, ("chunk_size", 20))
+    with pytest.raises(PhrvlaError, match=r"longest training episode has 12 frame\(s\), and --stride 12 needs at le"):
+        train(_cfg(siglip_store, tmp_path / "b", vlm_dir, steps=1, horizon=1, stride=12, policy_overrides=long_chunk))
