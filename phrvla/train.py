@@ -235,9 +235,29 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
     )
     kwargs.update(_policy_overrides(cfg))
     try:
-        return PHRVLAConfig(**kwargs)
+        config = PHRVLAConfig(**kwargs)
     except ValueError as e:
         raise PhrvlaError(str(e)) from e
+    if base is None:
+        _check_dataset_fits(config, inputs, outputs)
+    return config
+
+
+def _check_dataset_fits(config: PHRVLAConfig, inputs: dict, outputs: dict) -> None:
+    """SmolVLA built around a VLM (`--vlm-path`) takes the dataset's state, action and cameras, its states and actions
+    zero-padded to max_state_dim / max_action_dim: larger ones, or none, cannot fit (was: a traceback at step 1)."""
+    from lerobot.configs.types import FeatureType
+
+    state, action = _state_and_action(inputs, outputs)
+    if state > config.max_state_dim or action > config.max_action_dim:
+        raise PhrvlaError(
+            f"the dataset's states have {state} and its actions {action} dimensions, SmolVLA's max_state_dim is "
+            f"{config.max_state_dim} and max_action_dim {config.max_action_dim}; raise them, e.g. --policy-set "
+            f"max_state_dim={max(state, config.max_state_dim)} --policy-set "
+            f"max_action_dim={max(action, config.max_action_dim)}"
+        )
+    if not any(f.type is FeatureType.VISUAL for f in inputs.values()):
+        raise PhrvlaError("SmolVLA needs camera images; the dataset has no camera the policy sees")
 
 
 def _policy_overrides(cfg: TrainConfig) -> dict:
@@ -272,16 +292,22 @@ def _check_override(name: str, value) -> None:
     raise PhrvlaError(f"--policy-set {name}: expects {words}, got {json.dumps(value)}")
 
 
+def _state_and_action(inputs: dict, outputs: dict) -> tuple[int, int]:
+    """The dataset's state and action widths, what SmolVLA pads and projects; both features must be there."""
+    from lerobot.utils.constants import ACTION, OBS_STATE
+
+    if OBS_STATE not in inputs or ACTION not in outputs:
+        raise PhrvlaError(f"SmolVLA needs '{OBS_STATE}' and '{ACTION}' features; the dataset has {sorted(inputs)}")
+    return inputs[OBS_STATE].shape[0], outputs[ACTION].shape[0]
+
+
 def _check_pretrained_fits(path: str, base, inputs: dict, outputs: dict) -> None:
     """What lerobot's `make_policy` allows when it fine-tunes a pretrained SmolVLA on a dataset: the dataset's own
     features (states and actions are zero-padded to the checkpoint's max_state_dim / max_action_dim, frames
     resized to its resize_imgs_with_padding), so only larger states or actions, or no camera at all, cannot fit."""
     from lerobot.configs.types import FeatureType
-    from lerobot.utils.constants import ACTION, OBS_STATE
 
-    if OBS_STATE not in inputs or ACTION not in outputs:
-        raise PhrvlaError(f"SmolVLA needs '{OBS_STATE}' and '{ACTION}' features; the dataset has {sorted(inputs)}")
-    state, action = inputs[OBS_STATE].shape[0], outputs[ACTION].shape[0]  # what SmolVLA pads and projects
+    state, action = _state_and_action(inputs, outputs)
     if state > base.max_state_dim or action > base.max_action_dim:
         raise PhrvlaError(
             f"pretrained policy {path} expects features of states up to {base.max_state_dim} and actions up to "
@@ -311,6 +337,30 @@ def _check_vlm(name: str, what: str, todo: str = "") -> None:
             f"{what} {name}: cannot load a SmolVLM config (model type {kind}); "
             + (todo or "give a SmolVLM directory, or a hub id that is cached or reachable from here")
         )
+
+
+def _check_image_size(config: PHRVLAConfig) -> None:
+    """The frames SmolVLM sees (`resize_imgs_with_padding`, else each camera's own size) are square, with a side in
+    patches that its pixel shuffle divides (was: a reshape traceback at the first step)."""
+    from lerobot.configs.types import FeatureType
+    from transformers import AutoConfig
+
+    vlm = AutoConfig.from_pretrained(config.vlm_model_name)
+    patch, scale = vlm.vision_config.patch_size, vlm.scale_factor
+    size = config.resize_imgs_with_padding
+    if size is not None:
+        if not (isinstance(size, list | tuple) and len(size) == 2 and all(isinstance(x, int) and x > 0 for x in size)):
+            raise PhrvlaError(f"--policy-set resize_imgs_with_padding: expects [width, height], got {list(size)}")
+        sizes = {"resize_imgs_with_padding": tuple(size)}
+    else:  # frames go in at their own size
+        sizes = {k: tuple(f.shape[-2:]) for k, f in config.input_features.items() if f.type is FeatureType.VISUAL}
+    for what, (a, b) in sizes.items():
+        if a != b or (a // patch) % scale:
+            side = max(scale * patch, -(-max(a, b) // (scale * patch)) * scale * patch)
+            raise PhrvlaError(
+                f"{what} {a} x {b}: {config.vlm_model_name} needs square frames whose side in {patch}-pixel patches "
+                f"is a multiple of {scale}; e.g. --policy-set resize_imgs_with_padding=[{side},{side}]"
+            )
 
 
 def _pretrained_config(path: str):
@@ -447,6 +497,7 @@ def prepare(cfg: TrainConfig) -> Run:
         base = _pretrained_config(cfg.policy_path) if cfg.policy_path is not None else None
         config = _policy_config(cfg, store, src.meta, cameras, base)
         _check_vlm(config.vlm_model_name, "--vlm-path" if cfg.policy_path is None else f"{cfg.policy_path}'s VLM")
+        _check_image_size(config)
         policy = PHRVLAPolicy(config)
         if cfg.policy_path is not None:
             from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy

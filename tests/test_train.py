@@ -343,6 +343,14 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and '--policy-set optimizer_lr: expects a number, got "abc"' in err
     rc, err = _cli(capsys, *base, "--policy-set", "chunk_size=10.5")
     assert rc == 2 and "--policy-set chunk_size: expects an integer, got 10.5" in err
+    # frames SmolVLM's pixel shuffle cannot take (were: reshape and TypeError tracebacks at the first step)
+    rc, err = _cli(capsys, *base, "--policy-set", "resize_imgs_with_padding=[48,64]")
+    assert (
+        rc == 2 and "resize_imgs_with_padding 48 x 64: " in err and "needs square frames whose side in 16-pixel" in err
+    )
+    assert "patches is a multiple of 2; e.g. --policy-set resize_imgs_with_padding=[64,64]" in err
+    rc, err = _cli(capsys, *base, "--policy-set", "resize_imgs_with_padding=[64]")
+    assert rc == 2 and "--policy-set resize_imgs_with_padding: expects [width, height], got [64]" in err
     for bad in ("nan", "inf", "-1"):
         rc, err = _cli(capsys, *base, "--lambda", bad)
         assert rc == 2 and "--lambda must be a finite number >= 0, got" in err
@@ -481,6 +489,11 @@ def test_pretrained_policy_that_cannot_fit_the_dataset_is_refused(tmp_path, sigl
     (tmp_path / "no-weights" / "model.safetensors").unlink()
     rc, err = _cli(capsys, *base, "--policy-path", tmp_path / "no-weights")
     assert rc == 2 and f"cannot load the weights of pretrained policy {tmp_path / 'no-weights'}" in err
+    # built around the VLM, the same limits (were: a tensor-size traceback at the first step)
+    small = _policy_set((*TINY_POLICY, ("max_state_dim", 3)))
+    rc, err = _cli(capsys, *base, "--vlm-path", vlm_dir, *small)
+    assert rc == 2 and "the dataset's states have 4 and its actions 4 dimensions, SmolVLA's max_state_dim is 3" in err
+    assert "e.g. --policy-set max_state_dim=4 --policy-set max_action_dim=" in err
     with pytest.raises(PhrvlaError, match="exactly one of --policy-path"):
         TrainConfig(targets=siglip_store, output_dir=tmp_path, vlm_path="a", policy_path="b")
 
