@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -313,15 +314,19 @@ class LeRobotSource:
         return keys
 
     def select_episodes(self, spec: str | None) -> list[Episode]:
-        """Episodes named by `spec` ("0-9,15,20-"; "-4" is 0-4; None means all), in row order."""
-        if spec is None or spec.strip() in ("", "all"):
+        """Episodes named by `spec` ("0-9,15,20-"; "-4" is 0-4; None or "all" means all), in row order."""
+        if spec is None or spec.strip() == "all":
             return list(self.episodes)
+        if not spec.strip():  # e.g. an unset shell variable: never silently every episode
+            raise PhrvlaError("--episodes is empty; give a list like '0-9,15,20-', or leave it out for all episodes")
         by_index = {e.index: e for e in self.episodes}
         wanted: set[int] = set()
         last = max(by_index)
         for part in spec.split(","):
             part = part.strip()
             try:
+                if not re.fullmatch(r"\d+|\d*-\d*", part):
+                    raise ValueError(part)  # e.g. "1--2" or "-2-1" (no negative episode numbers), or ""
                 if "-" in part:
                     a, b = part.split("-", 1)
                     lo, hi = int(a) if a else 0, int(b) if b else last

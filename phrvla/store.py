@@ -224,6 +224,11 @@ class TargetStore:
             layout: chunking, compression and dtype.
         """
         path = Path(path)
+        if "meta" in cameras:  # the store's own group
+            raise PhrvlaError(
+                "a camera named 'meta' cannot be stored: the store keeps its episode table under meta/; rename the "
+                "dataset's feature, or leave it out with --cameras"
+            )
         if path.exists():
             raise (StoreExistsError if is_store(path) else PhrvlaError)(f"{path} already exists")
         tmp = path.parent / f".{path.name}.creating-{uuid.uuid4().hex[:8]}"

@@ -173,6 +173,8 @@ def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
         (["--shard-rows", "10", "--chunk-rows", "4"], "multiple of chunk_rows"),
         (["--episodes", "2-0"], "--episodes '2-0': range '2-0' is reversed; write it as '0-2'"),
         (["--episodes", "0,5-"], "--episodes '0,5-': '5-' starts after the last episode, 2"),
+        (["--episodes", "1--2"], "--episodes '1--2' is not a list like"),  # was: "reversed; write it as '-2-1'"
+        (["--episodes", ""], "--episodes is empty; give a list like"),  # was: every episode, silently
         (["--cameras", f"{WRIST},{WRIST}"], f"--cameras names camera '{WRIST}' twice"),
         (["--cameras", ",,"], "--cameras has an empty camera name"),
         (["--device", "cuda:abc"], "--device must be cpu, cuda or cuda:N, got 'cuda:abc'"),

@@ -146,6 +146,23 @@ def test_a_new_store_writes_its_completion_flags(tmp_path, dataset_root):
     assert check_store(store, src) == []
 
 
+def test_a_camera_named_like_the_stores_own_group_is_refused_before_anything_is_written(tmp_path):
+    from phrvla.dataset import Episode
+
+    with pytest.raises(PhrvlaError, match="a camera named 'meta' cannot be stored: the store keeps its episode table"):
+        TargetStore.create(
+            tmp_path / "s.zarr",
+            attrs={"dataset": {}, "encoder": {}},
+            episodes=[Episode(0, 0, 9, ())],
+            num_frames=10,
+            cameras=["observation.images.wrist", "meta"],
+            num_patches=4,
+            dim=8,
+            layout=StoreLayout(),
+        )  # fmt: skip  (was: zarr's ContainsGroupError traceback)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_an_episode_is_marked_complete_only_after_its_rows_reach_the_disk(
     tmp_path, dataset_root, siglip_dir, monkeypatch
 ):
