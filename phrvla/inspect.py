@@ -179,8 +179,8 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
     return problems
 
 
-def open_any(path: str) -> TargetStore | LeRobotSource:
-    """Opens PATH as a target store, a dataset directory, or a dataset repo id."""
+def open_any(path: str, root: str | Path | None = None) -> TargetStore | LeRobotSource:
+    """Opens PATH as a target store, a dataset directory, or a dataset repo id (at `root` when given)."""
     from phrvla.store import is_store
 
     p = Path(path).expanduser()
@@ -194,7 +194,7 @@ def open_any(path: str) -> TargetStore | LeRobotSource:
             "(with metrics.jsonl)"
         )
     if path.count("/") == 1:
-        return LeRobotSource(path)
+        return LeRobotSource(path, root)
     raise PhrvlaError(f"{path} does not exist; pass a target store, a dataset directory or a dataset repo id")
 
 

@@ -8,7 +8,9 @@ shows and what to look for: docs/inspect.md.
 from __future__ import annotations
 
 import io
+import logging
 import textwrap
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +22,8 @@ from matplotlib.ticker import MaxNLocator
 from phrvla.dataset import Episode, LeRobotSource, wrist_like
 from phrvla.errors import PhrvlaError
 from phrvla.store import TargetStore
+
+log = logging.getLogger(__name__)
 
 DPI = 100
 DELTA_WIDTH, DELTA_TITLE, DELTA_ROW = 900, 60, 220  # pixels: ‖Δ‖-over-time figure, one row per camera
@@ -50,7 +54,9 @@ def new_figure(width: int, height: int) -> Figure:
 def render(fig: Figure, *, name: str, caption: str) -> Rendered:
     """Renders a figure to PNG bytes (its size in pixels is the figure's, no tight cropping)."""
     buf = io.BytesIO()
-    FigureCanvasAgg(fig).print_png(buf)
+    with warnings.catch_warnings():  # a task in a script the font lacks (CJK, emoji): boxes, not a warning per glyph
+        warnings.filterwarnings("ignore", message=r"Glyph \d+ .* missing from font", category=UserWarning)
+        FigureCanvasAgg(fig).print_png(buf)
     return Rendered(name=name, caption=caption, png=buf.getvalue())
 
 
@@ -166,7 +172,7 @@ def heatmap_figure(
             h, w = frame.shape[:2]
             heat = norms[cam][t].reshape(rows, cols)  # (rows, cols), row-major grid order
             left, right, bottom, top = extent = grid_extent(enc, h, w)
-            ax.imshow(frame)
+            ax.imshow(frame, extent=(0, w, h, 0))  # pixel x spans [x, x + 1], as the patch grid does
             alpha = 0.15 + 0.6 * heat / vmax  # (rows, cols): the frame shows through where little changes
             im = ax.imshow(heat, extent=extent, cmap="inferno", alpha=alpha, vmin=0, vmax=vmax, interpolation="nearest")
             r, c = np.unravel_index(int(heat.argmax()), heat.shape)
@@ -240,6 +246,9 @@ def store_figures(
         )
     ]
     for ep in episodes:
+        if ep.length < 2:
+            log.warning("episode %d has a single frame, so no Δ: no figures of it", ep.index)
+            continue
         norms = episode_norms(store, ep)
         out.append(
             render(

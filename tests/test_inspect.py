@@ -26,6 +26,8 @@ def test_dataset_summary(dataset_root, capsys):
     assert inspect(dataset_root) == 0
     text = capsys.readouterr().out
     assert "episodes 3, frames 24, fps 10" in text and "64x48 video av1" in text
+    rc, s = _json(capsys, REPO_ID, "--root", dataset_root)  # a repo id at --root (was: --root ignored, "not at")
+    assert rc == 0 and (s["repo_id"], s["episodes"], s["frames"]) == (REPO_ID, 3, sum(LENGTHS))
 
 
 def test_store_summary(siglip_store, capsys):
@@ -164,7 +166,7 @@ def test_a_damaged_store_is_one_line_and_a_check_problem(tmp_path, siglip_store,
     assert "Traceback" not in err and err.startswith(f"phrvla-inspect: error: target store {store} is damaged: {what}")
     assert inspect(store, "--check") == 1
     out = capsys.readouterr().out
-    assert out.startswith(f"check: 1 problems\n  - target store {store} is damaged: {what}")
+    assert out.startswith(f"check: 1 problem\n  - target store {store} is damaged: {what}")
 
 
 def test_check_says_how_many_episodes_it_checked_and_finds_lost_completion_flags(tmp_path, siglip_store, capsys):

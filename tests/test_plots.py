@@ -114,6 +114,8 @@ def test_heatmap_brightest_patch_is_where_the_square_moved(grid_store, dataset_r
                     hw = src.cameras[cam].height, src.cameras[cam].width
                     assert frame.shape == (*hw, 3) and heat.shape == (GRID, GRID)
                     assert ax.get_images()[1].get_extent() == [0, hw[1], hw[0], 0]
+                    assert ax.get_images()[0].get_extent() == [0, hw[1], hw[0], 0]  # the frame under the same grid
+                    # (was: imshow's default, -0.5 .. w - 0.5: a half-pixel shift and a blank strip at the edges)
                     brightest = np.unravel_index(int(np.argmax(heat)), heat.shape)
                     assert tuple(map(int, brightest)) in _moved_patches(cameras[cam], ep.index, t, hw), (ep, t, cam)
                     assert heat.max() > 2 * np.median(heat)  # local: one spot, not a uniform change
@@ -226,3 +228,26 @@ def test_figures_put_wrist_like_cameras_first_as_the_trainer_picks_them():
     ]
     cams = ["observation.images.top", "observation.images.Eye_in_hand", "observation.images.front", "o.wrist"]
     assert camera_order(cams) == ["observation.images.Eye_in_hand", "o.wrist", "observation.images.top", cams[2]]
+
+
+def test_a_single_frame_episode_is_said_and_a_task_in_any_script_renders_quietly(grid_store, dataset_root, caplog):
+    import warnings
+
+    from phrvla.dataset import Episode
+    from phrvla.inspect import summarize_store
+    from phrvla.plots import new_figure, render, store_figures
+
+    store, src = TargetStore.open(grid_store), LeRobotSource(REPO_ID, dataset_root)
+    single = Episode(src.episodes[0].index, src.episodes[0].first, src.episodes[0].first, ())
+    try:
+        figures = store_figures(store, src, summarize_store(store), episodes=[single], num_frames=4)
+    finally:
+        src.close()
+    assert [f.name for f in figures] == ["store_overview"]  # was: an empty Δ plot, and silently no heat map
+    assert "episode 0 has a single frame, so no Δ: no figures of it" in caplog.text
+    fig = new_figure(4, 3)
+    fig.suptitle("把方块移到左边 🤖")  # glyphs DejaVu Sans lacks (was: a UserWarning per glyph)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert render(fig, name="t", caption="t").png.startswith(b"\x89PNG")
+    assert [str(w.message) for w in caught] == []

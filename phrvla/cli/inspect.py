@@ -48,7 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--dataset", help="with --check/--plot/--html: the dataset's repo id (default: recorded in the store)"
     )
     p.add_argument(
-        "--root", help="with --check/--plot/--html: the dataset's directory (default: recorded in the store)"
+        "--root",
+        help="the dataset's directory: of a repo id given as PATH, or with --check/--plot/--html of a store's "
+        "dataset (default: recorded in the store)",
     )
     return p
 
@@ -86,7 +88,7 @@ def _text(summary: dict) -> str:
     if "check" in summary:
         problems = summary["check"]["problems"]
         if problems:
-            lines.append(f"check: {len(problems)} problems")
+            lines.append(f"check: {len(problems)} problem{'s' * (len(problems) != 1)}")
         else:
             cov = summary["coverage"]
             lines.append(
@@ -138,7 +140,7 @@ def _target(args: argparse.Namespace) -> Outputs:
     from phrvla.inspect import check_store, open_any, store_dataset, summarize_dataset, summarize_store
     from phrvla.store import TargetStore
 
-    target = open_any(args.path[0])
+    target = open_any(args.path[0], args.root)  # --root: where a repo id's dataset is
     if not isinstance(target, TargetStore):
         if args.check:
             raise PhrvlaError(f"--check validates a target store, and {args.path[0]} is a dataset")
