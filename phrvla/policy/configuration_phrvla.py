@@ -14,7 +14,8 @@ TARGET_TYPES = ("dynamics", "absolute")
 @PreTrainedConfig.register_subclass("phrvla")
 @dataclass
 class PHRVLAConfig(SmolVLAConfig):
-    """SmolVLA trained with L = L_VLA + lambda_align * MSE(g(z_t), y) (the paper's reference by default).
+    """SmolVLA trained with L = L_VLA + lambda_align * MSE(g(z_t), y) (the paper's reference camera, granularity,
+    target and lambda by default; its horizon is the whole chunk, the default H = 5 its first steps).
 
     The target y has shape (H, N, D): H = `target_horizon` supervised future steps, N tokens per step
     (P patches per camera for "patch", 1 per camera for "mean", cameras concatenated for multicam),
