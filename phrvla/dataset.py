@@ -325,10 +325,10 @@ class LeRobotSource:
         for part in spec.split(","):
             part = part.strip()
             try:
-                if not re.fullmatch(r"\d+|\d*-\d*", part):
+                if not re.fullmatch(r"\d+|\d*\s*-\s*\d*", part):
                     raise ValueError(part)  # e.g. "1--2" or "-2-1" (no negative episode numbers), or ""
                 if "-" in part:
-                    a, b = part.split("-", 1)
+                    a, b = (x.strip() for x in part.split("-", 1))
                     lo, hi = int(a) if a else 0, int(b) if b else last
                     if lo > hi and b:
                         raise PhrvlaError(f"--episodes '{spec}': range '{part}' is reversed; write it as '{hi}-{lo}'")

@@ -429,7 +429,7 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
 
     from phrvla.cli.train import parse_overrides
     from phrvla.store import TargetStore, is_store
-    from phrvla.train import PHR_STATE_DIR, RUN_SETTINGS
+    from phrvla.train import PHR_STATE_DIR, RUN_SETTINGS, local_path
 
     step = load_training_step(state)
     recorded = json.loads((state / PHR_STATE_DIR / "config.json").read_text())
@@ -447,7 +447,9 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
         "target_stride": args.stride,
     }
     if args.vlm_path:
-        asked["vlm_model_name"] = args.vlm_path
+        asked["vlm_model_name"] = local_path(args.vlm_path)  # as phrvla-train records it
+        if recorded.get("vlm_model_name") == args.vlm_path:  # recorded as given, before session 12
+            recorded["vlm_model_name"] = asked["vlm_model_name"]
     if args.camera and args.camera != "multicam":
         asked["target_cameras"] = [args.camera]
     store = TargetStore.open(args.targets) if is_store(args.targets) else None

@@ -217,7 +217,8 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
         _check_pretrained_fits(cfg.policy_path, base, inputs, outputs)
         kwargs = {f.name: getattr(base, f.name) for f in fields(base) if f.init}
     kwargs.update(
-        vlm_model_name=kwargs.get("vlm_model_name", cfg.vlm_path),
+        # a local VLM by its absolute path: a resume or an evaluation from another directory finds it too
+        vlm_model_name=kwargs.get("vlm_model_name", local_path(cfg.vlm_path)),
         # around a VLM: load its pretrained weights (never a silently random backbone); from a
         # pretrained SmolVLA: its checkpoint holds every weight
         load_vlm_weights=cfg.policy_path is None,
@@ -340,8 +341,9 @@ def _check_vlm(name: str, what: str, todo: str = "") -> None:
 
 
 def _check_image_size(config: PHRVLAConfig) -> None:
-    """The frames SmolVLM sees (`resize_imgs_with_padding`, else each camera's own size) are square, with a side in
-    patches that its pixel shuffle divides (was: a reshape traceback at the first step)."""
+    """The frames SmolVLM sees (`resize_imgs_with_padding`, else each camera's own size) make a square grid of
+    patches (its patch convolution drops leftover pixels) whose side its pixel shuffle divides (was: a reshape or
+    convolution traceback at the first step)."""
     from lerobot.configs.types import FeatureType
     from transformers import AutoConfig
 
@@ -349,17 +351,21 @@ def _check_image_size(config: PHRVLAConfig) -> None:
     patch, scale = vlm.vision_config.patch_size, vlm.scale_factor
     size = config.resize_imgs_with_padding
     if size is not None:
-        if not (isinstance(size, list | tuple) and len(size) == 2 and all(isinstance(x, int) and x > 0 for x in size)):
-            raise PhrvlaError(f"--policy-set resize_imgs_with_padding: expects [width, height], got {list(size)}")
-        sizes = {"resize_imgs_with_padding": tuple(size)}
+        sizes_ok = isinstance(size, list | tuple) and len(size) == 2
+        if not (sizes_ok and all(type(x) is int and x > 0 for x in size)):
+            raise PhrvlaError(f"--policy-set resize_imgs_with_padding: expects [width, height], got {json.dumps(size)}")
+        width, height = size  # lerobot's resize_with_pad(img, width, height)
+        frames = {f"resize_imgs_with_padding={json.dumps(list(size))}": (height, width)}
     else:  # frames go in at their own size
-        sizes = {k: tuple(f.shape[-2:]) for k, f in config.input_features.items() if f.type is FeatureType.VISUAL}
-    for what, (a, b) in sizes.items():
-        if a != b or (a // patch) % scale:
-            side = max(scale * patch, -(-max(a, b) // (scale * patch)) * scale * patch)
+        frames = {k: tuple(f.shape[-2:]) for k, f in config.input_features.items() if f.type is FeatureType.VISUAL}
+    for what, (height, width) in frames.items():
+        rows, cols = height // patch, width // patch
+        if rows != cols or rows < 1 or rows % scale:
+            side = max(1, -(-max(rows, cols) // scale)) * scale * patch
             raise PhrvlaError(
-                f"{what} {a} x {b}: {config.vlm_model_name} needs square frames whose side in {patch}-pixel patches "
-                f"is a multiple of {scale}; e.g. --policy-set resize_imgs_with_padding=[{side},{side}]"
+                f"{what}: frames of height {height} and width {width} make {rows} x {cols} patches of {patch} pixels; "
+                f"{config.vlm_model_name} needs a square grid whose side is a multiple of {scale}, e.g. --policy-set "
+                f"resize_imgs_with_padding=[{side},{side}]"
             )
 
 
@@ -486,10 +492,16 @@ def prepare(cfg: TrainConfig) -> Run:
     if checkpoint is not None:
         # its architecture, tokenizer and processor come from the VLM it was built around (every weight from the
         # checkpoint): a VLM moved or deleted since is named here, not read as a damaged checkpoint
+        vlm = saved_config["vlm_model_name"]
+        where = (
+            "put it back there"
+            if Path(vlm).is_absolute()
+            else "make it reachable (resume from the directory the run started in, or make the hub id cached)"
+        )
         _check_vlm(
-            saved_config["vlm_model_name"],
+            vlm,
             "--resume: the checkpoint's policy was built around the VLM",
-            "put it back there to resume (its config, tokenizer and processor are read from it)",
+            f"{where} to resume (its config, tokenizer and processor are read from it)",
         )
         with _reading_checkpoint(checkpoint):
             policy = _resume_policy(checkpoint / "training_state" / PHR_STATE_DIR)
@@ -669,13 +681,29 @@ def _store_identity(store: TargetStore) -> dict:
     }
 
 
+def local_path(name: str | None) -> str | None:
+    """A hub id or directory as a run records it: an existing directory as its absolute path (symbolic links kept,
+    so that e.g. `checkpoints/last` stays the same start when it moves on), anything else as given."""
+    return os.path.abspath(name) if name is not None and Path(name).exists() else name
+
+
 def _start(cfg: TrainConfig) -> dict:
-    """What the run's policy was built from: `--vlm-path` or `--policy-path`, a directory as its resolved path."""
+    """What the run's policy was built from: `--vlm-path` or `--policy-path` (`local_path`)."""
+    return {"vlm_path": local_path(cfg.vlm_path), "policy_path": local_path(cfg.policy_path)}
 
-    def where(path: str | None) -> str | None:
-        return str(Path(path).resolve()) if path is not None and Path(path).exists() else path
 
-    return {"vlm_path": where(cfg.vlm_path), "policy_path": where(cfg.policy_path)}
+def _same_start(recorded: dict, cfg: TrainConfig) -> bool:
+    """This command names the start the checkpoint recorded: the same string or absolute path (a directory moved
+    away since, given as before), or the same directory by another path (a symbolic link to it)."""
+    for key, given in (("vlm_path", cfg.vlm_path), ("policy_path", cfg.policy_path)):
+        theirs = recorded[key]
+        if (theirs is None) != (given is None):
+            return False
+        if given is None or theirs in (given, os.path.abspath(given)):
+            continue
+        if not (Path(theirs).exists() and Path(given).exists() and os.path.samefile(theirs, given)):
+            return False
+    return True
 
 
 def _check_resumable(cfg: TrainConfig, accelerator, state: Path, store: TargetStore) -> dict | None:
@@ -701,7 +729,7 @@ def _check_resumable(cfg: TrainConfig, accelerator, state: Path, store: TargetSt
         log.warning("the checkpoint does not record its store and episodes: they are not checked")
         return None
     theirs, ours = record.get("start"), _start(cfg)  # written since session 12
-    if theirs is not None and theirs != ours:
+    if theirs is not None and not _same_start(theirs, cfg):
         flag = "--vlm-path" if theirs["vlm_path"] is not None else "--policy-path"
         asked = "--vlm-path" if ours["vlm_path"] is not None else "--policy-path"
         raise PhrvlaError(
@@ -761,7 +789,8 @@ def _has_target_steps(cfg: TrainConfig, store: TargetStore, train_eps: list[int]
     if held_eps and held <= cfg.stride:
         log.warning(
             "no held-out R² of the head: the held-out episodes %s have at most %d frame(s), no target step inside "
-            "them at --stride %d; they stay out of training (raise --holdout-episodes to score longer ones)",
+            "them at --stride %d; they stay out of training (a new run with more --holdout-episodes scores longer "
+            "ones)",
             listed(held_eps), held, cfg.stride,
         )  # fmt: skip
         return False
@@ -856,10 +885,8 @@ def heldout_r2(run: Run) -> dict:
     gen = torch.Generator().manual_seed(cfg.seed)
     mean = run.target_mean.to(run.accelerator.device)
     sse = sse_mean = sse_zero = 0.0
-    valid = 0
-    for raw in run.heldout:
+    for raw in run.heldout:  # episodes with a target step inside them (`_has_target_steps`): no 0 / 0 below
         batch, t = _split_targets(run, raw)
-        valid += int(t[TARGET_MASK].sum())
         b = t[TARGET].shape[0]
         noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=gen).to(
             run.accelerator.device
@@ -871,8 +898,6 @@ def heldout_r2(run: Run) -> dict:
                 (sse, sse_mean, sse_zero), squared_errors(pred, t[TARGET], t[TARGET_MASK], mean), strict=True
             )
         )
-    if valid == 0:  # no step inside its episode: nothing was scored (was: R² 1.0, from 0 / 0)
-        return {}
     vs_zero, vs_mean = 1 - sse / max(sse_zero, 1e-12), 1 - sse / max(sse_mean, 1e-12)
     main = vs_zero if policy.config.target_type == "dynamics" else vs_mean
     return {"heldout_r2": main, "heldout_r2_vs_zero": vs_zero, "heldout_r2_vs_mean": vs_mean}
@@ -986,7 +1011,15 @@ def train(cfg: TrainConfig) -> list[dict]:
 
 
 def _train(cfg: TrainConfig) -> list[dict]:
-    run = prepare(cfg)
+    try:
+        run = prepare(cfg)
+    except RuntimeError as e:  # e.g. the policy moved to a GPU too small for it
+        if not out_of_memory(e):
+            raise
+        raise PhrvlaError(
+            f"out of {cfg.device} memory building the run ({first_line(e)[:120]}); free the device, or use one "
+            "with more memory"
+        ) from e
     acc = run.accelerator
     main = acc.is_main_process
     if main:
@@ -1024,10 +1057,15 @@ def _train(cfg: TrainConfig) -> list[dict]:
     except RuntimeError as e:  # in a step or its held-out check
         if not out_of_memory(e):
             raise
+        todo = (
+            "checkpoints saved are kept: resume with more processes at the same global batch (accelerate launch), "
+            "or lower --batch-size in a new --output-dir"
+            if last_checkpoint(cfg.output_dir) is not None
+            else "no checkpoint was saved yet: re-run with a lower --batch-size"
+        )
         raise PhrvlaError(
             f"out of {acc.device.type} memory at step {run.start_step + len(history) + 1} with --batch-size "
-            f"{cfg.batch_size} ({first_line(e)[:120]}); checkpoints saved are kept: resume with more processes at the "
-            "same global batch (accelerate launch), or lower --batch-size in a new --output-dir"
+            f"{cfg.batch_size} ({first_line(e)[:120]}); {todo}"
         ) from e
     finally:
         bar.close()

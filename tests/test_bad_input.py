@@ -186,6 +186,15 @@ def test_bad_options(tmp_path, dataset_root, siglip_dir, extra, message, capsys)
     assert not (tmp_path / "s.zarr").exists()
 
 
+def test_episode_lists_take_ranges_open_ends_and_spaces(dataset_root):
+    from phrvla.dataset import LeRobotSource
+
+    src = LeRobotSource(REPO_ID, dataset_root)
+    for spec, want in [("0-1", [0, 1]), (" 0 - 1 , 2", [0, 1, 2]), ("-1", [0, 1]), ("1-", [1, 2]), ("2,0", [0, 2])]:
+        assert [e.index for e in src.select_episodes(spec)] == want, spec
+    assert [e.index for e in src.select_episodes("all")] == [0, 1, 2] == [e.index for e in src.select_episodes(None)]
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message shown when no GPU is present")
 def test_cuda_requested_without_gpu(tmp_path, dataset_root, siglip_dir, capsys):
     assert precompute(*_base(dataset_root, siglip_dir, tmp_path / "s.zarr"), "--device", "cuda") == 2

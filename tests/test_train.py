@@ -345,12 +345,13 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "--policy-set chunk_size: expects an integer, got 10.5" in err
     # frames SmolVLM's pixel shuffle cannot take (were: reshape and TypeError tracebacks at the first step)
     rc, err = _cli(capsys, *base, "--policy-set", "resize_imgs_with_padding=[48,64]")
+    assert rc == 2 and "resize_imgs_with_padding=[48, 64]: frames of height 64 and width 48 make 4 x 3 patches" in err
     assert (
-        rc == 2 and "resize_imgs_with_padding 48 x 64: " in err and "needs square frames whose side in 16-pixel" in err
+        "needs a square grid whose side is a multiple of 2, e.g. --policy-set resize_imgs_with_padding=[64,64]" in err
     )
-    assert "patches is a multiple of 2; e.g. --policy-set resize_imgs_with_padding=[64,64]" in err
-    rc, err = _cli(capsys, *base, "--policy-set", "resize_imgs_with_padding=[64]")
-    assert rc == 2 and "--policy-set resize_imgs_with_padding: expects [width, height], got [64]" in err
+    for bad in ("[64]", "[true,true]"):
+        rc, err = _cli(capsys, *base, "--policy-set", f"resize_imgs_with_padding={bad}")
+        assert rc == 2 and f"resize_imgs_with_padding: expects [width, height], got {bad.replace(',', ', ')}" in err
     for bad in ("nan", "inf", "-1"):
         rc, err = _cli(capsys, *base, "--lambda", bad)
         assert rc == 2 and "--lambda must be a finite number >= 0, got" in err
@@ -422,6 +423,13 @@ def test_out_of_memory_in_a_step_is_one_line_and_keeps_the_checkpoints(
     assert rc == 2 and "out of cpu memory at step 2 with --batch-size 8 (CUDA out of memory. Tried" in err
     assert "checkpoints saved are kept" in err
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000001", "last"]
+    calls.clear()  # the same before any checkpoint: nothing to resume from
+    i = args.index("--save-every")
+    no_saves = [a if a != out else tmp_path / "first" for a in args[:i] + args[i + 2 :]]
+    rc, err = _cli(capsys, *no_saves)
+    assert (
+        rc == 2 and "at step 2 with --batch-size 8" in err and "no checkpoint was saved yet: re-run with a lower" in err
+    )
     monkeypatch.undo()
     rc, _ = _cli(capsys, *args, "--resume")
     assert rc == 0 and [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines()] == [1, 2, 3]
@@ -585,23 +593,29 @@ def test_resume_with_other_target_settings_is_refused(tmp_path, siglip_store, vl
     assert [m["step"] for m in resumed] == [2]
 
 
-def test_a_resume_from_another_start_is_refused_and_a_moved_vlm_is_named(tmp_path, siglip_store, vlm_dir):
+def test_a_resume_from_another_start_is_refused_and_a_moved_vlm_is_named(tmp_path, siglip_store, vlm_dir, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     vlm = copy_tree(vlm_dir, tmp_path / "vlm")  # the run's own VLM, which is moved away below
-    train(_cfg(siglip_store, tmp_path / "run", vlm, steps=1))
+    train(_cfg(siglip_store, tmp_path / "run", "vlm", steps=1))  # given relative
     # the policy is the checkpoint's: another starting point would go unused (was: ignored without a word)
     with pytest.raises(
         PhrvlaError, match=re.escape(f"built from --vlm-path {vlm}, this command gives --vlm-path {vlm_dir};")
     ):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True))
-    export = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
-    with pytest.raises(PhrvlaError, match=re.escape(f"gives --policy-path {export.resolve()}; a resumed run keeps")):
+    export = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"  # `last` kept, not resolved
+    with pytest.raises(PhrvlaError, match=re.escape(f"gives --policy-path {export}; a resumed run keeps")):
         train(_cfg(siglip_store, tmp_path / "run", vlm, steps=2, resume=True, vlm_path=None, policy_path=str(export)))
-    # the same directory by another path (a symlink, relative) is the same start
-    (tmp_path / "link").symlink_to(vlm)
-    assert train(_cfg(siglip_store, tmp_path / "run", tmp_path / "link", steps=2, resume=True))[-1]["step"] == 2
+    # the same directory by another path (a relative symbolic link) is the same start
+    (tmp_path / "link").symlink_to("vlm")
+    assert train(_cfg(siglip_store, tmp_path / "run", "link", steps=2, resume=True))[-1]["step"] == 2
+    # from another directory by its absolute path: the policy config holds it absolute (was: as given, relative,
+    # and the resume looked for ./vlm there)
+    monkeypatch.chdir(tmp_path / "run")
+    assert train(_cfg(siglip_store, tmp_path / "run", vlm, steps=3, resume=True))[-1]["step"] == 3
+    monkeypatch.chdir(tmp_path)
     vlm.rename(tmp_path / "moved")  # the checkpoint reads the VLM's config and tokenizer from where it was
     with pytest.raises(PhrvlaError, match=re.escape(f"built around the VLM {vlm}: cannot load a SmolVLM config")):
-        train(_cfg(siglip_store, tmp_path / "run", vlm, steps=3, resume=True))  # was: "checkpoint is damaged"
+        train(_cfg(siglip_store, tmp_path / "run", "vlm", steps=4, resume=True))  # was: "checkpoint is damaged"
 
 
 def test_resume_from_a_checkpoint_of_another_head_is_refused_not_randomly_filled(tmp_path, siglip_store, vlm_dir):
@@ -988,3 +1002,26 @@ def test_episodes_too_short_for_the_stride_are_not_scored_and_a_run_they_leave_n
     long_chunk = (*TINY_POLICY, ("chunk_size", 20))
     with pytest.raises(PhrvlaError, match=r"longest training episode has 12 frame\(s\), and --stride 12 needs at le"):
         train(_cfg(siglip_store, tmp_path / "b", vlm_dir, steps=1, horizon=1, stride=12, policy_overrides=long_chunk))
+
+
+def test_the_frame_sizes_smolvlm_takes_are_those_its_patch_grid_and_pixel_shuffle_take(vlm_dir):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from phrvla.policy.configuration_phrvla import PHRVLAConfig
+    from phrvla.train import _check_image_size
+
+    def check(resize, cameras=None):
+        features = {k: PolicyFeature(type=FeatureType.VISUAL, shape=(3, *hw)) for k, hw in (cameras or {}).items()}
+        _check_image_size(
+            PHRVLAConfig(vlm_model_name=str(vlm_dir), resize_imgs_with_padding=resize, input_features=features)
+        )
+
+    # the tiny VLM: 16-pixel patches, pixel shuffle by 2; leftover pixels are dropped by the patch convolution
+    for fits in ((64, 64), (72, 64), (40, 40), (128, 128)):  # 4 x 4, 4 x 4, 2 x 2, 8 x 8 patches
+        check(fits)
+    for bad, grid in (((48, 48), "3 x 3"), ((8, 8), "0 x 0"), ((64, 32), "2 x 4")):
+        with pytest.raises(PhrvlaError, match=f"make {grid} patches of 16 pixels"):
+            check(bad)
+    check(None, {WRIST: (64, 64)})  # no resize: each camera at its own size
+    with pytest.raises(PhrvlaError, match=f"^{FRONT}: frames of height 48 and width 64 make 3 x 4 patches"):
+        check(None, {WRIST: (64, 64), FRONT: (48, 64)})
