@@ -200,6 +200,11 @@ def connect(cfg: PrecomputeConfig) -> Iterator:
             yield client
         return
     settings = {"distributed.worker.daemon": False} if (cfg.num_decode_workers or 0) > 0 else {}
+    # `silence_logs` quiets the handlers of distributed's logger; where another library set up the root logger
+    # first (lerobot does at import), that logger has none of its own and its INFO lines reach the root's. So the
+    # logger itself is set to errors, here and (through the config the workers start with) in every worker
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+    settings["logging.distributed"] = "error"
     with dask.config.set(settings):  # held while the cluster lives: a restarted worker reads it again
         cluster = LocalCluster(
             n_workers=cfg.num_workers,

@@ -33,6 +33,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import shlex
 import statistics
 import tomllib
 from collections.abc import Callable, Sequence
@@ -86,6 +87,10 @@ class Step:
     # (["--resume"] continues a run); raises when the output was made with other settings
     todo: Callable[[], list[str] | None] = list
     after: str = ""  # the step whose running makes this one run too (an evaluation after its run's training)
+    stamp: Path | None = None  # written with the command once it succeeds, for `todo` to compare (evaluations)
+
+
+STAMP = ".phrvla-step.json"  # an evaluation directory's record of the command that wrote it
 
 
 def _options(section: dict, skip: Sequence[str] = ()) -> list[str]:
@@ -146,6 +151,8 @@ def _read(path: Path, depth: int = 0) -> dict:
         raise PhrvlaError(f"pipeline config {path}: `base` chain too deep (a cycle?)")
     base = doc.pop("base")
     _expect(base, str, f"pipeline config {path}: `base`", " (the path of the config this one extends)")
+    if not (path.parent / base).is_file():
+        raise PhrvlaError(f"pipeline config {path}: its `base` {path.parent / base} does not exist")
     base = _read(path.parent / base, depth + 1)
     for key, value in doc.items():
         merge = isinstance(value, dict) and isinstance(base.get(key), dict) and key != "eval"
@@ -289,7 +296,8 @@ def plan(p: Pipeline) -> list[Step]:
     steps = []
     if "record" in p.data:
         argv = [*_options(p.data["record"]), "--out", str(root), "--repo-id", p.data["repo_id"]]
-        steps.append(Step("record demonstrations", "phrvla-make-metaworld", argv, partial(_record_todo, root)))
+        todo = partial(_record_todo, root, argv, _where(p, "record demonstrations"))
+        steps.append(Step("record demonstrations", "phrvla-make-metaworld", argv, todo))
     pre = dict(p.precompute)
     if pre.get("encoder_path") == TINY:
         pre["encoder_path"] = str(models / f"{pre.get('encoder', 'siglip')}-tiny")
@@ -318,8 +326,8 @@ def plan(p: Pipeline) -> list[Step]:
                 result = res / "results.json"
             else:
                 continue
-            todo = partial(_eval_todo, result, policy / "config.json", _reader(p))
-            steps.append(Step(f"evaluate {tag}", cli, argv, todo, after=train))
+            todo = partial(_eval_todo, result, policy / "config.json", _reader(p), [cli, *argv])
+            steps.append(Step(f"evaluate {tag}", cli, argv, todo, after=train, stamp=res / STAMP))
     plots = out / "plots"
     run_dirs = [str(out / "runs" / f"{r['name']}-s{seed}") for r in p.runs for seed in p.seeds]
     steps.append(Step("plot the store", "phrvla-inspect", [str(p.store), "--plot", str(plots / "store"),
@@ -335,12 +343,31 @@ def _where(p: Pipeline, step: str) -> str:
     return f"pipeline config {p.path}, step '{step}'"
 
 
-def _record_todo(root: Path) -> list[str] | None:
+def _record_todo(root: Path, argv: list[str], where: str) -> list[str] | None:
     """None (done) once the recording is whole: its bookkeeping is written last, and phrvla-make-metaworld renames
-    the dataset into place after it. [] otherwise (an interrupted recording is started over)."""
+    the dataset into place after it. [] otherwise (an interrupted recording is started over). A recording made
+    with other settings (tasks, episodes, seed, image size, steps) is refused, not reused."""
     from phrvla.metaworld import SIDECAR  # not .record: no mujoco import for a dry run
 
-    return None if (root / SIDECAR).is_file() else []
+    if not (root / SIDECAR).is_file():
+        return []
+    from phrvla.cli.make_metaworld import build_parser
+    from phrvla.metaworld.env import resolve_tasks
+
+    args = build_parser().parse_args(argv)
+    asked = {
+        "repo_id": args.repo_id, "tasks": list(resolve_tasks(args.tasks, args.tier)),
+        "num_episodes_per_task": args.episodes_per_task, "seed": args.seed, "image_size": args.image_size,
+        "max_steps": args.max_steps, "keep_failed": args.keep_failed,
+    }  # fmt: skip
+    recorded = json.loads((root / SIDECAR).read_text())["config"]
+    for key, value in asked.items():
+        if recorded.get(key) != value:
+            raise PhrvlaError(
+                f"{where}: {root} was recorded with {key} {json.dumps(recorded.get(key))}, the config asks for "
+                f"{json.dumps(value)}; delete {root} to record it again, or restore the config"
+            )
+    return None
 
 
 def _precompute_todo(argv: list[str], where: str) -> list[str] | None:
@@ -428,8 +455,10 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
     from lerobot.utils.train_utils import load_training_step
 
     from phrvla.cli.train import parse_overrides
+    from phrvla.dataset import LeRobotSource
+    from phrvla.errors import listed
     from phrvla.store import TargetStore, is_store
-    from phrvla.train import PHR_STATE_DIR, RUN_SETTINGS, local_path
+    from phrvla.train import PHR_STATE_DIR, RUN_SETTINGS, default_target_camera, local_path
 
     step = load_training_step(state)
     recorded = json.loads((state / PHR_STATE_DIR / "config.json").read_text())
@@ -457,10 +486,25 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
         asked |= {"target_num_patches": store.attrs["num_patches"], "target_dim": store.attrs["dim"]}
         if args.camera == "multicam":
             asked["target_cameras"] = store.cameras
+        elif not args.camera:  # the trainer's default, as a run started now would take it
+            asked["target_cameras"] = [default_target_camera(store.cameras)]
+    seen = sorted(
+        k for k, f in recorded["input_features"].items()
+        if f["type"] == "VISUAL" and not k.startswith("observation.images.empty_camera_")  # SmolVLA's placeholders
+    )  # fmt: skip
     if args.policy_cameras:
-        seen = sorted(k for k, f in recorded["input_features"].items() if f["type"] == "VISUAL")
         asked["policy_cameras"] = sorted(c.strip() for c in args.policy_cameras.split(",") if c.strip())  # as the CLI
         recorded["policy_cameras"] = seen
+    elif store is not None:  # without it the policy sees every camera of the dataset
+        data = store.attrs["dataset"]
+        src = LeRobotSource(args.dataset or data["repo_id"], args.root or data["root"])
+        asked["policy_cameras"], recorded["policy_cameras"] = sorted(src.cameras), seen
+        src.close()
+    if store is not None and "train_episodes" in recorded:  # the episodes a run started now would train on
+        complete = [e.index for e, done in zip(store.episodes(), store.complete(), strict=True) if done]
+        used = sorted(recorded["train_episodes"] + recorded["heldout_episodes"])
+        if used != complete:
+            return step, f"episodes {listed(used)} of {args.targets}, which now has {listed(complete)} complete"
     asked |= {k: list(v) if isinstance(v, tuple) else v for k, v in parse_overrides(args.policy_set)}  # as JSON
     for key, value in asked.items():
         if key in recorded and recorded[key] != value:
@@ -473,12 +517,21 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
     return step, None
 
 
-def _eval_todo(result: Path, policy_config: Path, read: Callable[[Path], dict]) -> list[str] | None:
-    """None (done) when the result is there, reads (`read`: the results step's reader), and is not older than the
-    checkpoint it evaluates (by modification time): a run trained on, or again, is evaluated again (`Step.after`
-    covers a dry run, before the training), and so is one whose result file is malformed (cut short)."""
+def _eval_todo(result: Path, policy_config: Path, read: Callable[[Path], dict], command: list[str]) -> list[str] | None:
+    """None (done) when the result is there, reads (`read`: the results step's reader), was written by this
+    `command` (its `STAMP`, where it has one), and is not older than the checkpoint it evaluates (by modification
+    time). So a run trained on, or again, is evaluated again (`Step.after` covers a dry run, before the training),
+    and so is one whose result file is malformed (cut short) or whose evaluation settings changed."""
     if not result.is_file():
         return []
+    stamp = result.parent / STAMP
+    if stamp.is_file():  # results of pipelines before session 12 have none: taken as they are
+        try:
+            written = json.loads(stamp.read_text())["command"]
+        except (OSError, ValueError, KeyError, TypeError):  # cut short
+            written = None
+        if written != command:
+            return []
     try:
         read(result.parent)
     except PhrvlaError:
@@ -498,7 +551,8 @@ def _build_tiny_models(p: Pipeline) -> None:
             log.warning("building a tiny %s with RANDOM weights at %s (no hub needed; the store says so)", enc, path)
             build = tiny.build_siglip if enc == "siglip" else tiny.build_vjepa2
             build(path, **(tiny.DEMO_SIGLIP if enc == "siglip" else {}))
-    if p.train.get("vlm_path") == TINY and not (models / "smolvlm-tiny" / "config.json").is_file():
+    tiny_vlm = any(r.get("vlm_path", p.train.get("vlm_path")) == TINY for r in p.runs)  # [train] or a run's own
+    if tiny_vlm and not (models / "smolvlm-tiny" / "config.json").is_file():
         log.warning("building a tiny SmolVLM with RANDOM weights at %s (no hub needed)", models / "smolvlm-tiny")
         tiny.build_smolvlm(models / "smolvlm-tiny")
 
@@ -518,7 +572,7 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
         ran.add(s.name)
         argv = [*s.argv, *(extra or [])]
         print(
-            f"pipeline {p.name}: {s.name}{' (resuming)' if extra else ''}\n  $ {' '.join([s.cli, *argv])}", flush=True
+            f"pipeline {p.name}: {s.name}{' (resuming)' if extra else ''}\n  $ {shlex.join([s.cli, *argv])}", flush=True
         )
         if dry_run:
             continue
@@ -528,8 +582,12 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
             rc = subprocess.run([s.cli, *argv]).returncode
         else:
             rc = run_cli(s.cli, _parser(s.cli).main, argv)
+        if rc == 130:  # the step was interrupted (its own line said so): the pipeline is too
+            raise KeyboardInterrupt
         if rc != 0:
             raise PhrvlaError(f"pipeline {p.name}: step '{s.name}' failed (exit {rc}); fix it and re-run to resume")
+        if s.stamp is not None:
+            s.stamp.write_text(json.dumps({"command": [s.cli, *s.argv]}) + "\n")
     if dry_run or not p.eval:
         return None
     return write_results(p)
@@ -586,7 +644,7 @@ def write_results(p: Pipeline) -> Path:
         avgs = [results[f"{r['name']}-s{s}"]["average"]["success_rate"] or 0.0 for s in p.seeds]
         summary[r["name"]] = {
             "mean": statistics.fmean(avgs),
-            "std": statistics.stdev(avgs) if len(avgs) > 1 else 0.0,
+            "std": statistics.stdev(avgs) if len(avgs) > 1 else None,  # one seed: no spread to tell
             "seeds": p.seeds,
         }
     lines = [
@@ -607,7 +665,12 @@ def write_results(p: Pipeline) -> Path:
         "",
         "| run | average success (mean ± std over seeds) | seeds |",
         "|---|---|---|",
-        *(f"| {k} | {v['mean']:.3f} ± {v['std']:.3f} | {len(v['seeds'])} |" for k, v in summary.items()),
+        *(
+            f"| {k} | {v['mean']:.3f} ± {v['std']:.3f} | {len(v['seeds'])} |"
+            if v["std"] is not None
+            else f"| {k} | {v['mean']:.3f} (one seed: no spread) | 1 |"
+            for k, v in summary.items()
+        ),
     ]
     (p.output_dir / "results.json").write_text(json.dumps({"runs": results, "summary": summary}, indent=2))
     out = p.output_dir / "results.md"

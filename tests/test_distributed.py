@@ -103,11 +103,15 @@ def test_tasks_never_split_a_shard_between_groups():
 
 @pytest.mark.slow
 def test_local_cluster_of_two_workers_writes_the_single_process_store(
-    tmp_path, split_dataset_root, siglip_dir, reference, capsys
+    tmp_path, split_dataset_root, siglip_dir, reference, capsys, caplog
 ):
     out = tmp_path / "dask.zarr"
     assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--workers", "2") == 0
     assert _counts(capsys.readouterr().out) == (6, 0, sum(LENGTHS))
+    # the cluster's own chatter stays out of the output, whoever set up the root logger (lerobot does, at import;
+    # was: a "Register worker ..." INFO line per event under phrvla-pipeline)
+    chatter = [r.getMessage() for r in caplog.records if r.name.startswith("distributed") and r.levelno < 40]
+    assert chatter == []
     assert_same_store(out, reference)
     _check(split_dataset_root, out)
 

@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import pytest
-from conftest import REPO_ID, TINY_POLICY
+from conftest import FRONT, REPO_ID, TINY_POLICY, WRIST
 
 from phrvla.cli import pipeline as pipeline_cli
 from phrvla.errors import PhrvlaError, run_cli
@@ -121,6 +123,7 @@ DATA = '[data]\nrepo_id = "{repo}"\nroot = "{root}"\n'.format(repo=REPO_ID, root
         ("seeds = [0]", "seeds = [0, 0]", "`train.seeds` lists seed 0 twice; give each seed once"),
         ('output_dir = "/o"', "output_dir = 5", "`output_dir` must be a string, got an integer"),
         ('name = "exp"', 'base = 3\nname = "exp"', "`base` must be a string (the path of the config this one extends)"),
+        ('name = "exp"', 'base = "nope.toml"\nname = "exp"', "its `base` "),  # was: "cannot read pipeline config nope"
         (RUNS + "[[runs]]", '[runs]\nname = "phr"\n[runs.other]',
          "`runs` must be an array of tables ([[runs]] entries), got a table"),
         ('name = "phr"', 'name = "../x"', "run name '../x' must be a plain directory name"),
@@ -234,6 +237,32 @@ def test_outputs_made_with_other_settings_are_refused_not_reused(rerun, capsys, 
     assert json.loads((last / "training_state" / "training_step.json").read_text())["step"] == 2  # kept
 
 
+@pytest.mark.slow
+def test_a_run_on_other_episodes_or_cameras_than_the_defaults_give_now_is_refused(rerun, capsys):
+    state = rerun.out / "runs" / "phr-s0" / "checkpoints" / "last" / "training_state"
+    config, record = state / "phrvla_policy" / "config.json", state / "phrvla_run.json"
+    original = {f: f.read_text() for f in (config, record)}
+
+    def refused(edit, why):
+        for f, text in original.items():
+            f.write_text(text)
+        f, change = edit
+        f.write_text(json.dumps(change(json.loads(original[f]))))
+        line = _error(*_cli(capsys, rerun())[::2])  # was: "skip (done): train phr-s0"
+        assert "step 'train phr-s0': " in line and why in line
+
+    # a precompute resume completed more episodes than the run trained on (here: it trained on fewer)
+    store = rerun.out / "store.zarr"
+    refused(
+        (record, lambda r: {**r, "train_episodes": [0]}), f"episodes 0, 2 of {store}, which now has 0, 1, 2 complete"
+    )
+    # trained on another camera than the default (the wrist-like one), or seeing fewer cameras than all
+    refused((config, lambda c: {**c, "target_cameras": [FRONT]}),
+            f'target_cameras ["{FRONT}"], the config asks for ["{WRIST}"]')  # fmt: skip
+    wrist_only = lambda c: {**c, "input_features": {k: v for k, v in c["input_features"].items() if k != FRONT}}  # noqa: E731
+    refused((config, wrist_only), f'policy_cameras ["{WRIST}"], the config asks for ["{FRONT}", "{WRIST}"]')
+
+
 def _eval_results(out: Path, tags=("phr-s0", "baseline-s0")) -> None:
     """What phrvla-eval writes for each run."""
     from phrvla.metaworld.evaluate import summarize, write_results
@@ -297,7 +326,7 @@ def test_runs_trained_on_a_store_made_again_are_refused(rerun, capsys):
     assert f"step 'train phr-s0': {out / 'runs' / 'phr-s0'} was trained with the targets of an earlier" in line
 
 
-def test_results_put_runs_side_by_side_with_the_spread_over_seeds(tmp_path):
+def test_results_put_runs_side_by_side_with_the_spread_over_seeds(tmp_path, dataset_root):
     from phrvla.metaworld.evaluate import summarize, write_results
     from phrvla.pipeline import write_results as pipeline_results
 
@@ -316,7 +345,18 @@ def test_results_put_runs_side_by_side_with_the_spread_over_seeds(tmp_path):
     header = next(line for line in md.splitlines() if "phr-s0" in line)
     assert all(tag in header for tag in rates)  # one column per run and seed
     evaluate = next(s for s in p.steps if s.name == "evaluate phr-s0")
+    assert evaluate.todo() is None  # no stamp (results of an older pipeline): taken as they are
+    # the runner stamps an evaluation with its command; other [eval] settings evaluate again (was: "skip (done)")
+    quick = replace(evaluate, cli="phrvla-inspect", argv=[str(dataset_root)], todo=list)  # a step that succeeds
+    p.steps, p.eval = [quick], {}
+    assert run(p) is None and json.loads(evaluate.stamp.read_text()) == {
+        "command": ["phrvla-inspect", str(dataset_root)]
+    }
+    assert evaluate.todo() == []  # written by another command
+    evaluate.stamp.write_text(json.dumps({"command": ["phrvla-eval", *evaluate.argv]}))
     assert evaluate.todo() is None
+    other = load(_write(tmp_path, text.replace("episodes = 2", "episodes = 3")))
+    assert next(s for s in other.steps if s.name == "evaluate phr-s0").todo() == []
     results = tmp_path / "eval" / "phr-s0" / "results.json"
     results.write_text(results.read_text()[:40])  # cut short (a full disk): evaluated again, and the table says so
     assert evaluate.todo() == []
@@ -324,14 +364,70 @@ def test_results_put_runs_side_by_side_with_the_spread_over_seeds(tmp_path):
         pipeline_results(p)  # was: a JSONDecodeError traceback
 
 
+def test_a_runs_own_tiny_vlm_is_built_commands_are_shell_quoted_and_an_interrupt_stops_the_pipeline(
+    tmp_path, monkeypatch, capsys
+):
+    import shlex
+
+    from phrvla import pipeline as pl
+    from phrvla import tiny
+
+    text = BASE.format(out=tmp_path, repo=REPO_ID, root=tmp_path, siglip="x", vlm="y", policy_set=_policy_set())
+    text = text.replace('[[runs]]\nname = "phr"\n', '[[runs]]\nname = "phr"\nvlm_path = "tiny"\n')
+    p = load(_write(tmp_path, text))
+    built = []
+    monkeypatch.setattr(tiny, "build_smolvlm", built.append)
+    pl._build_tiny_models(p)  # only a run names it (was: never built, and its training failed)
+    assert built == [tmp_path / "models" / "smolvlm-tiny"]
+    rc, printed, _ = _cli(capsys, _write(tmp_path, text), "--dry-run")
+    commands = [line.removeprefix("  $ ") for line in printed.splitlines() if line.startswith("  $ ")]
+    train = next(c for c in commands if c.startswith("phrvla-train"))
+    assert "resize_imgs_with_padding=[64, 64]" in shlex.split(train)  # pasted into a shell, one argument again
+    # a step interrupted (its CLI exits 130 after saying so): the pipeline stops as interrupted, not failed
+    p.steps = [pl.Step("train phr-s0", "phrvla-train", [])]
+    monkeypatch.setattr(pl, "_parser", lambda cli: type("M", (), {"main": staticmethod(lambda argv: 130)}))
+    with pytest.raises(KeyboardInterrupt):
+        pl.run(p)
+
+
+def test_one_seed_gives_a_mean_and_no_spread(tmp_path):
+    from phrvla.metaworld.evaluate import summarize, write_results
+    from phrvla.pipeline import write_results as pipeline_results
+
+    text = BASE.format(out=tmp_path, repo=REPO_ID, root=tmp_path, siglip="x", vlm="y", policy_set=_policy_set())
+    p = load(_write(tmp_path, text + '[eval]\ntasks = ["reach-v3"]\nepisodes = 2\n'))
+    for tag, rate in {"phr-s0": 1.0, "baseline-s0": 0.5}.items():
+        write_results(
+            summarize({"reach-v3": {"success_rate": rate, "num_episodes": 2, "tier": "easy"}}), tmp_path / "eval" / tag
+        )
+    md = pipeline_results(p).read_text()
+    assert "| phr | 1.000 (one seed: no spread) | 1 |" in md  # was: "1.000 ± 0.000", a spread never measured
+    assert json.loads((tmp_path / "results.json").read_text())["summary"]["baseline"]["std"] is None
+
+
 def test_a_recording_is_done_only_once_its_bookkeeping_is_written(tmp_path):
     from phrvla.metaworld.record import SIDECAR
     from phrvla.pipeline import _record_todo
 
     root = tmp_path / "data"
-    assert _record_todo(root) == []
+    argv = ["--tasks", "reach-v3", "--episodes-per-task", "3", "--out", str(root), "--repo-id", "local/x"]
+    todo = partial(_record_todo, root, argv, "step 'record'")
+    assert todo() == []
     (root / "meta").mkdir(parents=True)
     (root / "meta" / "info.json").write_text("{}")  # lerobot writes it first: a recording cut after it
-    assert _record_todo(root) == []  # was: "skip (done)", and the steps after it ran on a partial dataset
-    (root / SIDECAR).write_text("{}")  # phrvla-make-metaworld writes it last, before renaming the dataset in
-    assert _record_todo(root) is None
+    assert todo() == []  # was: "skip (done)", and the steps after it ran on a partial dataset
+    config = {
+        "out": str(root),
+        "repo_id": "local/x",
+        "tasks": ["reach-v3"],
+        "num_episodes_per_task": 3,
+        "seed": 0,
+        "image_size": 128,
+        "max_steps": 500,
+        "keep_failed": False,
+    }  # fmt: skip  (the CLI's defaults)
+    (root / SIDECAR).write_text(json.dumps({"config": config}))  # written last, before the dataset is renamed in
+    assert todo() is None
+    more = partial(_record_todo, root, [*argv, "--episodes-per-task", "5"], "step 'record'")
+    with pytest.raises(PhrvlaError, match="step 'record': .* was recorded with num_episodes_per_task 3, the con"):
+        more()  # was: "skip (done)" and the 3-episode recording used
