@@ -201,23 +201,27 @@ def connect(cfg: PrecomputeConfig) -> Iterator:
         return
     settings = {"distributed.worker.daemon": False} if (cfg.num_decode_workers or 0) > 0 else {}
     # `silence_logs` quiets the handlers of distributed's logger; where another library set up the root logger
-    # first (lerobot does at import), that logger has none of its own and its INFO lines reach the root's. So the
-    # logger itself is set to errors, here and (through the config the workers start with) in every worker
-    logging.getLogger("distributed").setLevel(logging.ERROR)
-    settings["logging.distributed"] = "error"
-    with dask.config.set(settings):  # held while the cluster lives: a restarted worker reads it again
-        cluster = LocalCluster(
-            n_workers=cfg.num_workers,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",  # Dask runs pickled code: listen on loopback only
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
-            # a task whose worker died is reported, not retried; no fixed HTTP port (8787 may be taken)
-            scheduler_kwargs={"allowed_failures": 0, "dashboard_address": "127.0.0.1:0"},
-        )
-        with cluster, Client(cluster, set_as_default=False) as client:
-            yield client
+    # first (lerobot does at import), that logger has none of its own and the scheduler's INFO lines reached the
+    # root's: the logger itself is set to errors while the cluster lives
+    chatter = logging.getLogger("distributed")
+    level = chatter.level
+    chatter.setLevel(logging.ERROR)
+    try:
+        with dask.config.set(settings):  # held while the cluster lives: a restarted worker reads it again
+            cluster = LocalCluster(
+                n_workers=cfg.num_workers,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",  # Dask runs pickled code: listen on loopback only
+                dashboard_address=None,
+                silence_logs=logging.ERROR,
+                # a task whose worker died is reported, not retried; no fixed HTTP port (8787 may be taken)
+                scheduler_kwargs={"allowed_failures": 0, "dashboard_address": "127.0.0.1:0"},
+            )
+            with cluster, Client(cluster, set_as_default=False) as client:
+                yield client
+    finally:
+        chatter.setLevel(level)
 
 
 def _check_address(address: str) -> None:

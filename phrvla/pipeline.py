@@ -30,6 +30,7 @@ it evaluates. An output made with other settings stops the pipeline, naming the 
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import re
@@ -315,7 +316,8 @@ def plan(p: Pipeline) -> list[Step]:
             train = f"train {tag}"
             if "policy_set" in opts:
                 _check_policy_set(opts["policy_set"], _where(p, train))
-            steps.append(Step(train, "phrvla-train", argv, partial(_train_todo, argv, _where(p, train))))
+            todo = partial(_train_todo, argv, _where(p, train), p.precompute.get("episodes"))
+            steps.append(Step(train, "phrvla-train", argv, todo))
             policy = run_dir / "checkpoints" / "last" / "pretrained_model"
             res = out / "eval" / tag
             if "command" in p.eval:
@@ -352,7 +354,7 @@ def _record_todo(root: Path, argv: list[str], where: str) -> list[str] | None:
     if not (root / SIDECAR).is_file():
         return []
     from phrvla.cli.make_metaworld import build_parser
-    from phrvla.metaworld.env import resolve_tasks
+    from phrvla.metaworld import resolve_tasks  # no mujoco import: a dry run stays light
 
     args = build_parser().parse_args(argv)
     asked = {
@@ -420,9 +422,10 @@ def _store_mismatch(store, src, args) -> str | None:
     return None
 
 
-def _train_todo(argv: list[str], where: str) -> list[str] | None:
+def _train_todo(argv: list[str], where: str, episodes: str | None = None) -> list[str] | None:
     """None (done) when the run's last checkpoint is at `--steps` with the settings of `argv`; ["--resume"] when it
-    is short of `--steps`; [] (a new run) when the run has no checkpoint. Other settings stop the pipeline."""
+    is short of `--steps`; [] (a new run) when the run has no checkpoint. Other settings stop the pipeline.
+    `episodes`: the precompute step's selection (None: all), complete in the store once that step has run."""
     args = _parser("phrvla-train").build_parser().parse_args(argv)
     from phrvla.train import last_checkpoint
 
@@ -431,7 +434,7 @@ def _train_todo(argv: list[str], where: str) -> list[str] | None:
         return []
     state = last / "training_state"
     try:
-        step, why = _run_mismatch(args, state)
+        step, why = _run_mismatch(args, state, episodes)
     except (OSError, ValueError, KeyError) as e:
         raise PhrvlaError(
             f"{where}: the last checkpoint of {args.output_dir} is missing or damaged ({type(e).__name__}); point "
@@ -446,7 +449,7 @@ def _train_todo(argv: list[str], where: str) -> list[str] | None:
     return None if step == args.steps else ["--resume"]
 
 
-def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
+def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, str | None]:
     """The step of the checkpoint in `state` and the first setting it was trained with that `args` (phrvla-train's)
     change (None when none): what the trainer records of the run (`RUN_SETTINGS`, the PHR policy config)."""
     from datetime import datetime
@@ -455,10 +458,9 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
     from lerobot.utils.train_utils import load_training_step
 
     from phrvla.cli.train import parse_overrides
-    from phrvla.dataset import LeRobotSource
     from phrvla.errors import listed
     from phrvla.store import TargetStore, is_store
-    from phrvla.train import PHR_STATE_DIR, RUN_SETTINGS, default_target_camera, local_path
+    from phrvla.train import PHR_STATE_DIR, RUN_SETTINGS, _same_start, default_target_camera, local_path
 
     step = load_training_step(state)
     recorded = json.loads((state / PHR_STATE_DIR / "config.json").read_text())
@@ -487,7 +489,7 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
         if args.camera == "multicam":
             asked["target_cameras"] = store.cameras
         elif not args.camera:  # the trainer's default, as a run started now would take it
-            asked["target_cameras"] = [default_target_camera(store.cameras)]
+            asked["target_cameras"] = [default_target_camera(store.cameras, warn=False)]
     seen = sorted(
         k for k, f in recorded["input_features"].items()
         if f["type"] == "VISUAL" and not k.startswith("observation.images.empty_camera_")  # SmolVLA's placeholders
@@ -496,15 +498,21 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
         asked["policy_cameras"] = sorted(c.strip() for c in args.policy_cameras.split(",") if c.strip())  # as the CLI
         recorded["policy_cameras"] = seen
     elif store is not None:  # without it the policy sees every camera of the dataset
-        data = store.attrs["dataset"]
-        src = LeRobotSource(args.dataset or data["repo_id"], args.root or data["root"])
-        asked["policy_cameras"], recorded["policy_cameras"] = sorted(src.cameras), seen
-        src.close()
+        asked["policy_cameras"], recorded["policy_cameras"] = sorted(_dataset(args, store).cameras), seen
     if store is not None and "train_episodes" in recorded:  # the episodes a run started now would train on
-        complete = [e.index for e, done in zip(store.episodes(), store.complete(), strict=True) if done]
+        complete = {e.index for e, done in zip(store.episodes(), store.complete(), strict=True) if done}
+        complete |= {e.index for e in _dataset(args, store).select_episodes(episodes)}  # once precompute has run
         used = sorted(recorded["train_episodes"] + recorded["heldout_episodes"])
-        if used != complete:
-            return step, f"episodes {listed(used)} of {args.targets}, which now has {listed(complete)} complete"
+        if used != sorted(complete):
+            return step, (
+                f"episodes {listed(used)} of {args.targets}, which holds {listed(sorted(complete))} once complete"
+            )
+    if "start" in recorded and not _same_start(recorded["start"], args):  # --vlm-path / --policy-path
+        theirs = {k: v for k, v in recorded["start"].items() if v is not None}
+        return (
+            step,
+            f"{json.dumps(theirs)}, the config asks for vlm_path {args.vlm_path}, policy_path {args.policy_path}",
+        )
     asked |= {k: list(v) if isinstance(v, tuple) else v for k, v in parse_overrides(args.policy_set)}  # as JSON
     for key, value in asked.items():
         if key in recorded and recorded[key] != value:
@@ -515,6 +523,19 @@ def _run_mismatch(args, state: Path) -> tuple[int, str | None]:
     if made and datetime.fromisoformat(made).timestamp() > (state / TRAINING_STEP).stat().st_mtime:
         return step, f"the targets of an earlier {args.targets} (made again at {store.attrs['created']})"
     return step, None
+
+
+@functools.cache
+def _source(repo_id: str, root: str):
+    """The dataset of a store, read once per pipeline run (every run and seed compares with it)."""
+    from phrvla.dataset import LeRobotSource
+
+    return LeRobotSource(repo_id, root)
+
+
+def _dataset(args, store):
+    data = store.attrs["dataset"]
+    return _source(args.dataset or data["repo_id"], str(args.root or data["root"]))
 
 
 def _eval_todo(result: Path, policy_config: Path, read: Callable[[Path], dict], command: list[str]) -> list[str] | None:
@@ -581,12 +602,13 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
 
             rc = subprocess.run([s.cli, *argv]).returncode
         else:
-            rc = run_cli(s.cli, _parser(s.cli).main, argv)
+            rc = run_cli(s.cli, _parser(s.cli).main, argv, f"re-run phrvla-pipeline {p.path} to resume")
         if rc == 130:  # the step was interrupted (its own line said so): the pipeline is too
             raise KeyboardInterrupt
         if rc != 0:
             raise PhrvlaError(f"pipeline {p.name}: step '{s.name}' failed (exit {rc}); fix it and re-run to resume")
         if s.stamp is not None:
+            s.stamp.parent.mkdir(parents=True, exist_ok=True)
             s.stamp.write_text(json.dumps({"command": [s.cli, *s.argv]}) + "\n")
     if dry_run or not p.eval:
         return None
@@ -601,10 +623,11 @@ def _untrained(p: Pipeline) -> list[str]:
     out = []
     if is_store(p.store) and TargetStore.open(p.store).attrs["encoder"].get("random_init"):
         out.append("the target encoder is")
-    vlm = p.train.get("vlm_path")
-    config = (p.output_dir / "models" / "smolvlm-tiny" if vlm == TINY else Path(str(vlm))) / "config.json"
-    if vlm and config.is_file() and json.loads(config.read_text()).get(RANDOM_INIT_FLAG):
-        out.append("the VLM is")
+    for vlm in dict.fromkeys(r.get("vlm_path", p.train.get("vlm_path")) for r in p.runs):  # [train] or a run's own
+        config = (p.output_dir / "models" / "smolvlm-tiny" if vlm == TINY else Path(str(vlm))) / "config.json"
+        if vlm and config.is_file() and json.loads(config.read_text()).get(RANDOM_INIT_FLAG):
+            out.append("the VLM is")
+            break
     return out
 
 

@@ -185,11 +185,12 @@ def _check_store_matches_dataset(store: TargetStore, src) -> None:
         )
 
 
-def default_target_camera(cameras: list[str]) -> str:
-    """The paper's reference target camera: the first wrist-like key of the store, else its first camera."""
+def default_target_camera(cameras: list[str], warn: bool = True) -> str:
+    """The paper's reference target camera: the first wrist-like key of the store, else its first camera (with a
+    warning where there was a choice)."""
     wrist = [c for c in cameras if wrist_like(c)]
     choice = (wrist or cameras)[0]
-    if not wrist and len(cameras) > 1:
+    if warn and not wrist and len(cameras) > 1:
         log.warning("no wrist-like camera among the store's %s; targets from %s (--camera)", cameras, choice)
     return choice
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
+import sys
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
@@ -254,11 +256,14 @@ def test_a_run_on_other_episodes_or_cameras_than_the_defaults_give_now_is_refuse
     # a precompute resume completed more episodes than the run trained on (here: it trained on fewer)
     store = rerun.out / "store.zarr"
     refused(
-        (record, lambda r: {**r, "train_episodes": [0]}), f"episodes 0, 2 of {store}, which now has 0, 1, 2 complete"
+        (record, lambda r: {**r, "train_episodes": [0]}), f"episodes 0, 2 of {store}, which holds 0, 1, 2 once complete"
     )
     # trained on another camera than the default (the wrist-like one), or seeing fewer cameras than all
     refused((config, lambda c: {**c, "target_cameras": [FRONT]}),
             f'target_cameras ["{FRONT}"], the config asks for ["{WRIST}"]')  # fmt: skip
+    # started from another VLM or pretrained policy than the config names now (was: "skip (done)")
+    refused((record, lambda r: {**r, "start": {"vlm_path": "/elsewhere/smolvlm", "policy_path": None}}),
+            '{"vlm_path": "/elsewhere/smolvlm"}, the config asks for vlm_path ')  # fmt: skip
     wrist_only = lambda c: {**c, "input_features": {k: v for k, v in c["input_features"].items() if k != FRONT}}  # noqa: E731
     refused((config, wrist_only), f'policy_cameras ["{WRIST}"], the config asks for ["{FRONT}", "{WRIST}"]')
 
@@ -431,3 +436,8 @@ def test_a_recording_is_done_only_once_its_bookkeeping_is_written(tmp_path):
     more = partial(_record_todo, root, [*argv, "--episodes-per-task", "5"], "step 'record'")
     with pytest.raises(PhrvlaError, match="step 'record': .* was recorded with num_episodes_per_task 3, the con"):
         more()  # was: "skip (done)" and the 3-episode recording used
+    # and without importing Meta-World's simulator (a dry run on a machine without OSMesa or EGL)
+    check = "import sys; from pathlib import Path; from phrvla.pipeline import _record_todo; "
+    check += f"_record_todo(Path({str(root)!r}), {argv!r}, 'w'); "
+    check += "sys.exit('mujoco' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", check], timeout=120).returncode == 0

@@ -22,43 +22,23 @@ if "MUJOCO_GL" not in os.environ:  # must be set before mujoco is imported
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, MetaworldEnv  # noqa: E402
+from lerobot.envs.metaworld import MetaworldEnv  # noqa: E402
 from lerobot.utils.constants import OBS_IMAGE, OBS_STATE  # noqa: E402
 
 from phrvla.errors import PhrvlaError  # noqa: E402
+from phrvla.metaworld import TASK_DESCRIPTIONS, TIERS, resolve_tasks  # noqa: E402, F401  (re-exported)
 
 IMAGE_KEY = OBS_IMAGE  # "observation.image": the corner2 view, the policy's camera in lerobot-eval
 STATE_KEY = OBS_STATE  # "observation.state": agent_pos, the first 4 entries of the raw observation
 GRIPPER_KEY = "observation.images.gripper"  # gripperPOV: a source of targets only, not a policy input
 GRIPPER_CAMERA = "gripperPOV"
 MAX_STEPS = 500  # Meta-World's max_path_length: stepping further raises inside metaworld
-TIERS = {tier: tuple(tasks) for tier, tasks in DIFFICULTY_TO_TASKS.items()}  # easy, medium, hard, very_hard
 TIER_NAMES = {"easy": "Easy", "medium": "Medium", "hard": "Hard", "very_hard": "Very Hard"}
 
 
 def tier_of(task: str) -> str:
     """The difficulty tier lerobot assigns to a task."""
     return next(tier for tier, tasks in TIERS.items() if task in tasks)
-
-
-def resolve_tasks(tasks: str | None, tier: str | None) -> tuple[str, ...]:
-    """The task list of `--tasks a,b` or `--tier NAME` (exactly one of them), checked against lerobot's list."""
-    if (tasks is None) == (tier is None):
-        raise PhrvlaError(
-            "give exactly one of --tasks (e.g. reach-v3,push-v3) or --tier (easy, medium, hard, very_hard)"
-        )
-    if tier is not None:
-        if tier not in TIERS:
-            raise PhrvlaError(f"unknown tier '{tier}'; use one of {', '.join(TIERS)}")
-        return TIERS[tier]
-    names = tuple(t.strip().removeprefix("metaworld-") for t in tasks.split(",") if t.strip())
-    unknown = [t for t in names if t not in TASK_DESCRIPTIONS]
-    if unknown or not names:
-        raise PhrvlaError(
-            f"unknown Meta-World task {', '.join(map(repr, unknown)) or repr(tasks)}; "
-            f"tasks look like reach-v3 (the 50 names are in lerobot/envs/metaworld_config.json)"
-        )
-    return tuple(dict.fromkeys(names))
 
 
 def check_image_size(image_size: int) -> None:
