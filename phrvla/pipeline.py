@@ -527,7 +527,7 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
 
 @functools.cache
 def _source(repo_id: str, root: str):
-    """The dataset of a store, read once per pipeline run (every run and seed compares with it)."""
+    """The dataset of a store, read once per pipeline run (every run and seed compares with it; `run` clears it)."""
     from phrvla.dataset import LeRobotSource
 
     return LeRobotSource(repo_id, root)
@@ -584,6 +584,7 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
 
     if not dry_run:
         _build_tiny_models(p)
+    _source.cache_clear()  # read again for this run: a dataset may have been recorded or replaced since
     ran = set()  # the steps run (or, in a dry run, that would run)
     for s in p.steps:
         extra = s.todo()
