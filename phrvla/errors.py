@@ -5,7 +5,8 @@ from __future__ import annotations
 import logging
 import re
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 
 
 class PhrvlaError(Exception):
@@ -49,6 +50,18 @@ def out_of_memory(error: BaseException) -> bool:
     return isinstance(error, torch.OutOfMemoryError) or (
         isinstance(error, RuntimeError) and "can't allocate memory" in str(error)
     )
+
+
+@contextmanager
+def naming_out_of_memory(message: Callable[[str], str]) -> Iterator[None]:
+    """A failed torch allocation inside becomes a `PhrvlaError` of `message(cause)`, the cause being the first line
+    of torch's message (at most 120 characters); any other error passes through."""
+    try:
+        yield
+    except RuntimeError as e:
+        if not out_of_memory(e):
+            raise
+        raise PhrvlaError(message(first_line(e)[:120])) from e
 
 
 def _message(e: PhrvlaError) -> str:

@@ -328,8 +328,9 @@ def plan(p: Pipeline) -> list[Step]:
                 result = res / "results.json"
             else:
                 continue
-            todo = partial(_eval_todo, result, policy / "config.json", _reader(p), [cli, *argv])
-            steps.append(Step(f"evaluate {tag}", cli, argv, todo, after=train, stamp=res / STAMP))
+            stamp = res / STAMP
+            todo = partial(_eval_todo, result, policy / "config.json", _reader(p), stamp, [cli, *argv])
+            steps.append(Step(f"evaluate {tag}", cli, argv, todo, after=train, stamp=stamp))
     plots = out / "plots"
     run_dirs = [str(out / "runs" / f"{r['name']}-s{seed}") for r in p.runs for seed in p.seeds]
     steps.append(Step("plot the store", "phrvla-inspect", [str(p.store), "--plot", str(plots / "store"),
@@ -538,14 +539,15 @@ def _dataset(args, store):
     return _source(args.dataset or data["repo_id"], str(args.root or data["root"]))
 
 
-def _eval_todo(result: Path, policy_config: Path, read: Callable[[Path], dict], command: list[str]) -> list[str] | None:
+def _eval_todo(
+    result: Path, policy_config: Path, read: Callable[[Path], dict], stamp: Path, command: list[str]
+) -> list[str] | None:
     """None (done) when the result is there, reads (`read`: the results step's reader), was written by this
-    `command` (its `STAMP`, where it has one), and is not older than the checkpoint it evaluates (by modification
+    `command` (its `stamp`, where it has one), and is not older than the checkpoint it evaluates (by modification
     time). So a run trained on, or again, is evaluated again (`Step.after` covers a dry run, before the training),
     and so is one whose result file is malformed (cut short) or whose evaluation settings changed."""
     if not result.is_file():
         return []
-    stamp = result.parent / STAMP
     if stamp.is_file():  # results of pipelines before session 12 have none: taken as they are
         try:
             written = json.loads(stamp.read_text())["command"]
@@ -561,6 +563,11 @@ def _eval_todo(result: Path, policy_config: Path, read: Callable[[Path], dict], 
     return [] if stale else None
 
 
+def _vlm_paths(p: Pipeline) -> list:
+    """The `vlm_path` each run trains with ([train]'s, or a run's own; None for a `policy_path` run), once each."""
+    return list(dict.fromkeys(r.get("vlm_path", p.train.get("vlm_path")) for r in p.runs))
+
+
 def _build_tiny_models(p: Pipeline) -> None:
     from phrvla import tiny
 
@@ -572,8 +579,7 @@ def _build_tiny_models(p: Pipeline) -> None:
             log.warning("building a tiny %s with RANDOM weights at %s (no hub needed; the store says so)", enc, path)
             build = tiny.build_siglip if enc == "siglip" else tiny.build_vjepa2
             build(path, **(tiny.DEMO_SIGLIP if enc == "siglip" else {}))
-    tiny_vlm = any(r.get("vlm_path", p.train.get("vlm_path")) == TINY for r in p.runs)  # [train] or a run's own
-    if tiny_vlm and not (models / "smolvlm-tiny" / "config.json").is_file():
+    if TINY in _vlm_paths(p) and not (models / "smolvlm-tiny" / "config.json").is_file():
         log.warning("building a tiny SmolVLM with RANDOM weights at %s (no hub needed)", models / "smolvlm-tiny")
         tiny.build_smolvlm(models / "smolvlm-tiny")
 
@@ -624,7 +630,7 @@ def _untrained(p: Pipeline) -> list[str]:
     out = []
     if is_store(p.store) and TargetStore.open(p.store).attrs["encoder"].get("random_init"):
         out.append("the target encoder is")
-    for vlm in dict.fromkeys(r.get("vlm_path", p.train.get("vlm_path")) for r in p.runs):  # [train] or a run's own
+    for vlm in _vlm_paths(p):
         config = (p.output_dir / "models" / "smolvlm-tiny" if vlm == TINY else Path(str(vlm))) / "config.json"
         if vlm and config.is_file() and json.loads(config.read_text()).get(RANDOM_INIT_FLAG):
             out.append("the VLM is")

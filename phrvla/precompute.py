@@ -33,7 +33,7 @@ from tqdm import tqdm
 from phrvla import __version__
 from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
-from phrvla.errors import PhrvlaError, check_device, first_line, listed, out_of_memory
+from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory
 from phrvla.faults import crash_point
 from phrvla.store import (
     ARRAYS,
@@ -402,15 +402,14 @@ class _Pipeline:
             else:
                 pending[0] = (key, px[take:])
             num_rows -= take
-        try:
+        with naming_out_of_memory(  # the message is made only when it is needed
+            lambda why: (
+                f"the encoder ran out of {self.encoder.device.type} memory on a batch of "
+                f"{sum(n for _, n in owners)} frames ({why}); lower --batch-size and re-run to resume (complete "
+                "episodes are kept)"
+            )
+        ):
             out = self.encoder.encode(torch.cat(pixels))  # (B, P, D) float32
-        except RuntimeError as e:
-            if not out_of_memory(e):
-                raise
-            raise PhrvlaError(
-                f"the encoder ran out of {self.encoder.device.type} memory on a batch of {sum(n for _, n in owners)} "
-                f"frames ({first_line(e)[:120]}); lower --batch-size and re-run to resume (complete episodes are kept)"
-            ) from e
         crash_point("encode")
         offset = 0
         for key, n in owners:

@@ -22,7 +22,7 @@ import logging
 import math
 import os
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
 from phrvla.dataset import wrist_like
-from phrvla.errors import PhrvlaError, check_device, first_line, listed, out_of_memory
+from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy
@@ -324,12 +324,15 @@ def _check_pretrained_fits(path: str, base, inputs: dict, outputs: dict) -> None
         log.info("pretrained policy %s saw cameras %s; it is fine-tuned on the dataset's %s", path, theirs, ours)
 
 
-def _check_vlm(name: str, what: str, todo: str = "") -> None:
-    """The VLM's config loads (SmolVLA builds its architecture from it), else one line instead of a traceback."""
+def _check_vlm(name: str, what: str, todo: str = ""):
+    """The VLM's config, which loads (SmolVLA builds its architecture from it), else one line instead of a
+    traceback."""
     from transformers import AutoConfig
 
+    vlm = None
     try:
-        kind = AutoConfig.from_pretrained(name).model_type
+        vlm = AutoConfig.from_pretrained(name)
+        kind = vlm.model_type
     except (OSError, ValueError) as e:  # no such directory, no such hub id, no network (huggingface_hub errors)
         kind = f"none ({type(e).__name__})"
     if Path(name).is_dir() and not (Path(name) / "config.json").is_file():
@@ -339,16 +342,15 @@ def _check_vlm(name: str, what: str, todo: str = "") -> None:
             f"{what} {name}: cannot load a SmolVLM config (model type {kind}); "
             + (todo or "give a SmolVLM directory, or a hub id that is cached or reachable from here")
         )
+    return vlm
 
 
-def _check_image_size(config: PHRVLAConfig) -> None:
-    """The frames SmolVLM sees (`resize_imgs_with_padding`, else each camera's own size) make a square grid of
-    patches (its patch convolution drops leftover pixels) whose side its pixel shuffle divides (was: a reshape or
-    convolution traceback at the first step)."""
+def _check_image_size(config: PHRVLAConfig, vlm) -> None:
+    """The frames SmolVLM (`vlm`, its config) sees (`resize_imgs_with_padding`, else each camera's own size) make a
+    square grid of patches (its patch convolution drops leftover pixels) whose side its pixel shuffle divides (was:
+    a reshape or convolution traceback at the first step)."""
     from lerobot.configs.types import FeatureType
-    from transformers import AutoConfig
 
-    vlm = AutoConfig.from_pretrained(config.vlm_model_name)
     patch, scale = vlm.vision_config.patch_size, vlm.scale_factor
     size = config.resize_imgs_with_padding
     if size is not None:
@@ -509,8 +511,8 @@ def prepare(cfg: TrainConfig) -> Run:
     else:
         base = _pretrained_config(cfg.policy_path) if cfg.policy_path is not None else None
         config = _policy_config(cfg, store, src.meta, cameras, base)
-        _check_vlm(config.vlm_model_name, "--vlm-path" if cfg.policy_path is None else f"{cfg.policy_path}'s VLM")
-        _check_image_size(config)
+        vlm = _check_vlm(config.vlm_model_name, "--vlm-path" if cfg.policy_path is None else f"{cfg.policy_path}'s VLM")
+        _check_image_size(config, vlm)
         policy = PHRVLAPolicy(config)
         if cfg.policy_path is not None:
             from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
@@ -1011,25 +1013,36 @@ def train(cfg: TrainConfig) -> list[dict]:
         return _train(cfg)
 
 
+def _out_of_memory_in_step(run: Run, steps_run: int, why: str) -> str:
+    cfg = run.cfg
+    todo = (
+        "checkpoints saved are kept: resume with more processes at the same global batch (accelerate launch), "
+        "or lower --batch-size in a new --output-dir"
+        if last_checkpoint(cfg.output_dir) is not None
+        else "no checkpoint was saved yet: re-run with a lower --batch-size"
+    )
+    return (
+        f"out of {run.accelerator.device.type} memory at step {run.start_step + steps_run + 1} with --batch-size "
+        f"{cfg.batch_size} ({why}); {todo}"
+    )
+
+
 def _train(cfg: TrainConfig) -> list[dict]:
-    try:
+    # e.g. the policy moved to a GPU too small for it
+    with naming_out_of_memory(
+        lambda why: f"out of {cfg.device} memory building the run ({why}); free the device, or use one with more memory"
+    ):
         run = prepare(cfg)
-    except RuntimeError as e:  # e.g. the policy moved to a GPU too small for it
-        if not out_of_memory(e):
-            raise
-        raise PhrvlaError(
-            f"out of {cfg.device} memory building the run ({first_line(e)[:120]}); free the device, or use one "
-            "with more memory"
-        ) from e
     acc = run.accelerator
     main = acc.is_main_process
     if main:
         cfg.output_dir.mkdir(parents=True, exist_ok=True)
     history = []
     bar = tqdm(total=cfg.steps, initial=run.start_step, disable=not (cfg.progress and main), desc="train", unit="step")
-    metrics_file = _open_metrics(cfg.output_dir / "metrics.jsonl", run.start_step) if main else None
+    metrics = _open_metrics(cfg.output_dir / "metrics.jsonl", run.start_step) if main else nullcontext()
     t_data = time.perf_counter()
-    try:
+    # a failed allocation in a step or its held-out check is named, inside: the bar and the log are closed after it
+    with bar, metrics as metrics_file, naming_out_of_memory(lambda why: _out_of_memory_in_step(run, len(history), why)):
         for step, batch in enumerate(run.loader, start=run.start_step + 1):
             data_wait = time.perf_counter() - t_data
             t0 = time.perf_counter()
@@ -1055,21 +1068,4 @@ def _train(cfg: TrainConfig) -> list[dict]:
                     save(run, step)
                 acc.wait_for_everyone()
             t_data = time.perf_counter()
-    except RuntimeError as e:  # in a step or its held-out check
-        if not out_of_memory(e):
-            raise
-        todo = (
-            "checkpoints saved are kept: resume with more processes at the same global batch (accelerate launch), "
-            "or lower --batch-size in a new --output-dir"
-            if last_checkpoint(cfg.output_dir) is not None
-            else "no checkpoint was saved yet: re-run with a lower --batch-size"
-        )
-        raise PhrvlaError(
-            f"out of {acc.device.type} memory at step {run.start_step + len(history) + 1} with --batch-size "
-            f"{cfg.batch_size} ({first_line(e)[:120]}); {todo}"
-        ) from e
-    finally:
-        bar.close()
-        if metrics_file is not None:
-            metrics_file.close()
     return history
