@@ -354,15 +354,9 @@ def _record_todo(root: Path, argv: list[str], where: str) -> list[str] | None:
 
     if not (root / SIDECAR).is_file():
         return []
-    from phrvla.cli.make_metaworld import build_parser
-    from phrvla.metaworld import resolve_tasks  # no mujoco import: a dry run stays light
+    from phrvla.cli.make_metaworld import build_parser, settings  # no mujoco import: a dry run stays light
 
-    args = build_parser().parse_args(argv)
-    asked = {
-        "repo_id": args.repo_id, "tasks": list(resolve_tasks(args.tasks, args.tier)),
-        "num_episodes_per_task": args.episodes_per_task, "seed": args.seed, "image_size": args.image_size,
-        "max_steps": args.max_steps, "keep_failed": args.keep_failed,
-    }  # fmt: skip
+    asked = json.loads(json.dumps(settings(build_parser().parse_args(argv))))  # as the sidecar holds them (lists)
     recorded = json.loads((root / SIDECAR).read_text())["config"]
     for key, value in asked.items():
         if recorded.get(key) != value:

@@ -29,22 +29,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def settings(args: argparse.Namespace) -> dict:
+    """The `RecordConfig` fields the options set that decide what is recorded (not where, nor the progress bar);
+    the pipeline compares them with a finished recording's. No mujoco import."""
+    from phrvla.metaworld import resolve_tasks
+
+    return {
+        "repo_id": args.repo_id, "tasks": resolve_tasks(args.tasks, args.tier),
+        "num_episodes_per_task": args.episodes_per_task, "seed": args.seed, "image_size": args.image_size,
+        "max_steps": args.max_steps, "keep_failed": args.keep_failed,
+    }  # fmt: skip
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from phrvla.metaworld.env import resolve_tasks
     from phrvla.metaworld.record import SIDECAR, RecordConfig, record
 
-    cfg = RecordConfig(
-        out=args.out,
-        repo_id=args.repo_id,
-        tasks=resolve_tasks(args.tasks, args.tier),
-        num_episodes_per_task=args.episodes_per_task,
-        seed=args.seed,
-        image_size=args.image_size,
-        max_steps=args.max_steps,
-        keep_failed=args.keep_failed,
-        progress=not args.no_progress,
-    )
+    cfg = RecordConfig(out=args.out, progress=not args.no_progress, **settings(args))
     report = record(cfg)
     if len(cfg.tasks) > 1:
         kept = {t: sum(a.task == t and a.episode_index is not None for a in report.attempts) for t in cfg.tasks}
