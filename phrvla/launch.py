@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import os
-import subprocess
 import sys
 
 from phrvla.errors import PhrvlaError
@@ -70,7 +69,35 @@ def relaunch_if_needed(module: str, argv: list[str] | None) -> int | None:
         return None
     env = os.environ
     log.warning("accelerate launch --cpu starts one process: starting the %d asked for with torch.distributed.run", n)
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(n), "--nnodes", "1"]
-    cmd += ["--master_addr", env["MASTER_ADDR"], "--master_port", env.get("MASTER_PORT", "29500"), "--no-python"]
+    cmd = ["--nproc_per_node", str(n), "--nnodes", "1", "--master_addr", env["MASTER_ADDR"]]
+    cmd += ["--master_port", env.get("MASTER_PORT", "29500"), "--no-python"]
     own = sys.orig_argv if argv is None else [sys.executable, "-m", module, *argv]
-    return subprocess.run([*cmd, *own]).returncode
+    return torchrun([*cmd, *own])
+
+
+def torchrun(args: list[str]) -> int:
+    """`python -m torch.distributed.run ARGS` in this process; the exit code of the first process that failed.
+
+    The processes print their own one-line errors; torchrun's `ChildFailedError` traceback and its log line
+    about the failure would only repeat them, so neither is printed. Ctrl-C (or a signal) stops all processes
+    and gives 130 (128 + the signal).
+    """
+    from torch.distributed import run as distrib_run
+    from torch.distributed.elastic.multiprocessing.api import SignalException
+    from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
+
+    elastic = logging.getLogger("torch.distributed.elastic")
+    level = elastic.level
+    elastic.setLevel(logging.CRITICAL)
+    try:
+        distrib_run.run(distrib_run.parse_args(args))
+    except ChildFailedError as e:
+        code = e.get_first_failure()[1].exitcode  # negative: killed by that signal
+        return code if code > 0 else 128 - code if code < 0 else 1
+    except KeyboardInterrupt:
+        return 130
+    except SignalException as e:
+        return 128 + int(e.sigval)
+    finally:
+        elastic.setLevel(level)
+    return 0

@@ -1025,3 +1025,28 @@ def test_the_frame_sizes_smolvlm_takes_are_those_its_patch_grid_and_pixel_shuffl
     check(None, {WRIST: (64, 64)})  # no resize: each camera at its own size
     with pytest.raises(PhrvlaError, match=f"^{FRONT}: frames of height 48 and width 64 make 3 x 4 patches"):
         check(None, {WRIST: (64, 64), FRONT: (48, 64)})
+
+
+def test_torchrun_gives_the_failed_process_exit_code_without_a_traceback(capfd):
+    from phrvla.launch import torchrun
+
+    code = "import os, sys; print('rank', os.environ['RANK'], 'failed', file=sys.stderr); sys.exit(3)"
+    rc = torchrun(
+        ["--nproc_per_node", "2", "--nnodes", "1", "--master_port", "0", "--no-python", sys.executable, "-c", code]
+    )
+    err = capfd.readouterr().err
+    assert rc == 3 and "rank 0 failed" in err and "rank 1 failed" in err
+    assert "Traceback" not in err and "ChildFailedError" not in err and "FAILED" not in err
+
+
+@pytest.mark.slow
+def test_bad_input_under_accelerate_launch_quiet_is_one_line_per_process(tmp_path):
+    launch = [sys.executable, "-m", "accelerate.commands.launch", "-q", "--num_processes", "2", "--num_machines", "1"]
+    launch += ["--mixed_precision", "no", "--dynamo_backend", "no", "--cpu", "-m", "phrvla.cli.train"]
+    missing = tmp_path / "missing.zarr"
+    r = subprocess.run(
+        [*launch, "--targets", str(missing), "--vlm-path", str(tmp_path)], capture_output=True, text=True
+    )
+    errors = [line for line in r.stderr.splitlines() if "error:" in line]
+    assert r.returncode != 0 and errors == [f"phrvla-train: error: target store {missing} does not exist"] * 2
+    assert "Traceback" not in r.stderr, r.stderr[-2000:]
