@@ -18,6 +18,7 @@ import logging
 import multiprocessing
 import os
 import signal
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -208,20 +209,42 @@ def connect(cfg: PrecomputeConfig) -> Iterator:
     chatter.setLevel(logging.ERROR)
     try:
         with dask.config.set(settings):  # held while the cluster lives: a restarted worker reads it again
-            cluster = LocalCluster(
-                n_workers=cfg.num_workers,
-                threads_per_worker=1,
-                processes=True,
-                host="127.0.0.1",  # Dask runs pickled code: listen on loopback only
-                dashboard_address=None,
-                silence_logs=logging.ERROR,
-                # a task whose worker died is reported, not retried; no fixed HTTP port (8787 may be taken)
-                scheduler_kwargs={"allowed_failures": 0, "dashboard_address": "127.0.0.1:0"},
-            )
+            with _ignoring_sigint():
+                cluster = LocalCluster(
+                    n_workers=cfg.num_workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",  # Dask runs pickled code: listen on loopback only
+                    dashboard_address=None,
+                    silence_logs=logging.ERROR,
+                    # a task whose worker died is reported, not retried; no fixed HTTP port (8787 may be taken)
+                    scheduler_kwargs={"allowed_failures": 0, "dashboard_address": "127.0.0.1:0"},
+                )
             with cluster, Client(cluster, set_as_default=False) as client:
-                yield client
+                try:
+                    yield client
+                except KeyboardInterrupt:
+                    # the client's gathers cut short by Ctrl-C end in AllExit, which asyncio would report as "Task
+                    # exception was never retrieved" with a traceback for each while the process exits
+                    logging.getLogger("asyncio").disabled = True
+                    raise
     finally:
         chatter.setLevel(level)
+
+
+@contextmanager
+def _ignoring_sigint() -> Iterator[None]:
+    """SIGINT ignored in this process while inside, and so in the processes started meanwhile (an ignored signal stays
+    ignored across exec, and Python leaves it so): Ctrl-C reaches the whole process group, and the cluster's nannies
+    and workers would each print their own traceback; the driver alone handles it, closing the cluster."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _check_address(address: str) -> None:

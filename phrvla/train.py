@@ -557,7 +557,16 @@ def prepare(cfg: TrainConfig) -> Run:
     src.close()
     pre, post = make_smolvla_pre_post_processors(policy.config, dataset_stats=src.meta.stats)
     optimizer = build_optimizer(policy, cfg.device)
-    scheduler = policy.config.get_scheduler_preset().build(optimizer, cfg.steps)
+    # lerobot's cosine schedule scales its warm-up and decay to the run's length: a resume keeps the length the run
+    # started with, so its learning rates are the uninterrupted run's, whatever --steps it gives
+    schedule_steps = (resumed or {}).get("schedule_steps", cfg.steps)
+    if schedule_steps != cfg.steps:
+        log.warning(
+            "--steps %d: the learning-rate schedule stays the %d steps this run started with%s",
+            cfg.steps, schedule_steps,
+            f" (from step {schedule_steps} on, its final learning rate)" if cfg.steps > schedule_steps else "",
+        )  # fmt: skip
+    scheduler = policy.config.get_scheduler_preset().build(optimizer, schedule_steps)
     start = 0
     if checkpoint is not None:
         from lerobot.utils.train_utils import load_training_state
@@ -606,6 +615,7 @@ def prepare(cfg: TrainConfig) -> Run:
     record = {**_run_settings(cfg, accelerator), "train_episodes": train_eps, "heldout_episodes": held_eps}
     record["store"] = _store_identity(store)
     record["start"] = _start(cfg)
+    record["schedule_steps"] = schedule_steps
     return Run(
         cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean, buffers,
         record,

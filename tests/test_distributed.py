@@ -218,3 +218,40 @@ def test_a_scheduler_without_workers_is_one_line(tmp_path, split_dataset_root, s
     assert "Traceback" not in err  # was: distributed's WorkerStartTimeoutError
     assert "error: no Dask worker joined the scheduler within 3 s (6 x --scheduler-timeout); start workers" in err
     assert not (tmp_path / "s.zarr").exists()
+
+
+_PAUSING_DRIVER = """
+import pathlib, sys, time
+import phrvla.distributed as d
+tmp = pathlib.Path(sys.argv[1])
+def pausing(*args, **kwargs):
+    (tmp / "PAUSED").touch()
+    while True:  # Ctrl-C arrives here, while the workers run the other tasks
+        time.sleep(0.05)
+d.mark_with_frames = pausing
+from phrvla.cli.precompute import entry
+sys.argv = ["phrvla-precompute", *sys.argv[2:]]
+entry()
+"""
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_a_local_cluster_is_one_line_and_the_run_resumes(tmp_path, split_dataset_root, siglip_dir, reference):
+    import signal
+
+    out = tmp_path / "dask.zarr"
+    args = [*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--workers", "2", "--no-progress"]
+    cmd = [sys.executable, "-c", _PAUSING_DRIVER, str(tmp_path), *map(str, args)]
+    # Ctrl-C in a terminal signals the whole process group: the driver and every Dask process it started
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 240
+    while not (tmp_path / "PAUSED").exists() and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert (tmp_path / "PAUSED").exists(), p.communicate()[1][-2000:]
+    os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err[-2000:]
+    assert err.strip().splitlines()[-1].startswith("phrvla-precompute: interrupted; completed work is kept")
+    assert "Traceback" not in err and "exception" not in err.lower(), err[-3000:]  # was: each worker's, and asyncio's
+    assert precompute(*args) == 0  # the next run completes the store
+    assert_same_store(out, reference)

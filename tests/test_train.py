@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import shutil
@@ -96,6 +97,23 @@ def test_resume_reproduces_the_uninterrupted_losses(tmp_path, siglip_store, vlm_
         assert (a["loss"], a["loss_vla"], a["loss_align"]) == pytest.approx(
             (b["loss"], b["loss_vla"], b["loss_align"]), rel=1e-6
         )
+
+
+def test_a_resume_with_more_steps_keeps_the_learning_rate_schedule_it_started_with(
+    tmp_path, siglip_store, vlm_dir, caplog
+):
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+
+    first = train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=3))
+    with caplog.at_level(logging.WARNING, logger="phrvla"):
+        more = train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=6, resume=True))
+    assert "the learning-rate schedule stays the 3 steps this run started with" in caplog.text
+    # lerobot's cosine schedule fits itself to a run's length: a 6-step one would still be decaying at steps 4-6;
+    # the 3-step run's schedule has reached its final learning rate
+    final = SmolVLAConfig().scheduler_decay_lr
+    assert first[0]["lr"] > final and [m["lr"] for m in more] == pytest.approx([final] * 3, rel=1e-6)
+    fresh = train(_cfg(siglip_store, tmp_path / "fresh", vlm_dir, steps=6))
+    assert all(m["lr"] > final * 1.01 for m in fresh[2:5])
 
 
 def test_a_resume_keeps_its_episodes_while_a_precompute_resume_completes_more(
