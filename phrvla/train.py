@@ -34,7 +34,7 @@ from phrvla.dataset import wrist_like
 from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
-from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy
+from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy, without_vlm_weights
 from phrvla.store import TargetStore, reading
 from phrvla.targets import PHRDataset, TargetReader, TargetSpec, collate
 
@@ -220,9 +220,9 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
     kwargs.update(
         # a local VLM by its absolute path: a resume or an evaluation from another directory finds it too
         vlm_model_name=kwargs.get("vlm_model_name", local_path(cfg.vlm_path)),
-        # around a VLM: load its pretrained weights (never a silently random backbone); from a
-        # pretrained SmolVLA: its checkpoint holds every weight
-        load_vlm_weights=cfg.policy_path is None,
+        # around a VLM: load its pretrained weights (never a silently random backbone); from a pretrained SmolVLA:
+        # its own value (lerobot's dtypes follow it), its checkpoint holding every weight (`without_vlm_weights`)
+        load_vlm_weights=base.load_vlm_weights if base is not None else True,
         device=cfg.device,
         input_features=inputs,
         output_features=outputs,
@@ -417,7 +417,7 @@ def make_accelerator(device: str, mixed_precision: str):
     if device.startswith("cuda:"):  # one GPU of several: the current one, which "cuda" means from here on
         torch.cuda.set_device(torch.device(device))
     try:
-        return Accelerator(
+        accelerator = Accelerator(
             cpu=device == "cpu",
             mixed_precision=mixed_precision,
             step_scheduler_with_optimizer=False,
@@ -430,6 +430,14 @@ def make_accelerator(device: str, mixed_precision: str):
             f"mixed precision '{mixed_precision}' is not available here ({str(e).splitlines()[0]}); "
             "pass --mixed-precision no"
         ) from e
+    if accelerator.gradient_accumulation_steps != 1:  # read from the environment, e.g. a launcher's flag
+        raise PhrvlaError(
+            f"accelerate asks for gradient accumulation over {accelerator.gradient_accumulation_steps} steps "
+            "(ACCELERATE_GRADIENT_ACCUMULATION_STEPS or accelerate launch --gradient_accumulation_steps), which "
+            "phrvla-train does not do (it would only scale the loss): unset it, and raise --batch-size or the "
+            "process count for a larger batch"
+        )
+    return accelerator
 
 
 @contextmanager
@@ -449,8 +457,12 @@ def _reading_checkpoint(checkpoint: Path):
 def _resume_policy(path: Path) -> PHRVLAPolicy:
     """The full policy of a checkpoint, every weight loaded (lerobot's default, strict=False, would leave
     weights the checkpoint lacks at their random init, e.g. a future head of another phrvla version)."""
+    from lerobot.configs.policies import PreTrainedConfig
+
     try:
-        return PHRVLAPolicy.from_pretrained(path, strict=True)
+        config = PreTrainedConfig.from_pretrained(path)
+        policy = without_vlm_weights(PHRVLAPolicy, config)  # the checkpoint holds the VLM's weights too
+        return PHRVLAPolicy._load_as_safetensor(policy, str(path / "model.safetensors"), "cpu", strict=True)
     except RuntimeError as e:
         raise PhrvlaError(
             f"--resume: the checkpoint in {path} does not match this phrvla's policy ({first_line(e)}); it was written "
@@ -513,7 +525,7 @@ def prepare(cfg: TrainConfig) -> Run:
         config = _policy_config(cfg, store, src.meta, cameras, base)
         vlm = _check_vlm(config.vlm_model_name, "--vlm-path" if cfg.policy_path is None else f"{cfg.policy_path}'s VLM")
         _check_image_size(config, vlm)
-        policy = PHRVLAPolicy(config)
+        policy = PHRVLAPolicy(config) if cfg.policy_path is None else without_vlm_weights(PHRVLAPolicy, config)
         if cfg.policy_path is not None:
             from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
@@ -555,6 +567,13 @@ def prepare(cfg: TrainConfig) -> Run:
             PHRDataset(held, reader), batch_size=cfg.batch_size, num_workers=0, collate_fn=collate
         )
     src.close()
+    stats = _stats_digest(src.meta.stats)  # not in the dataset's fingerprint: a recomputed meta/stats.json
+    if resumed is not None and resumed.get("stats") not in (None, stats):  # recorded since session 13
+        raise PhrvlaError(
+            f"--resume: the dataset's normalisation stats ({src.root / 'meta' / 'stats.json'}) are not those the "
+            "checkpoint was trained with; the resumed run would normalise its states and actions otherwise: restore "
+            "them, or start a new --output-dir"
+        )
     pre, post = make_smolvla_pre_post_processors(policy.config, dataset_stats=src.meta.stats)
     optimizer = build_optimizer(policy, cfg.device)
     # lerobot's cosine schedule scales its warm-up and decay to the run's length: a resume keeps the length the run
@@ -616,6 +635,7 @@ def prepare(cfg: TrainConfig) -> Run:
     record["store"] = _store_identity(store)
     record["start"] = _start(cfg)
     record["schedule_steps"] = schedule_steps
+    record["stats"] = stats
     return Run(
         cfg, accelerator, policy, model, pre, post, loader, optimizer, scheduler, start, heldout, target_mean, buffers,
         record,
@@ -683,6 +703,20 @@ def _run_settings(cfg: TrainConfig, accelerator) -> dict:
         "global_batch": cfg.batch_size * accelerator.num_processes, "seed": cfg.seed,
         "holdout_episodes": cfg.holdout_episodes, "shuffle_targets": cfg.shuffle_targets,
     }  # fmt: skip
+
+
+def _stats_digest(stats: dict) -> str:
+    """sha256 of a dataset's normalisation stats (`meta.stats`: feature -> statistic -> array), as float64."""
+    import hashlib
+
+    import numpy as np
+
+    digest = hashlib.sha256()
+    for key in sorted(stats):
+        for name in sorted(stats[key]):
+            digest.update(f"{key}/{name}:".encode())
+            digest.update(np.ascontiguousarray(np.asarray(stats[key][name], dtype=np.float64)).tobytes())
+    return digest.hexdigest()
 
 
 def _store_identity(store: TargetStore) -> dict:
@@ -1065,7 +1099,9 @@ def _train(cfg: TrainConfig) -> list[dict]:
             m["samples_per_s"] = cfg.batch_size * acc.num_processes / max(time.perf_counter() - t0 + data_wait, 1e-9)
             m["data_wait_s"] = data_wait
             if main and ((cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps):
-                with torch.random.fork_rng():  # evaluation must not change the training run
+                # evaluation must not change the training run (this process's GPU only: fork_rng's default
+                # forks every visible one, opening a CUDA context on each from every process)
+                with torch.random.fork_rng(devices=[acc.device] if acc.device.type == "cuda" else []):
                     m.update(heldout_r2(run))
             history.append(m)
             if main and (step % cfg.log_every == 0 or step == cfg.steps):

@@ -13,11 +13,13 @@ step: the loss, the grad norm (before clipping) and the learning rate; then the 
 from __future__ import annotations
 
 from dataclasses import fields
+from pathlib import Path
 
 import pytest
 import torch
 from conftest import REPO_ID, TINY_POLICY
 from lerobot.configs.default import DatasetConfig
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets.factory import make_dataset
 from lerobot.optim.factory import make_optimizer_and_scheduler
@@ -27,6 +29,8 @@ from lerobot.scripts.lerobot_train import update_policy
 from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
 from lerobot.utils.random_utils import set_seed
 
+from phrvla.policy import PHRVLAConfig, PHRVLAPolicy
+from phrvla.policy.modeling_phrvla import without_vlm_weights
 from phrvla.train import TrainConfig, prepare, step_noise, train_step
 
 STEPS, BATCH, SEED, CLIP = 4, 3, 7, 0.5
@@ -40,10 +44,14 @@ def _overrides(clip: float) -> tuple:
     return (*TINY_POLICY, ("optimizer_grad_clip_norm", clip), ("scheduler_decay_steps", STEPS))
 
 
-def _phrvla(store, out, vlm_dir, clip: float = CLIP):
+def _phrvla(store, out, vlm_dir, clip: float = CLIP, policy_path=None):
+    """phrvla's run around the VLM (`--vlm-path`), or from a pretrained SmolVLA (`--policy-path`, its own settings)."""
+    start = {"vlm_path": str(vlm_dir), "policy_overrides": _overrides(clip)}
+    if policy_path is not None:
+        start = {"vlm_path": None, "policy_path": str(policy_path)}
     cfg = TrainConfig(
-        targets=store, output_dir=out, vlm_path=str(vlm_dir), lambda_align=0.0, steps=STEPS, batch_size=BATCH,
-        num_workers=0, seed=SEED, holdout_episodes=0, policy_overrides=_overrides(clip), progress=False,
+        targets=store, output_dir=out, lambda_align=0.0, steps=STEPS, batch_size=BATCH, num_workers=0, seed=SEED,
+        holdout_episodes=0, progress=False, **start,
     )  # fmt: skip
     run = prepare(cfg)
     batches = list(run.loader.batch_sampler)  # StepBatches: the dataset indices of each step's batch
@@ -61,18 +69,26 @@ def _drawn(value: torch.Tensor):
     return sample
 
 
-def _lerobot(dataset_root, vlm_dir, out, batches, fused: bool, clip: float = CLIP):
-    """lerobot_train.train's setup and loop over `batches` of indices; `fused`: AdamW's fused CPU kernel."""
-    from accelerate import Accelerator
-    from accelerate.utils import DistributedDataParallelKwargs
-
+def _smolvla_config(vlm_dir, clip: float = CLIP) -> SmolVLAConfig:
     # what `lerobot-train --policy.type=smolvla --policy.vlm_model_name=DIR --policy.load_vlm_weights=true
     # --policy.push_to_hub=false ...` builds: lerobot's documented flag to train from the VLM's weights (phrvla's
     # --vlm-path always loads them); push_to_hub, a hub upload, is left out of the comparison
-    policy_cfg = SmolVLAConfig(
+    return SmolVLAConfig(
         vlm_model_name=str(vlm_dir), load_vlm_weights=True, device="cpu", push_to_hub=False,
         **{k: v for k, v in _overrides(clip) if k in SMOLVLA_FIELDS},
     )  # fmt: skip
+
+
+def _lerobot(dataset_root, vlm_dir, out, batches, fused: bool, clip: float = CLIP, policy_path=None):
+    """lerobot_train.train's setup and loop over `batches` of indices; `fused`: AdamW's fused CPU kernel.
+    `policy_path`: `lerobot-train --policy.path=DIR` (its config, weights and processors; the dataset's stats)."""
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs
+
+    policy_cfg = _smolvla_config(vlm_dir, clip)
+    if policy_path is not None:  # as TrainPipelineConfig.validate loads a --policy.path
+        policy_cfg = PreTrainedConfig.from_pretrained(policy_path)
+        policy_cfg.pretrained_path = Path(policy_path)
     cfg = TrainPipelineConfig(
         dataset=DatasetConfig(repo_id=REPO_ID, root=str(dataset_root)), policy=policy_cfg, output_dir=out,
         seed=SEED, batch_size=BATCH, steps=STEPS, num_workers=0,
@@ -86,9 +102,18 @@ def _lerobot(dataset_root, vlm_dir, out, batches, fused: bool, clip: float = CLI
     set_seed(cfg.seed, accelerator=accelerator)
     dataset = make_dataset(cfg)
     policy = make_policy(cfg=cfg.policy, ds_meta=dataset.meta, rename_map=cfg.rename_map)
+    overrides = {}
+    if policy_path is not None:  # lerobot_train's: the checkpoint's pipeline, normalised with the dataset's stats
+        norm = {"stats": dataset.meta.stats, "norm_map": policy.config.normalization_mapping}
+        features = {**policy.config.input_features, **policy.config.output_features}
+        overrides["preprocessor_overrides"] = {
+            "device_processor": {"device": "cpu"}, "normalizer_processor": {**norm, "features": features},
+            "rename_observations_processor": {"rename_map": cfg.rename_map},
+        }  # fmt: skip
     preprocessor, _ = make_pre_post_processors(
-        policy_cfg=cfg.policy, pretrained_path=cfg.policy.pretrained_path, dataset_stats=dataset.meta.stats
-    )
+        policy_cfg=cfg.policy, pretrained_path=cfg.policy.pretrained_path, dataset_stats=dataset.meta.stats,
+        **overrides,
+    )  # fmt: skip
     optimizer, lr_scheduler = make_optimizer_and_scheduler(cfg, policy)
     if fused:
         for group in optimizer.param_groups:
@@ -153,3 +178,58 @@ def test_a_grad_clip_norm_of_zero_means_no_clipping_as_in_lerobot(tmp_path, sigl
     _, batches, history = _phrvla(siglip_store, tmp_path / "phrvla", vlm_dir, clip=0.0)
     _, want = _lerobot(dataset_root, vlm_dir, tmp_path / "lerobot", batches, fused=True, clip=0.0)
     assert history == want
+
+
+def _dtypes(policy) -> dict:
+    return {n: t.dtype for n, t in [*policy.named_parameters(), *policy.named_buffers()]}
+
+
+@pytest.mark.parametrize("load", [True, False])
+def test_a_policy_built_without_the_vlm_weights_has_lerobots_dtypes(tmp_path, dataset_root, vlm_dir, load):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.datasets.utils import dataset_to_policy_features
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    features = dataset_to_policy_features(LeRobotDatasetMetadata(REPO_ID, root=dataset_root).features)
+    io = {"input_features": {k: f for k, f in features.items() if k != "action"}}
+    io["output_features"] = {"action": features["action"]}
+    smol = SmolVLAConfig(**{**vars(_smolvla_config(vlm_dir)), **io, "load_vlm_weights": load})
+    theirs = _dtypes(SmolVLAPolicy(smol))  # lerobot's build, which loads the VLM's weights when `load`
+    assert (torch.bfloat16 in theirs.values()) == load  # load: a bfloat16 VLM and expert
+    ours = without_vlm_weights(SmolVLAPolicy, smol)
+    assert _dtypes(ours) == theirs and ours.config.load_vlm_weights == load
+    phr = PHRVLAConfig(**{f.name: getattr(smol, f.name) for f in fields(SmolVLAConfig) if f.init}, lambda_align=0.0)
+    assert _dtypes(without_vlm_weights(PHRVLAPolicy, phr)) == theirs
+
+
+def test_lambda_zero_from_a_pretrained_policy_trains_bit_identically_to_lerobots_trainer(
+    tmp_path, siglip_store, dataset_root, vlm_dir
+):
+    """`phrvla-train --policy-path DIR --lambda 0` against `lerobot-train --policy.path=DIR` (was: phrvla trained
+    float32 weights where lerobot's fine-tune of a checkpoint with load_vlm_weights holds bfloat16 ones)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.datasets.utils import dataset_to_policy_features
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+
+    meta = LeRobotDatasetMetadata(REPO_ID, root=dataset_root)
+    features = dataset_to_policy_features(meta.features)
+    io = {"input_features": {k: f for k, f in features.items() if k != "action"}}
+    io["output_features"] = {"action": features["action"]}
+    torch.manual_seed(3)
+    # a pretrained SmolVLA as lerobot saves one (smolvla_base's config says load_vlm_weights: true), with the
+    # clip norm and schedule of this comparison, and its processors
+    base = SmolVLAPolicy(SmolVLAConfig(**{**vars(_smolvla_config(vlm_dir)), **io}))
+    base.save_pretrained(tmp_path / "base")
+    for processor in make_smolvla_pre_post_processors(base.config, dataset_stats=meta.stats):
+        processor.save_pretrained(tmp_path / "base")
+    torch.backends.cudnn.benchmark = torch.backends.cuda.matmul.allow_tf32 = False
+    ours, batches, history = _phrvla(siglip_store, tmp_path / "phrvla", vlm_dir, policy_path=tmp_path / "base")
+    theirs, want = _lerobot(
+        dataset_root, vlm_dir, tmp_path / "lerobot", batches, fused=True, policy_path=tmp_path / "base"
+    )
+    assert _dtypes(ours) == _dtypes(theirs) and torch.bfloat16 in _dtypes(ours).values()
+    assert history == want
+    state = theirs.state_dict()
+    assert all(torch.equal(v, state[k]) for k, v in ours.state_dict().items())
+    assert len({m["loss"] for m in history}) == STEPS and all(m["grad_norm"] > CLIP for m in history)

@@ -9,6 +9,7 @@ import re
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 
 import pytest
 import torch
@@ -1068,3 +1069,33 @@ def test_bad_input_under_accelerate_launch_quiet_is_one_line_per_process(tmp_pat
     errors = [line for line in r.stderr.splitlines() if "error:" in line]
     assert r.returncode != 0 and errors == [f"phrvla-train: error: target store {missing} does not exist"] * 2
     assert "Traceback" not in r.stderr, r.stderr[-2000:]
+
+
+def test_gradient_accumulation_asked_for_by_the_environment_is_refused(tmp_path, siglip_store, vlm_dir):
+    # accelerate reads it from the environment (`accelerate launch --gradient_accumulation_steps 4` sets it) and
+    # then divides every loss by it in backward: silently smaller steps and a looser clip
+    env = {**os.environ, "ACCELERATE_GRADIENT_ACCUMULATION_STEPS": "4"}
+    cmd = [sys.executable, "-m", "phrvla.cli.train", "--targets", str(siglip_store), "--vlm-path", str(vlm_dir)]
+    r = subprocess.run([*cmd, "--output-dir", str(tmp_path / "o")], env=env, capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith(
+        "phrvla-train: error: accelerate asks for gradient accumulation over 4 steps"
+    )
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_resume_after_the_datasets_stats_changed_is_refused(tmp_path, siglip_store, dataset_root, vlm_dir):
+    # the fingerprint (info.json, episode table) leaves out meta/stats.json: recomputed stats would silently
+    # renormalise a resumed run's states and actions
+    data = shutil.copytree(dataset_root, tmp_path / "data")
+    cfg = _cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, save_every=1, dataset=REPO_ID, root=data)
+    resumed = replace(cfg, steps=3, resume=True)
+    train(cfg)
+    stats_file = data / "meta" / "stats.json"
+    stats = json.loads(stats_file.read_text())
+    stats["observation.state"]["mean"] = [m + 1.0 for m in stats["observation.state"]["mean"]]
+    stats_file.write_text(json.dumps(stats))
+    with pytest.raises(PhrvlaError, match=r"^--resume: the dataset's normalisation stats \(.*stats.json\) are not"):
+        train(resumed)
+    stats_file.write_text(json.dumps({**stats, "observation.state": json.loads(
+        (dataset_root / "meta" / "stats.json").read_text())["observation.state"]}))  # fmt: skip
+    assert [m["step"] for m in train(resumed)] == [3]  # the same stats again: it resumes

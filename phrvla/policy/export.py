@@ -17,7 +17,7 @@ def to_smolvla(policy: PHRVLAPolicy) -> SmolVLAPolicy:
     cfg = policy.config
     smol_cfg = SmolVLAConfig(**{f.name: getattr(cfg, f.name) for f in fields(SmolVLAConfig) if f.init})
     state = {k: v for k, v in policy.state_dict().items() if not k.startswith("future_head.")}
-    with torch.random.fork_rng():  # building the shell draws random init: keep the training RNG untouched
+    with torch.random.fork_rng(devices=[]):  # the shell's random init (on the CPU): keep the training RNG untouched
         plain = SmolVLAPolicy(replace(smol_cfg, load_vlm_weights=False))  # a shell: the weights come next
     plain.config.load_vlm_weights = cfg.load_vlm_weights  # lerobot then rebuilds it exactly as trained
     for name, t in [*plain.named_parameters(), *plain.named_buffers()]:

@@ -8,6 +8,8 @@ policy is plain SmolVLA.
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import torch
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
@@ -16,6 +18,7 @@ from phrvla.policy.future_head import FutureHead, default_head_width, masked_mse
 
 TARGET = "phr.target"  # (B, H, N, D) float: the targets of the supervised future steps
 TARGET_MASK = "phr.target_mask"  # (B, H) bool: the step lies inside the sample's episode
+P = TypeVar("P", bound=SmolVLAPolicy)
 
 
 class PHRVLAPolicy(SmolVLAPolicy):
@@ -76,3 +79,34 @@ class PHRVLAPolicy(SmolVLAPolicy):
         finally:
             hook.remove()
         return loss_vla, info, captured[-1]
+
+
+def without_vlm_weights(policy_cls: type[P], config) -> P:
+    """`policy_cls(config)` as lerobot builds it, parameter dtypes included, but without reading the VLM's weights:
+    for a caller that loads a checkpoint holding every weight next (a pretrained SmolVLA, a resumed run).
+
+    With `load_vlm_weights` lerobot loads the VLM in bfloat16 and builds the action expert from that VLM's
+    config, so both hold bfloat16 parameters, except the expert's cross-attention key and value projections,
+    which it replaces by new (float32) `nn.Linear`s; without, everything is float32. Buffers (the rotary
+    frequencies) are float32 either way. `tests/test_lerobot_parity.py` compares each dtype with lerobot's build.
+    """
+    load = config.load_vlm_weights
+    config.load_vlm_weights = False
+    try:
+        policy = policy_cls(config)
+    finally:
+        config.load_vlm_weights = load  # the policy's own config: what it was built as, and saves
+    if load:
+        m = policy.model.vlm_with_expert
+        every = m.self_attn_every_n_layers
+        replaced = {
+            id(p)
+            for i, layer in enumerate(m.lm_expert.layers)
+            if "cross" in m.attention_mode and not (every > 0 and i % every == 0)
+            for proj in (layer.self_attn.k_proj, layer.self_attn.v_proj)
+            for p in proj.parameters()
+        }
+        for p in [*m.vlm.parameters(), *m.lm_expert.parameters()]:
+            if id(p) not in replaced:
+                p.data = p.data.to(torch.bfloat16)
+    return policy
