@@ -28,6 +28,21 @@ TOLERANCE_S = 1e-4  # LeRobotDataset's default timestamp tolerance
 WRIST_LIKE = ("wrist", "gripper", "hand", "eye_in_hand")  # camera key parts of a wrist-mounted camera
 
 
+def store_source(recorded: dict, repo_id: str | None = None, root: str | Path | None = None) -> LeRobotSource:
+    """The dataset of a store (`recorded`: its `dataset` attribute), unless `--dataset` / `--root` name another.
+
+    `root` alone: that directory (e.g. the dataset moved). `repo_id` alone: that repo id where lerobot finds it
+    (its cache, or the hub), unless it is the recorded one, which stays at its recorded root.
+    """
+    if root is None and repo_id not in (None, recorded["repo_id"]):
+        return LeRobotSource(repo_id)
+    if root is None and not Path(recorded["root"]).exists():
+        raise PhrvlaError(
+            f"the store's dataset is not at {recorded['root']} any more; pass --root with its new location"
+        )
+    return LeRobotSource(repo_id or recorded["repo_id"], root or recorded["root"])
+
+
 def wrist_like(camera: str) -> bool:
     """The camera key names a wrist-mounted (gripper, hand, eye-in-hand) camera: the paper's target camera."""
     return any(w in camera.lower() for w in WRIST_LIKE)
@@ -307,9 +322,13 @@ class LeRobotSource:
                 raise PhrvlaError(f"camera '{key}' is not in the dataset; its cameras are: {', '.join(self.cameras)}")
             if self.cameras[key].stored_as != "video":
                 videos = [k for k, c in self.cameras.items() if c.stored_as == "video"]
-                raise PhrvlaError(
-                    f"camera '{key}' is stored as images, not video; phrvla reads video cameras only, "
+                what = (
                     f"pass --cameras with some of: {', '.join(videos)}"
+                    if videos
+                    else "the dataset has no video camera: re-record or convert it with video cameras"
+                )
+                raise PhrvlaError(
+                    f"camera '{key}' is stored as images, not video; phrvla reads video cameras only, {what}"
                 )
         return keys
 

@@ -253,15 +253,6 @@ def summarize_run(path: str | Path, label: str, records: list[dict]) -> dict:
     }
 
 
-def store_dataset(store: TargetStore, repo_id: str | None, root: str | None) -> LeRobotSource:
-    """The dataset a store was computed from (its recorded location, unless overridden)."""
-    d = store.attrs["dataset"]
-    root = root or d["root"]
-    if not Path(root).exists():
-        raise PhrvlaError(f"the store's dataset is not at {root} any more; pass --root with its new location")
-    return LeRobotSource(repo_id or d["repo_id"], root)
-
-
 def format_summary(summary: dict) -> str:
     """Human-readable text of `summarize_dataset` or `summarize_store` output."""
     lines = []

@@ -138,9 +138,9 @@ def _identity_mismatch(store: TargetStore, src: LeRobotSource, cameras: list[str
     a, dataset = store.attrs, src.identity()
     if a["dataset"]["fingerprint"] != dataset["fingerprint"]:
         old = a["dataset"]
-        return (
-            f"dataset {old['repo_id']} ({old['fingerprint'][:19]}), "
-            f"this run reads {dataset['repo_id']} ({dataset['fingerprint'][:19]})"
+        return (  # the roots too: the same repo id at another --root is the usual mistake
+            f"dataset {old['repo_id']} at {old['root']} ({old['fingerprint'][:19]}), "
+            f"this run reads {dataset['repo_id']} at {dataset['root']} ({dataset['fingerprint'][:19]})"
         )
     if sorted(a["cameras"]) != sorted(cameras):
         return f"cameras {', '.join(a['cameras'])}, this run asks for {', '.join(cameras)}"

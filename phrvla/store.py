@@ -61,13 +61,17 @@ class StoreLayout:
 
     def __post_init__(self):
         if (self.chunk_rows is not None and self.chunk_rows <= 0) or self.shard_rows <= 0:
-            raise PhrvlaError(f"chunk_rows and shard_rows must be positive, got {self.chunk_rows}, {self.shard_rows}")
+            raise PhrvlaError(
+                f"--chunk-rows and --shard-rows must be positive, got {self.chunk_rows}, {self.shard_rows}"
+            )
         if self.chunk_rows is not None and self.shard_rows % self.chunk_rows:
-            raise PhrvlaError(f"shard_rows ({self.shard_rows}) must be a multiple of chunk_rows ({self.chunk_rows})")
+            raise PhrvlaError(
+                f"--shard-rows ({self.shard_rows}) must be a multiple of --chunk-rows ({self.chunk_rows})"
+            )
         if self.dtype not in ("float16", "float32"):
-            raise PhrvlaError(f"storage dtype must be float16 or float32, got '{self.dtype}'")
+            raise PhrvlaError(f"--dtype (the storage dtype) must be float16 or float32, got '{self.dtype}'")
         if self.cname not in CNAMES:
-            raise PhrvlaError(f"compressor must be one of {', '.join(CNAMES)}, got '{self.cname}'")
+            raise PhrvlaError(f"--compressor must be one of {', '.join(CNAMES)}, got '{self.cname}'")
         if self.clevel is not None and not 0 <= self.clevel <= 9:
             raise PhrvlaError(f"clevel must be in 0..9, got {self.clevel}")
 

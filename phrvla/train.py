@@ -30,7 +30,7 @@ import torch
 from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
-from phrvla.dataset import wrist_like
+from phrvla.dataset import store_source, wrist_like
 from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
@@ -52,7 +52,7 @@ class TrainConfig:
     output_dir: Path  # checkpoints/ and metrics.jsonl go here
     vlm_path: str | None = None  # SmolVLM hub id or directory to build SmolVLA around, as lerobot does
     policy_path: str | None = None  # or: a pretrained SmolVLA (hub id or directory) to start from
-    dataset: str | None = None  # repo id; None: the one recorded in the store
+    dataset: str | None = None  # repo id; None: the one recorded in the store (`dataset.store_source`)
     root: Path | None = None  # dataset directory; None: the one recorded in the store
     cameras: tuple[str, ...] | None = None  # target cameras; None: the store's first wrist-like one (or first)
     policy_cameras: tuple[str, ...] | None = None  # cameras the policy sees; None: every dataset camera
@@ -476,8 +476,6 @@ def prepare(cfg: TrainConfig) -> Run:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
-    from phrvla.dataset import LeRobotSource
-
     accelerator = make_accelerator(cfg.device, cfg.precision)
     torch.backends.cudnn.benchmark = True  # as lerobot_train sets them (CUDA only: no effect on CPU numerics)
     torch.backends.cuda.matmul.allow_tf32 = True
@@ -485,8 +483,7 @@ def prepare(cfg: TrainConfig) -> Run:
         logging.getLogger("phrvla").setLevel(logging.WARNING)
     _check_output_dir(cfg)
     store = TargetStore.open(cfg.targets)
-    recorded = store.attrs["dataset"]
-    src = LeRobotSource(cfg.dataset or recorded["repo_id"], cfg.root or recorded["root"])
+    src = store_source(store.attrs["dataset"], cfg.dataset, cfg.root)
     _check_store_matches_dataset(store, src)
     checkpoint = last_checkpoint(cfg.output_dir) if cfg.resume else None
     if cfg.resume and checkpoint is None:
@@ -523,7 +520,10 @@ def prepare(cfg: TrainConfig) -> Run:
     else:
         base = _pretrained_config(cfg.policy_path) if cfg.policy_path is not None else None
         config = _policy_config(cfg, store, src.meta, cameras, base)
-        vlm = _check_vlm(config.vlm_model_name, "--vlm-path" if cfg.policy_path is None else f"{cfg.policy_path}'s VLM")
+        given = "--vlm-path" if cfg.policy_path is None else f"{cfg.policy_path}'s VLM"
+        if "vlm_model_name" in _policy_overrides(cfg):
+            given = "--policy-set vlm_model_name"
+        vlm = _check_vlm(config.vlm_model_name, given)
         _check_image_size(config, vlm)
         policy = PHRVLAPolicy(config) if cfg.policy_path is None else without_vlm_weights(PHRVLAPolicy, config)
         if cfg.policy_path is not None:
@@ -558,7 +558,7 @@ def prepare(cfg: TrainConfig) -> Run:
         raise PhrvlaError(
             f"the training episodes hold {len(dataset)} frames, fewer than the global batch of {global_batch} "
             f"(--batch-size {cfg.batch_size} x {accelerator.num_processes} processes); lower --batch-size"
-            + (f" or hold out fewer than {num_held} episodes (--holdout-episodes)" if num_held else "")
+            + (f" or lower --holdout-episodes (now {num_held})" if num_held else "")
         )
     heldout = None
     if _has_target_steps(cfg, store, train_eps, held_eps):  # and refuses training samples that have none
@@ -813,8 +813,9 @@ def _split_episodes(
     num_held = cfg.holdout_episodes if len(episodes) > cfg.holdout_episodes else 0
     if cfg.holdout_episodes and not num_held:
         log.warning(
-            "no held-out R² of the head: %d complete episodes, --holdout-episodes %d leaves none to train on",
-            len(episodes), cfg.holdout_episodes,
+            "no held-out R² of the head: --holdout-episodes %d would leave none of the %d complete episodes to train "
+            "on, so all of them train",
+            cfg.holdout_episodes, len(episodes),
         )  # fmt: skip
     return episodes[: len(episodes) - num_held], episodes[len(episodes) - num_held :]
 

@@ -269,6 +269,9 @@ def test_camera_stored_as_images_is_refused(tmp_path, dataset_root, siglip_dir, 
     (images / "meta" / "info.json").write_text(json.dumps(info))
     assert precompute(*_base(images, siglip_dir, tmp_path / "t.zarr")) == 2
     assert f"stores its cameras ({WRIST}, {FRONT}) as images, not video" in _error_line(capsys)
+    assert precompute(*_base(images, siglip_dir, tmp_path / "t.zarr"), "--cameras", WRIST) == 2
+    line = _error_line(capsys)  # was: "pass --cameras with some of: " and no camera
+    assert line.endswith("only, the dataset has no video camera: re-record or convert it with video cameras")
 
 
 def test_store_of_a_newer_format_version_is_refused_by_the_clis(

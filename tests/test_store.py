@@ -130,7 +130,7 @@ def test_compressor_choice_reaches_the_arrays_and_the_layout_attribute(tmp_path,
         blosc = [c for c in codecs if c["name"] == "blosc"][0]["configuration"]
         assert (blosc["cname"], blosc["clevel"]) == (cname, clevel)
     assert (store.layout.cname, store.layout.clevel) == (cname, clevel)
-    with pytest.raises(PhrvlaError, match="compressor must be one of"):
+    with pytest.raises(PhrvlaError, match="--compressor must be one of"):
         StoreLayout(cname="gzip")
 
 

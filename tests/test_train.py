@@ -31,7 +31,7 @@ from phrvla.cli import train as train_cli
 from phrvla.errors import PhrvlaError, run_cli
 from phrvla.policy.modeling_phrvla import PHRVLAPolicy
 from phrvla.store import TargetStore
-from phrvla.train import TrainConfig, train
+from phrvla.train import TrainConfig, prepare, train
 
 
 def _cfg(store, out, vlm_dir, **kw) -> TrainConfig:
@@ -1099,3 +1099,21 @@ def test_a_resume_after_the_datasets_stats_changed_is_refused(tmp_path, siglip_s
     stats_file.write_text(json.dumps({**stats, "observation.state": json.loads(
         (dataset_root / "meta" / "stats.json").read_text())["observation.state"]}))  # fmt: skip
     assert [m["step"] for m in train(resumed)] == [3]  # the same stats again: it resumes
+
+
+def test_another_dataset_named_without_a_root_is_read_from_lerobots_cache(
+    tmp_path, siglip_store, split_dataset_root, vlm_dir, monkeypatch, capsys
+):
+    # was: --dataset without --root only relabelled the store's recorded dataset, so training and --check went on
+    # with it, whatever the user named
+    import lerobot.utils.constants
+
+    cache = tmp_path / "cache"
+    shutil.copytree(split_dataset_root, cache / "phrvla" / "split")
+    monkeypatch.setattr(lerobot.utils.constants, "HF_LEROBOT_HOME", cache)
+    with pytest.raises(PhrvlaError, match=f"was computed from another dataset .* than {cache / 'phrvla' / 'split'}"):
+        prepare(_cfg(siglip_store, tmp_path / "o", vlm_dir, dataset="phrvla/split"))
+    assert inspect(siglip_store, "--check", "--dataset", "phrvla/split") == 1
+    assert "dataset fingerprint differs" in capsys.readouterr().out
+    # the recorded repo id alone stays at the recorded root
+    assert inspect(siglip_store, "--check", "--dataset", REPO_ID) == 0

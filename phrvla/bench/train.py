@@ -162,8 +162,9 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(dir=args.work) as tmp:
         tmp = Path(tmp)
         px = 256 if real else 96  # camera frames; SmolVLA resizes them (512 px at real size)
+        length = max(40, 2 * args.horizon)  # episodes longer than the horizon: most samples' steps are inside
         spec = tiny.SyntheticSpec(
-            episode_lengths=[40] * -(-total_steps * args.batch_size // 40),
+            episode_lengths=[length] * -(-total_steps * args.batch_size // length),
             cameras={CAM: (px, px), "observation.images.front": (px, px)},
         )
         tiny.make_dataset(tmp / "data", repo_id="bench/train", spec=spec)

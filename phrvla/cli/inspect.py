@@ -45,7 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--frames", type=int, default=DEFAULT_NUM_FRAMES, help="heat-map frames per episode (default %(default)s)"
     )
     p.add_argument(
-        "--dataset", help="with --check/--plot/--html: the dataset's repo id (default: recorded in the store)"
+        "--dataset",
+        help="with --check/--plot/--html: the dataset's repo id (default: recorded in the store; another one without "
+        "--root: where lerobot finds it, its cache)",
     )
     p.add_argument(
         "--root",
@@ -137,7 +139,8 @@ def _runs(args: argparse.Namespace) -> Outputs:
 
 def _target(args: argparse.Namespace) -> Outputs:
     """Summary (with the check's problems), figures and HTML tables of a target store or a dataset."""
-    from phrvla.inspect import check_store, open_any, store_dataset, summarize_dataset, summarize_store
+    from phrvla.dataset import store_source
+    from phrvla.inspect import check_store, open_any, summarize_dataset, summarize_store
     from phrvla.store import TargetStore
 
     target = open_any(args.path[0], args.root)  # --root: where a repo id's dataset is
@@ -153,7 +156,7 @@ def _target(args: argparse.Namespace) -> Outputs:
     if not (args.check or _wants_figures(args)):
         return summary, [], []
     _prepare_outputs(args)
-    src = store_dataset(target, args.dataset, args.root)
+    src = store_source(target.attrs["dataset"], args.dataset, args.root)
     try:
         if args.check:
             problems = check_store(target, src, progress=not args.json)
@@ -184,7 +187,7 @@ def _write_outputs(args: argparse.Namespace, summary: dict, figures: list[Render
     if args.plot:
         paths = save_pngs(figures, args.plot)
         summary["plots"] = [str(p) for p in paths]
-        log.info(f"wrote {len(paths)} figures to {args.plot}")
+        log.info(f"wrote {len(paths)} figure{'s' if len(paths) != 1 else ''} to {args.plot}")
     if args.html:
         title = "phrvla-inspect: " + ", ".join(args.path)
         path = save_html(html_page(title=title, summary=_text(summary), tables=tables, figures=figures), args.html)

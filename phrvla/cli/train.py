@@ -17,7 +17,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train SmolVLA with L = L_VLA + lambda * MSE(future head, store targets); export plain SmolVLA.",
     )
     p.add_argument("--targets", type=Path, required=True, help="target store written by phrvla-precompute")
-    p.add_argument("--dataset", help="dataset repo id (default: recorded in the store)")
+    p.add_argument(
+        "--dataset",
+        help="dataset repo id (default: recorded in the store; another one without --root: where lerobot finds it, "
+        "its cache)",
+    )
     p.add_argument("--root", type=Path, help="dataset directory (default: recorded in the store)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--policy-path", help="pretrained SmolVLA to start from (hub id or directory)")
