@@ -235,8 +235,10 @@ def connect(cfg: PrecomputeConfig) -> Iterator:
 @contextmanager
 def _ignoring_sigint() -> Iterator[None]:
     """SIGINT ignored in this process while inside, and so in the processes started meanwhile (an ignored signal stays
-    ignored across exec, and Python leaves it so): Ctrl-C reaches the whole process group, and the cluster's nannies
-    and workers would each print their own traceback; the driver alone handles it, closing the cluster."""
+    ignored across exec, and Python leaves it so; a blocked one would not survive multiprocessing's spawn): Ctrl-C
+    reaches the whole process group, and each of the cluster's worker processes would print its own traceback; the
+    driver alone handles it, closing the cluster. Not covered: a worker its nanny restarts later (after it died),
+    and a Ctrl-C pressed while the cluster starts, which is ignored (press it again)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return

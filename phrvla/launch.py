@@ -13,7 +13,7 @@ import logging
 import os
 import sys
 
-from phrvla.errors import PhrvlaError
+from phrvla.errors import PhrvlaError, first_line
 
 log = logging.getLogger(__name__)
 SIZE_VARS = ("WORLD_SIZE", "PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE")  # a rank was given
@@ -78,17 +78,27 @@ def relaunch_if_needed(module: str, argv: list[str] | None) -> int | None:
 def torchrun(args: list[str]) -> int:
     """`python -m torch.distributed.run ARGS` in this process; the exit code of the first process that failed.
 
-    The processes print their own one-line errors; torchrun's `ChildFailedError` traceback and its log line
-    about the failure would only repeat them, so neither is printed. Ctrl-C (or a signal) stops all processes
-    and gives 130 (128 + the signal).
+    The processes print their own one-line errors; torchrun's `ChildFailedError` traceback and its elastic agent's
+    log lines would only repeat them, so none is printed. Ctrl-C stops all processes and gives 130 (a signal N:
+    128 + N). What torchrun changes in this process (signal handlers, OMP_NUM_THREADS and other environment
+    variables, the thread's name, its loggers' levels) is put back afterwards.
     """
+    import signal
+    import threading
+
+    import torch.distributed
     from torch.distributed import run as distrib_run
     from torch.distributed.elastic.multiprocessing.api import SignalException
     from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
 
-    elastic = logging.getLogger("torch.distributed.elastic")
-    level = elastic.level
-    elastic.setLevel(logging.CRITICAL)
+    handled = [signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT]
+    handlers, env, name = {s: signal.getsignal(s) for s in handled}, dict(os.environ), threading.current_thread().name
+    elastic = [
+        logging.getLogger(k) for k in list(logging.root.manager.loggerDict) if k.startswith("torch.distributed.elastic")
+    ]
+    levels = [x.level for x in elastic]
+    for x in elastic:
+        x.setLevel(logging.CRITICAL)
     try:
         distrib_run.run(distrib_run.parse_args(args))
     except ChildFailedError as e:
@@ -98,6 +108,17 @@ def torchrun(args: list[str]) -> int:
         return 130
     except SignalException as e:
         return 128 + int(e.sigval)
+    except torch.distributed.DistError as e:  # e.g. its rendezvous port is taken
+        raise PhrvlaError(
+            f"torch.distributed.run could not start the processes ({first_line(e)}); if the port is taken, give "
+            "accelerate launch another --main_process_port"
+        ) from e
     finally:
-        elastic.setLevel(level)
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        os.environ.clear()
+        os.environ.update(env)
+        threading.current_thread().name = name
+        for x, level in zip(elastic, levels, strict=True):
+            x.setLevel(level)
     return 0

@@ -521,16 +521,17 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
 
 
 @functools.cache
-def _source(repo_id: str, root: str):
-    """The dataset of a store, read once per pipeline run (every run and seed compares with it; `run` clears it)."""
-    from phrvla.dataset import LeRobotSource
+def _source(recorded: str, repo_id: str | None, root: str | None):
+    """The dataset of a store as phrvla-train opens it (`store_source`; `recorded`: the store's `dataset` attribute
+    as JSON), read once per pipeline run (every run and seed compares with it; `run` clears it)."""
+    from phrvla.dataset import store_source
 
-    return LeRobotSource(repo_id, root)
+    return store_source(json.loads(recorded), repo_id, root)
 
 
 def _dataset(args, store):
-    data = store.attrs["dataset"]
-    return _source(args.dataset or data["repo_id"], str(args.root or data["root"]))
+    root = str(args.root) if args.root is not None else None
+    return _source(json.dumps(store.attrs["dataset"], sort_keys=True), args.dataset, root)
 
 
 def _eval_todo(

@@ -579,6 +579,8 @@ def prepare(cfg: TrainConfig) -> Run:
     # lerobot's cosine schedule scales its warm-up and decay to the run's length: a resume keeps the length the run
     # started with, so its learning rates are the uninterrupted run's, whatever --steps it gives
     schedule_steps = (resumed or {}).get("schedule_steps", cfg.steps)
+    if min(schedule_steps, cfg.steps) >= policy.config.scheduler_decay_steps:  # neither is rescaled: the same curve
+        schedule_steps = cfg.steps
     if schedule_steps != cfg.steps:
         log.warning(
             "--steps %d: the learning-rate schedule stays the %d steps this run started with%s",
@@ -706,13 +708,14 @@ def _run_settings(cfg: TrainConfig, accelerator) -> dict:
 
 
 def _stats_digest(stats: dict) -> str:
-    """sha256 of a dataset's normalisation stats (`meta.stats`: feature -> statistic -> array), as float64."""
+    """sha256 of a dataset's normalisation stats (`meta.stats`: feature -> statistic -> array, as float64; None, for
+    a dataset without meta/stats.json, which lerobot's normaliser takes as no stats, hashes as empty)."""
     import hashlib
 
     import numpy as np
 
     digest = hashlib.sha256()
-    for key in sorted(stats):
+    for key in sorted(stats or {}):
         for name in sorted(stats[key]):
             digest.update(f"{key}/{name}:".encode())
             digest.update(np.ascontiguousarray(np.asarray(stats[key][name], dtype=np.float64)).tobytes())

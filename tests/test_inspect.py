@@ -57,6 +57,14 @@ def test_check_accepts_a_good_store(siglip_store, capsys):
     assert rc == 0 and s["check"] == {"ok": True, "problems": []}
 
 
+def test_check_shows_its_progress_unless_told_not_to(siglip_store, capsys):
+    assert inspect(siglip_store, "--check") == 0
+    assert "segment" in capsys.readouterr().err  # tqdm's bar: check: 100%| ... segment/s
+    assert inspect(siglip_store, "--check", "--no-progress") == 0
+    out = capsys.readouterr()
+    assert "segment" not in out.err and "check: OK" in out.out
+
+
 def _tampered(tmp_path, siglip_store, edit) -> str:
     store = copy_tree(siglip_store, tmp_path / "bad.zarr")
     edit(zarr.open_group(store, mode="r+"))

@@ -185,17 +185,26 @@ def _dtypes(policy) -> dict:
 
 
 @pytest.mark.parametrize("load", [True, False])
-def test_a_policy_built_without_the_vlm_weights_has_lerobots_dtypes(tmp_path, dataset_root, vlm_dir, load):
+@pytest.mark.parametrize("text_dtype", [None, "bfloat16"])
+def test_a_policy_built_without_the_vlm_weights_has_lerobots_dtypes(tmp_path, dataset_root, vlm_dir, load, text_dtype):
+    import json
+    import shutil
+
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.datasets.utils import dataset_to_policy_features
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
+    if text_dtype is not None:  # as SmolVLM2-500M's config.json declares its text model's dtype (the expert's too)
+        vlm_dir = shutil.copytree(vlm_dir, tmp_path / "vlm")
+        config = json.loads((vlm_dir / "config.json").read_text())
+        config["text_config"]["dtype"] = text_dtype
+        (vlm_dir / "config.json").write_text(json.dumps(config))
     features = dataset_to_policy_features(LeRobotDatasetMetadata(REPO_ID, root=dataset_root).features)
     io = {"input_features": {k: f for k, f in features.items() if k != "action"}}
     io["output_features"] = {"action": features["action"]}
     smol = SmolVLAConfig(**{**vars(_smolvla_config(vlm_dir)), **io, "load_vlm_weights": load})
     theirs = _dtypes(SmolVLAPolicy(smol))  # lerobot's build, which loads the VLM's weights when `load`
-    assert (torch.bfloat16 in theirs.values()) == load  # load: a bfloat16 VLM and expert
+    assert (torch.bfloat16 in theirs.values()) == (load or text_dtype is not None)
     ours = without_vlm_weights(SmolVLAPolicy, smol)
     assert _dtypes(ours) == theirs and ours.config.load_vlm_weights == load
     phr = PHRVLAConfig(**{f.name: getattr(smol, f.name) for f in fields(SmolVLAConfig) if f.init}, lambda_align=0.0)

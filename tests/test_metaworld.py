@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import shutil
 from pathlib import Path
 
 import av
@@ -291,4 +292,13 @@ def test_bad_input(tmp_path, checkpoint, vlm_dir, capsys):
     assert "but the Meta-World env gives only observation.image, observation.state" in _one_line_error(
         capsys, "phrvla-eval"
     )
+    # a checkpoint that loads its VLM's weights first (as one trained from lerobot/smolvla_base), whose VLM is gone
+    shutil.copytree(checkpoint, tmp_path / "moved")
+    cfg = json.loads((tmp_path / "moved" / "config.json").read_text())
+    cfg.update(load_vlm_weights=True, vlm_model_name=str(tmp_path / "no-vlm"))
+    (tmp_path / "moved" / "config.json").write_text(json.dumps(cfg))
+    assert _eval("--policy-path", tmp_path / "moved", "--tasks", "reach-v3", *ev) == 2
+    err = _one_line_error(capsys, "phrvla-eval")  # was: lerobot's traceback
+    assert err.startswith(f"phrvla-eval: error: cannot load the policy in {tmp_path / 'moved'} (")
+    assert f"so lerobot reads the VLM's weights and processor from {tmp_path / 'no-vlm'} before" in err
     assert not (tmp_path / "r").exists()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import re
 import shutil
@@ -1047,21 +1048,28 @@ def test_the_frame_sizes_smolvlm_takes_are_those_its_patch_grid_and_pixel_shuffl
 
 
 def test_torchrun_gives_the_failed_process_exit_code_without_a_traceback(capfd):
+    import signal
+    import threading
+
     from phrvla.launch import torchrun
 
     code = "import os, sys; print('rank', os.environ['RANK'], 'failed', file=sys.stderr); sys.exit(3)"
+    before = dict(os.environ), signal.getsignal(signal.SIGINT), threading.current_thread().name
     rc = torchrun(
         ["--nproc_per_node", "2", "--nnodes", "1", "--master_port", "0", "--no-python", sys.executable, "-c", code]
     )
     err = capfd.readouterr().err
     assert rc == 3 and "rank 0 failed" in err and "rank 1 failed" in err
     assert "Traceback" not in err and "ChildFailedError" not in err and "FAILED" not in err
+    # torchrun sets OMP_NUM_THREADS=1, signal handlers that raise and the thread's name: all put back
+    assert (dict(os.environ), signal.getsignal(signal.SIGINT), threading.current_thread().name) == before
 
 
 @pytest.mark.slow
 def test_bad_input_under_accelerate_launch_quiet_is_one_line_per_process(tmp_path):
     launch = [sys.executable, "-m", "accelerate.commands.launch", "-q", "--num_processes", "2", "--num_machines", "1"]
-    launch += ["--mixed_precision", "no", "--dynamo_backend", "no", "--cpu", "-m", "phrvla.cli.train"]
+    launch += ["--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", "0"]
+    launch += ["--cpu", "-m", "phrvla.cli.train"]
     missing = tmp_path / "missing.zarr"
     r = subprocess.run(
         [*launch, "--targets", str(missing), "--vlm-path", str(tmp_path)], capture_output=True, text=True
@@ -1076,6 +1084,7 @@ def test_gradient_accumulation_asked_for_by_the_environment_is_refused(tmp_path,
     # then divides every loss by it in backward: silently smaller steps and a looser clip
     env = {**os.environ, "ACCELERATE_GRADIENT_ACCUMULATION_STEPS": "4"}
     cmd = [sys.executable, "-m", "phrvla.cli.train", "--targets", str(siglip_store), "--vlm-path", str(vlm_dir)]
+    cmd += ["--steps", "1", *_policy_set(TINY_POLICY), "--no-progress"]  # a regression trains one tiny step
     r = subprocess.run([*cmd, "--output-dir", str(tmp_path / "o")], env=env, capture_output=True, text=True)
     assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith(
         "phrvla-train: error: accelerate asks for gradient accumulation over 4 steps"
@@ -1117,3 +1126,11 @@ def test_another_dataset_named_without_a_root_is_read_from_lerobots_cache(
     assert "dataset fingerprint differs" in capsys.readouterr().out
     # the recorded repo id alone stays at the recorded root
     assert inspect(siglip_store, "--check", "--dataset", REPO_ID) == 0
+
+
+def test_a_dataset_without_stats_trains(tmp_path, siglip_store, dataset_root, vlm_dir):
+    # lerobot reads a missing meta/stats.json as no stats, and its normaliser then leaves the values as they are
+    data = shutil.copytree(dataset_root, tmp_path / "data")
+    (data / "meta" / "stats.json").unlink()
+    history = train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, dataset=REPO_ID, root=data))
+    assert [m["step"] for m in history] == [1] and math.isfinite(history[0]["loss"])

@@ -54,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the dataset's directory: of a repo id given as PATH, or with --check/--plot/--html of a store's "
         "dataset (default: recorded in the store)",
     )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (--check)")
     return p
 
 
@@ -159,7 +160,7 @@ def _target(args: argparse.Namespace) -> Outputs:
     src = store_source(target.attrs["dataset"], args.dataset, args.root)
     try:
         if args.check:
-            problems = check_store(target, src, progress=not args.json)
+            problems = check_store(target, src, progress=not (args.json or args.no_progress))
             summary["check"] = {"ok": not problems, "problems": problems}
         figures, tables = _store_figures(args, target, src, summary) if _wants_figures(args) else ([], [])
     finally:

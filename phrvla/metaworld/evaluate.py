@@ -101,7 +101,18 @@ def load_policy(path: Path, device: str):
     if not (path / "policy_preprocessor.json").is_file():
         raise PhrvlaError(f"{path} has no policy_preprocessor.json; export it with its processors (phrvla-train does)")
     config.device = device
-    policy = SmolVLAPolicy.from_pretrained(path, config=config)
+    try:
+        policy = SmolVLAPolicy.from_pretrained(path, config=config)
+    except (OSError, ValueError) as e:  # e.g. the VLM it is built around cannot be found (hub offline, moved)
+        why = f"{type(e).__name__}: {first_line(e)[:160]}"
+        vlm = f"reads the VLM's weights and processor from {config.vlm_model_name}"
+        hint = (
+            f"its config says load_vlm_weights: true (as lerobot/smolvla_base's does), so lerobot {vlm} before the "
+            "checkpoint's own: make that hub id reachable or cached, or point vlm_model_name at a local copy"
+            if config.load_vlm_weights
+            else f"lerobot {vlm.replace('weights and ', '')}: make it reachable"
+        )
+        raise PhrvlaError(f"cannot load the policy in {path} ({why}); {hint}") from e
     pre, post = make_pre_post_processors(
         policy_cfg=config, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}}
     )

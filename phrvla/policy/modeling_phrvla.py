@@ -87,8 +87,10 @@ def without_vlm_weights(policy_cls: type[P], config) -> P:
 
     With `load_vlm_weights` lerobot loads the VLM in bfloat16 and builds the action expert from that VLM's
     config, so both hold bfloat16 parameters, except the expert's cross-attention key and value projections,
-    which it replaces by new (float32) `nn.Linear`s; without, everything is float32. Buffers (the rotary
-    frequencies) are float32 either way. `tests/test_lerobot_parity.py` compares each dtype with lerobot's build.
+    which it replaces by new (float32) `nn.Linear`s. Without, the VLM's text model and the expert take the dtype
+    its text config declares (SmolVLM2-500M's: bfloat16; phrvla.tiny's: float32), the rest is float32, as it is
+    built here too. Buffers (the rotary frequencies) are float32 either way. `tests/test_lerobot_parity.py`
+    compares each dtype with lerobot's build, both ways, for both kinds of text config.
     """
     load = config.load_vlm_weights
     config.load_vlm_weights = False
