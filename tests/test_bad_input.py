@@ -170,7 +170,7 @@ def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
         (["--episodes", "1-x"], "is not a list like"),
         (["--episodes", "0,7"], "names episodes [7] that the dataset lacks"),
         (["--dtype", "int8"], "float16 or float32"),
-        (["--shard-rows", "10", "--chunk-rows", "4"], "multiple of chunk_rows"),
+        (["--shard-rows", "10", "--chunk-rows", "4"], "--shard-rows (10) must be a multiple of --chunk-rows (4)"),
         (["--episodes", "2-0"], "--episodes '2-0': range '2-0' is reversed; write it as '0-2'"),
         (["--episodes", "0,5-"], "--episodes '0,5-': '5-' starts after the last episode, 2"),
         (["--episodes", "1--2"], "--episodes '1--2' is not a list like"),  # was: "reversed; write it as '-2-1'"

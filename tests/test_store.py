@@ -109,9 +109,9 @@ def test_newer_format_version_is_refused(tmp_path, siglip_store):
 
 
 def test_layout_rejects_bad_values():
-    with pytest.raises(PhrvlaError, match="multiple of chunk_rows"):
+    with pytest.raises(PhrvlaError, match=r"--shard-rows \(8\) must be a multiple of --chunk-rows \(3\)"):
         StoreLayout(chunk_rows=3, shard_rows=8)
-    with pytest.raises(PhrvlaError, match="float16 or float32"):
+    with pytest.raises(PhrvlaError, match=r"^--dtype \(the storage dtype\) must be float16 or float32"):
         StoreLayout(dtype="bfloat16")
 
 

@@ -912,7 +912,8 @@ def test_too_few_episodes_to_hold_out_is_said(tmp_path, siglip_store, vlm_dir, c
 
     run = prepare(_cfg(siglip_store, tmp_path / "r", vlm_dir, holdout_episodes=3))  # the store has 3 episodes
     assert run.heldout is None and len(run.loader.batch_sampler) == 4
-    assert "no held-out R² of the head: 3 complete episodes, --holdout-episodes 3 leaves none" in caplog.text
+    assert "no held-out R² of the head: --holdout-episodes 3 would leave none of the 3 complete episodes" in caplog.text
+    assert "so all of them train" in caplog.text
 
 
 def test_a_target_array_the_store_lacks_is_refused(tmp_path, siglip_store, vlm_dir, capsys):
