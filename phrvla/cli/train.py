@@ -29,7 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", default=None, help="target camera key, or 'multicam' (all store cameras)")
     p.add_argument(
         "--policy-cameras",
-        help="comma-separated cameras the policy sees (default: all); others can still be --camera targets",
+        help="comma-separated cameras the policy sees, in the dataset's order (default: all); others can still be "
+        "--camera targets",
     )
     p.add_argument("--granularity", default="patch", help="patch or mean (default: patch)")
     p.add_argument("--target", default="dynamics", help="dynamics or absolute (default: dynamics)")
