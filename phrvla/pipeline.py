@@ -33,8 +33,10 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import os
 import re
 import shlex
+import shutil
 import statistics
 import tomllib
 from collections.abc import Callable, Sequence
@@ -46,6 +48,12 @@ from phrvla.errors import PhrvlaError
 
 log = logging.getLogger(__name__)
 TINY = "tiny"
+# phrvla-train options the pipeline gives each run itself
+PIPELINE_SETS = {"targets", "output_dir", "resume", "dataset", "root"}
+PIPELINE_SETS_HELP = (
+    "targets: [precompute] out; output_dir: the output directory's runs/; resume: when a run is short of its steps; "
+    "dataset and root: [data]; a run's seeds: [train] seeds"
+)
 SECTIONS = {"base", "name", "description", "hardware", "output_dir", "data", "precompute", "train", "runs", "eval"}
 EXTERNAL_EVALUATORS = ("lerobot-eval",)  # [eval] command = [...] may run these
 SHAPES = {"name": str, "description": str, "hardware": str, "output_dir": str, "data": dict, "precompute": dict,
@@ -155,10 +163,17 @@ def _read(path: Path, depth: int = 0) -> dict:
     if not (path.parent / base).is_file():
         raise PhrvlaError(f"pipeline config {path}: its `base` {path.parent / base} does not exist")
     base = _read(path.parent / base, depth + 1)
-    for key, value in doc.items():
-        merge = isinstance(value, dict) and isinstance(base.get(key), dict) and key != "eval"
-        base[key] = {**base[key], **value} if merge else value
-    return base
+    return _merged(base, {k: v for k, v in doc.items() if k != "eval"}) | (
+        {"eval": doc["eval"]} if "eval" in doc else {}
+    )
+
+
+def _merged(base: dict, child: dict) -> dict:
+    """`base` with `child`'s keys, tables merged key by key at every depth (a run's `policy_set` adds to the base's)."""
+    out = dict(base)
+    for key, value in child.items():
+        out[key] = _merged(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
+    return out
 
 
 def _kind(value) -> str:
@@ -205,6 +220,14 @@ def _check_shape(doc: dict, where: str) -> None:
         if "name" not in r:
             raise PhrvlaError(f"{where}: runs[{i}] needs a `name`")
         _check_name(r["name"], f"{where}: run name")
+    for section, what in [(doc["train"], "[train]"), *((r, f"run '{r['name']}'") for r in doc["runs"])]:
+        given = sorted(
+            PIPELINE_SETS & set(section) | ({"seed", "seeds"} & set(section) if section is not doc["train"] else set())
+        )
+        if given:  # was: silently overridden or ignored, or failing only when the run started
+            raise PhrvlaError(
+                f"{where}: {what} sets `{given[0]}`, which the pipeline sets itself ({PIPELINE_SETS_HELP}); remove it"
+            )
     names = [r["name"] for r in doc["runs"]]
     twice = next((n for n in names if names.count(n) > 1), None)
     if twice is not None:
@@ -305,6 +328,8 @@ def plan(p: Pipeline) -> list[Step]:
     argv = ["--dataset", p.data["repo_id"], "--root", str(root), *_options(pre)]
     name = "precompute targets"
     steps.append(Step(name, "phrvla-precompute", argv, partial(_precompute_todo, argv, _where(p, name))))
+    # the dataset where [data] says it is now (the store records where it was when the targets were made)
+    data = ["--dataset", p.data["repo_id"], "--root", str(root)]
     for run in p.runs:
         for seed in p.seeds:
             tag = f"{run['name']}-s{seed}"
@@ -312,11 +337,11 @@ def plan(p: Pipeline) -> list[Step]:
             if opts.get("vlm_path") == TINY:
                 opts["vlm_path"] = str(models / "smolvlm-tiny")
             run_dir = out / "runs" / tag
-            argv = ["--targets", str(p.store), *_options(opts), "--output-dir", str(run_dir)]
+            argv = ["--targets", str(p.store), *data, *_options(opts), "--output-dir", str(run_dir)]
             train = f"train {tag}"
             if "policy_set" in opts:
                 _check_policy_set(opts["policy_set"], _where(p, train))
-            todo = partial(_train_todo, argv, _where(p, train), p.precompute.get("episodes"))
+            todo = partial(_train_todo, argv, _where(p, train), _episodes_arg(p.precompute))
             steps.append(Step(train, "phrvla-train", argv, todo))
             policy = run_dir / "checkpoints" / "last" / "pretrained_model"
             res = out / "eval" / tag
@@ -333,13 +358,19 @@ def plan(p: Pipeline) -> list[Step]:
             steps.append(Step(f"evaluate {tag}", cli, argv, todo, after=train, stamp=stamp))
     plots = out / "plots"
     run_dirs = [str(out / "runs" / f"{r['name']}-s{seed}") for r in p.runs for seed in p.seeds]
-    steps.append(Step("plot the store", "phrvla-inspect", [str(p.store), "--plot", str(plots / "store"),
-                                                           "--html", str(out / "store-report.html")]))  # fmt: skip
+    steps.append(Step("plot the store", "phrvla-inspect", [str(p.store), "--plot", str(plots / "store"), "--html",
+                                                           str(out / "store-report.html"), *data]))  # fmt: skip
     steps.append(Step("plot training", "phrvla-inspect", [*run_dirs, "--plot", str(plots / "training")]))
     for s in steps:
         if s.cli not in EXTERNAL_EVALUATORS:  # lerobot-eval's options are its own (documented next to the config)
             _check_argv(s.cli, s.argv, _where(p, s.name))
     return steps
+
+
+def _episodes_arg(precompute: dict) -> str | None:
+    """`[precompute] episodes` as phrvla-precompute's --episodes gets it (a list comma-joined, a number as text)."""
+    value = precompute.get("episodes")
+    return None if value is None else _options({"episodes": value})[1]
 
 
 def _where(p: Pipeline, step: str) -> str:
@@ -570,13 +601,22 @@ def _build_tiny_models(p: Pipeline) -> None:
     if p.precompute.get("encoder_path") == TINY:
         enc = p.precompute.get("encoder", "siglip")
         path = models / f"{enc}-tiny"
-        if not (path / "config.json").is_file():
+        if not path.exists():
             log.warning("building a tiny %s with RANDOM weights at %s (no hub needed; the store says so)", enc, path)
             build = tiny.build_siglip if enc == "siglip" else tiny.build_vjepa2
-            build(path, **(tiny.DEMO_SIGLIP if enc == "siglip" else {}))
-    if TINY in _vlm_paths(p) and not (models / "smolvlm-tiny" / "config.json").is_file():
+            _built_whole(path, lambda where: build(where, **(tiny.DEMO_SIGLIP if enc == "siglip" else {})))
+    if TINY in _vlm_paths(p) and not (models / "smolvlm-tiny").exists():
         log.warning("building a tiny SmolVLM with RANDOM weights at %s (no hub needed)", models / "smolvlm-tiny")
-        tiny.build_smolvlm(models / "smolvlm-tiny")
+        _built_whole(models / "smolvlm-tiny", tiny.build_smolvlm)
+
+
+def _built_whole(path: Path, build: Callable[[Path], object]) -> None:
+    """`build(dir)` into a hidden sibling, then renamed to `path`: a build cut short (Ctrl-C) leaves no `path` that
+    looks complete, and the next run builds it again (before session 13 it found config.json and went on)."""
+    staging = path.with_name(f".{path.name}.partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    build(staging)
+    os.replace(staging, path)
 
 
 def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
@@ -586,6 +626,9 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
     if not dry_run:
         _build_tiny_models(p)
     _source.cache_clear()  # read again for this run: a dataset may have been recorded or replaced since
+    for s in p.steps:  # a run the config changed is refused before any step runs (a precompute would extend the
+        if s.cli == "phrvla-train":  # store it trained on, and restoring the config could not undo that)
+            s.todo()
     ran = set()  # the steps run (or, in a dry run, that would run)
     for s in p.steps:
         extra = s.todo()

@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 from dataclasses import replace
+from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
 
@@ -135,6 +136,10 @@ DATA = '[data]\nrepo_id = "{repo}"\nroot = "{root}"\n'.format(repo=REPO_ID, root
         ("policy_set = {", "policy_set = 5 #", "`policy_set` must be a table like { chunk_size = 10 }"),
         ("chunk_size = 10", "chunk_sise = 10", "`policy_set` field 'chunk_sise' is not a SmolVLA/PHR config field; "
                                                "did you mean 'chunk_size'?"),
+        ("steps = 2", 'steps = 2\ntargets = "x.zarr"', "[train] sets `targets`, which the pipeline sets itself"),
+        ("steps = 2", "steps = 2\nresume = true", "[train] sets `resume`, which the pipeline sets itself"),
+        ('name = "phr"', 'name = "phr"\nseed = 3', "run 'phr' sets `seed`, which the pipeline sets itself"),
+        ('name = "phr"', 'name = "phr"\noutput_dir = "/x"', "run 'phr' sets `output_dir`, which the pipeline sets"),
         (RUNS, RUNS + "[eval]\ncommand = []\n", "`eval.command` must start with one of lerobot-eval"),
         (RUNS, RUNS + '[eval]\ncommand = "lerobot-eval"\n', "`eval.command` must be an array of strings"),
         (RUNS, RUNS + '[eval]\ncommand = ["lerobot-eval", "--x={policy}"]\n',
@@ -324,6 +329,10 @@ def test_runs_trained_on_a_store_made_again_are_refused(rerun, capsys):
     out = rerun.out
     state = out / "runs" / "phr-s0" / "checkpoints" / "last" / "training_state" / "training_step.json"
     os.utime(state, (state.stat().st_mtime - 10,) * 2)  # trained a while before the store is made again
+    import zarr  # and a while after the store it trained on was made
+
+    attrs = zarr.open_group(out / "store.zarr", mode="r+").attrs
+    attrs["created"] = datetime.fromtimestamp(state.stat().st_mtime - 10, UTC).isoformat(timespec="seconds")
     new_store = (SIGLIP, SIGLIP + '\ncameras = ["observation.images.wrist"]\noverwrite = true')
     rc, printed, err = _cli(capsys, rerun(new_store))  # was: "skip (done)" for every step, the old store kept
     line = _error(rc, err)
@@ -381,9 +390,10 @@ def test_a_runs_own_tiny_vlm_is_built_commands_are_shell_quoted_and_an_interrupt
     text = text.replace('[[runs]]\nname = "phr"\n', '[[runs]]\nname = "phr"\nvlm_path = "tiny"\n')
     p = load(_write(tmp_path, text))
     built = []
-    monkeypatch.setattr(tiny, "build_smolvlm", built.append)
+    monkeypatch.setattr(tiny, "build_smolvlm", lambda where: (built.append(where), where.mkdir(parents=True)))
     pl._build_tiny_models(p)  # only a run names it (was: never built, and its training failed)
-    assert built == [tmp_path / "models" / "smolvlm-tiny"]
+    assert built == [tmp_path / "models" / ".smolvlm-tiny.partial"]  # built aside, then renamed into place
+    assert (tmp_path / "models" / "smolvlm-tiny").is_dir() and not built[0].exists()
     rc, printed, _ = _cli(capsys, _write(tmp_path, text), "--dry-run")
     commands = [line.removeprefix("  $ ") for line in printed.splitlines() if line.startswith("  $ ")]
     train = next(c for c in commands if c.startswith("phrvla-train"))
@@ -441,3 +451,54 @@ def test_a_recording_is_done_only_once_its_bookkeeping_is_written(tmp_path):
     check += f"_record_todo(Path({str(root)!r}), {argv!r}, 'w'); "
     check += "sys.exit('mujoco' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", check], timeout=120).returncode == 0
+
+
+def test_a_tiny_model_build_cut_short_is_built_again(tmp_path):
+    from phrvla.pipeline import _built_whole
+
+    def interrupted(where: Path):
+        where.mkdir(parents=True)
+        (where / "config.json").write_text("{}")  # what save_pretrained writes first
+        raise KeyboardInterrupt  # before the weights
+
+    path = tmp_path / "models" / "smolvlm-tiny"
+    with pytest.raises(KeyboardInterrupt):
+        _built_whole(path, interrupted)
+    assert not path.exists()  # was: config.json in place, so the next run skipped the build and failed on it
+    _built_whole(path, lambda where: (where.mkdir(parents=True), (where / "model.safetensors").write_text("w")))
+    assert sorted(p.name for p in path.iterdir()) == ["model.safetensors"]  # the leftover is gone too
+
+
+@pytest.mark.slow
+def test_a_changed_episode_selection_is_refused_before_the_store_grows_and_a_moved_dataset_is_followed(
+    tmp_path, dataset_root, siglip_dir, vlm_dir, capsys
+):
+    from phrvla.store import TargetStore
+
+    data = shutil.copytree(dataset_root, tmp_path / "data")
+    out = tmp_path / "out"
+    text = BASE.format(out=out, repo=REPO_ID, root=data, siglip=siglip_dir, vlm=vlm_dir, policy_set=_policy_set())
+    text = text.replace("[precompute]\n", "[precompute]\nepisodes = [0, 1]\n")  # a list, as TOML users write it
+    text = text.replace('[[runs]]\nname = "baseline"\nlambda = 0.0\n', "")
+    assert _cli(capsys, _write(tmp_path, text))[0] == 0
+    rc, printed, _ = _cli(capsys, _write(tmp_path, text))  # was: AttributeError ('list' has no 'strip')
+    assert rc == 0 and "skip (done): train phr-s0" in printed
+    # more episodes: the run trained on 0, 1 is refused before the precompute extends the store (was: extended
+    # first, so restoring the config could not help)
+    line = _error(*_cli(capsys, _write(tmp_path, text.replace("episodes = [0, 1]", 'episodes = "0-2"')))[::2])
+    assert "step 'train phr-s0': " in line and "restore the config" in line
+    assert TargetStore.open(out / "store.zarr").complete().tolist() == [True, True, False]
+    # the dataset moved and [data] root follows it: the runs find it there (was: "not at ... any more" for every run)
+    data.rename(tmp_path / "moved")
+    rc, printed, err = _cli(capsys, _write(tmp_path, text.replace(str(data), str(tmp_path / "moved"))))
+    assert rc == 0 and "skip (done): train phr-s0" in printed, err[-2000:]
+
+
+def test_a_base_configs_nested_tables_are_extended_too(tmp_path):
+    text = BASE.format(out=tmp_path, repo=REPO_ID, root=tmp_path, siglip="x", vlm="y", policy_set=_policy_set())
+    (tmp_path / "base.toml").write_text(text)
+    child = _write(tmp_path, 'base = "base.toml"\nname = "child"\n[train]\npolicy_set = { chunk_size = 8 }\n')
+    policy_set = load(child).train["policy_set"]  # was: the child's table alone, the base's fields dropped
+    assert policy_set == {**dict(TINY_POLICY), "attention_mode": "cross_attn", "chunk_size": 8} | {
+        k: list(v) for k, v in TINY_POLICY if isinstance(v, tuple)
+    }
