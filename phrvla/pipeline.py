@@ -48,6 +48,9 @@ from phrvla.errors import PhrvlaError
 
 log = logging.getLogger(__name__)
 TINY = "tiny"
+# what a lambda = 0 run (plain SmolVLA, no head) records but never uses
+HEAD_ONLY = ("target_granularity", "target_type", "target_horizon", "target_stride", "target_cameras",
+             "target_num_patches", "target_dim")  # fmt: skip
 # phrvla-train options the pipeline gives each run itself
 PIPELINE_SETS = {"targets", "output_dir", "resume", "dataset", "root"}
 PIPELINE_SETS_HELP = (
@@ -516,6 +519,9 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
             asked["target_cameras"] = store.cameras
         elif not args.camera:  # the trainer's default, as a run started now would take it
             asked["target_cameras"] = [default_target_camera(store.cameras, warn=False)]
+    if args.lambda_align == 0 and recorded.get("lambda_align") == 0:  # no head, no targets read: none of them count
+        for key in (*HEAD_ONLY, "shuffle_targets"):
+            asked.pop(key, None)
     seen = sorted(
         k for k, f in recorded["input_features"].items()
         if f["type"] == "VISUAL" and not k.startswith("observation.images.empty_camera_")  # SmolVLA's placeholders

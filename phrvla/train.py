@@ -856,6 +856,8 @@ def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, saved: dict,
         tuple(config.target_cameras), config.target_granularity, config.target_type,
         config.lambda_align, config.target_horizon, config.target_stride,
     )  # fmt: skip
+    if cfg.lambda_align == 0 and config.lambda_align == 0:  # plain SmolVLA: no head, the target settings unused
+        ours, theirs = ours[3], theirs[3]
     if ours != theirs:
         raise PhrvlaError(
             f"--resume: the checkpoint was trained with cameras/granularity/target/lambda/horizon/stride {theirs}, "

@@ -245,6 +245,18 @@ def test_outputs_made_with_other_settings_are_refused_not_reused(rerun, capsys, 
 
 
 @pytest.mark.slow
+def test_a_baseline_is_not_refused_over_settings_only_the_head_uses(rerun, capsys):
+    # lambda = 0 trains plain SmolVLA: no head, no targets read (was: "trained with target_horizon 3, the config
+    # asks for 4; delete ... to train it again")
+    edits = (RUNS, ""), ("horizon = 3", 'horizon = 2\ngranularity = "mean"'), ("\nsteps = 2", "\nsteps = 3")
+    rc, printed, err = _cli(capsys, rerun(*edits))
+    assert rc == 0, err[-2000:]
+    assert "pipeline exp: train baseline-s0 (resuming)" in printed  # and the trainer resumes it
+    metrics = rerun.out / "runs" / "baseline-s0" / "metrics.jsonl"
+    assert [json.loads(x)["step"] for x in metrics.read_text().splitlines()] == [1, 2, 3]
+
+
+@pytest.mark.slow
 def test_a_run_on_other_episodes_or_cameras_than_the_defaults_give_now_is_refused(rerun, capsys):
     state = rerun.out / "runs" / "phr-s0" / "checkpoints" / "last" / "training_state"
     config, record = state / "phrvla_policy" / "config.json", state / "phrvla_run.json"
