@@ -48,6 +48,7 @@ from phrvla.errors import PhrvlaError
 
 log = logging.getLogger(__name__)
 TINY = "tiny"
+_NOT_BUILT: set[str] = set()  # the tiny models of this (dry) run not built yet
 # what a lambda = 0 run (plain SmolVLA, no head) records but never uses
 HEAD_ONLY = ("target_granularity", "target_type", "target_horizon", "target_stride", "target_cameras",
              "target_num_patches", "target_dim")  # fmt: skip
@@ -442,6 +443,8 @@ def _store_mismatch(store, src, args) -> str | None:
     if why or enc["name"] != args.encoder:
         return why or f"encoder {enc['name']}, the config asks for {args.encoder}"
     path = args.encoder_path or ENCODERS[args.encoder].default_checkpoint
+    if path in _NOT_BUILT:  # a tiny encoder a dry run has not built: its weights are compared by the real run
+        return None
     if Path(path).is_dir() and weights_sha256(Path(path)) != enc["weights_sha256"]:
         return f"other encoder weights (from {enc['checkpoint']}) than those in {path}"
     if Path(path).is_dir() and "config_sha256" in enc and config_sha256(Path(path)) != enc["config_sha256"]:
@@ -540,10 +543,11 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
                 f"episodes {listed(used)} of {args.targets}, which holds {listed(sorted(complete))} once complete"
             )
     if "start" in recorded and not _same_start(recorded["start"], args):  # --vlm-path / --policy-path
-        theirs = {k: v for k, v in recorded["start"].items() if v is not None}
-        return (
-            step,
-            f"{json.dumps(theirs)}, the config asks for vlm_path {args.vlm_path}, policy_path {args.policy_path}",
+        key, theirs = next((k, v) for k, v in recorded["start"].items() if v is not None)
+        given = ("vlm_path", args.vlm_path) if args.vlm_path is not None else ("policy_path", args.policy_path)
+        return step, (  # by absolute path, as phrvla-train records it: a copy elsewhere is another start
+            f"{key} {theirs}, the config gives {given[0]} {local_path(given[1])} (another directory, even with the "
+            "same files: the checkpoint reads its VLM from the one it was built around)"
         )
     asked |= {k: list(v) if isinstance(v, tuple) else v for k, v in parse_overrides(args.policy_set)}  # as JSON
     for key, value in asked.items():
@@ -600,20 +604,24 @@ def _vlm_paths(p: Pipeline) -> list:
     return list(dict.fromkeys(r.get("vlm_path", p.train.get("vlm_path")) for r in p.runs))
 
 
-def _build_tiny_models(p: Pipeline) -> None:
+def _tiny_models(p: Pipeline) -> dict[Path, Callable[[Path], object]]:
+    """The random-weight models the config asks for (`"tiny"`) and not built yet: path -> builder."""
     from phrvla import tiny
 
-    models = p.output_dir / "models"
+    models, todo = p.output_dir / "models", {}
     if p.precompute.get("encoder_path") == TINY:
         enc = p.precompute.get("encoder", "siglip")
-        path = models / f"{enc}-tiny"
-        if not path.exists():
-            log.warning("building a tiny %s with RANDOM weights at %s (no hub needed; the store says so)", enc, path)
-            build = tiny.build_siglip if enc == "siglip" else tiny.build_vjepa2
-            _built_whole(path, lambda where: build(where, **(tiny.DEMO_SIGLIP if enc == "siglip" else {})))
-    if TINY in _vlm_paths(p) and not (models / "smolvlm-tiny").exists():
-        log.warning("building a tiny SmolVLM with RANDOM weights at %s (no hub needed)", models / "smolvlm-tiny")
-        _built_whole(models / "smolvlm-tiny", tiny.build_smolvlm)
+        build = tiny.build_siglip if enc == "siglip" else tiny.build_vjepa2
+        todo[models / f"{enc}-tiny"] = lambda where: build(where, **(tiny.DEMO_SIGLIP if enc == "siglip" else {}))
+    if TINY in _vlm_paths(p):
+        todo[models / "smolvlm-tiny"] = lambda where: tiny.build_smolvlm(where)
+    return {path: build for path, build in todo.items() if not path.exists()}
+
+
+def _build_tiny_models(p: Pipeline) -> None:
+    for path, build in _tiny_models(p).items():
+        log.warning("building %s with RANDOM weights at %s (no hub needed; the outputs say so)", path.name, path)
+        _built_whole(path, build)
 
 
 def _built_whole(path: Path, build: Callable[[Path], object]) -> None:
@@ -631,6 +639,8 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
 
     if not dry_run:
         _build_tiny_models(p)
+    _NOT_BUILT.clear()  # a dry run builds nothing: a store made with such a model is compared once it is built
+    _NOT_BUILT.update(str(path) for path in _tiny_models(p))
     _source.cache_clear()  # read again for this run: a dataset may have been recorded or replaced since
     for s in p.steps:  # a run the config changed is refused before any step runs (a precompute would extend the
         if s.cli == "phrvla-train":  # store it trained on, and restoring the config could not undo that)

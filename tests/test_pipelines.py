@@ -280,7 +280,7 @@ def test_a_run_on_other_episodes_or_cameras_than_the_defaults_give_now_is_refuse
             f'target_cameras ["{FRONT}"], the config asks for ["{WRIST}"]')  # fmt: skip
     # started from another VLM or pretrained policy than the config names now (was: "skip (done)")
     refused((record, lambda r: {**r, "start": {"vlm_path": "/elsewhere/smolvlm", "policy_path": None}}),
-            '{"vlm_path": "/elsewhere/smolvlm"}, the config asks for vlm_path ')  # fmt: skip
+            "vlm_path /elsewhere/smolvlm, the config gives vlm_path ")  # fmt: skip
     wrist_only = lambda c: {**c, "input_features": {k: v for k, v in c["input_features"].items() if k != FRONT}}  # noqa: E731
     refused((config, wrist_only), f'policy_cameras ["{WRIST}"], the config asks for ["{FRONT}", "{WRIST}"]')
 
@@ -514,3 +514,22 @@ def test_a_base_configs_nested_tables_are_extended_too(tmp_path):
     assert policy_set == {**dict(TINY_POLICY), "attention_mode": "cross_attn", "chunk_size": 8} | {
         k: list(v) for k, v in TINY_POLICY if isinstance(v, tuple)
     }
+
+
+def test_a_dry_run_does_not_refuse_a_store_over_tiny_models_it_has_not_built(tmp_path, dataset_root, capsys):
+    from conftest import precompute
+
+    from phrvla import tiny
+
+    # the store was made by another experiment's tiny encoder (its own output directory)
+    encoder = tiny.build_siglip(tmp_path / "a" / "models" / "siglip-tiny", **tiny.DEMO_SIGLIP)
+    store = tmp_path / "store.zarr"
+    args = ["--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", encoder]
+    assert precompute(*args, "--out", store) == 0
+    text = BASE.format(out=tmp_path / "b", repo=REPO_ID, root=dataset_root, siglip="tiny", vlm="y", policy_set="{}")
+    text = text.replace(f'out = "{tmp_path / "b"}/store.zarr"', f'out = "{store}"')
+    rc, printed, err = _cli(capsys, _write(tmp_path, text), "--dry-run")
+    # was: "made with encoder weights from .../a/models/siglip-tiny, the config asks for .../b/models/siglip-tiny";
+    # the real run builds the same tiny encoder first and finds the same weights
+    assert rc == 0 and "skip (done): precompute targets" in printed, err[-1500:]
+    assert not (tmp_path / "b" / "models").exists()  # a dry run builds nothing
