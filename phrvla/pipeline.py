@@ -146,10 +146,29 @@ def _check_argv(cli: str, argv: list[str], where: str) -> None:
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            _parser(cli).build_parser().parse_args(argv)
+            args = _parser(cli).build_parser().parse_args(argv)
     except SystemExit as e:
         msg = err.getvalue().strip().splitlines()[-1] if err.getvalue().strip() else "invalid options"
         raise PhrvlaError(f"{where}: {msg.split(': error: ')[-1]} (an option of {cli})") from e
+    if cli == "phrvla-train":  # its values too, before any step runs (was: found when that run started)
+        _check_train_values(args, where)
+
+
+def _check_train_values(args, where: str) -> None:
+    """The values phrvla-train checks before it reads anything: its `TrainConfig`, the target settings and the
+    `--policy-set` fields; `--device cuda` is checked as written, not against this machine."""
+    from phrvla.cli.train import config_from_args
+    from phrvla.errors import check_device
+    from phrvla.targets import TargetSpec
+    from phrvla.train import _policy_overrides
+
+    try:
+        check_device(args.device)
+        cfg = config_from_args(args, device="cpu")
+        TargetSpec(cfg.cameras or ("",), cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride)
+        _policy_overrides(cfg)
+    except PhrvlaError as e:
+        raise PhrvlaError(f"{where}: {e}") from e
 
 
 def _read(path: Path, depth: int = 0) -> dict:

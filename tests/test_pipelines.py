@@ -136,6 +136,10 @@ DATA = '[data]\nrepo_id = "{repo}"\nroot = "{root}"\n'.format(repo=REPO_ID, root
         ("policy_set = {", "policy_set = 5 #", "`policy_set` must be a table like { chunk_size = 10 }"),
         ("chunk_size = 10", "chunk_sise = 10", "`policy_set` field 'chunk_sise' is not a SmolVLA/PHR config field; "
                                                "did you mean 'chunk_size'?"),
+        ("batch_size = 2", "batch_size = 0", "step 'train phr-s0': --steps and --batch-size must be positive"),
+        ("horizon = 3", 'horizon = 3\ngranularity = "avg"', "--granularity must be one of patch, mean, got 'avg'"),
+        ("num_workers = 0", 'num_workers = 0\ndevice = "gpu"', "--device must be cpu, cuda or cuda:N, got 'gpu'"),
+        ("chunk_size = 10", 'chunk_size = "ten"', "--policy-set chunk_size: expects an integer, got \"ten\""),
         ("steps = 2", 'steps = 2\ntargets = "x.zarr"', "[train] sets `targets`, which the pipeline sets itself"),
         ("steps = 2", "steps = 2\nresume = true", "[train] sets `resume`, which the pipeline sets itself"),
         ('name = "phr"', 'name = "phr"\nseed = 3', "run 'phr' sets `seed`, which the pipeline sets itself"),

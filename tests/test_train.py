@@ -1075,8 +1075,10 @@ def test_bad_input_under_accelerate_launch_quiet_is_one_line_per_process(tmp_pat
     r = subprocess.run(
         [*launch, "--targets", str(missing), "--vlm-path", str(tmp_path)], capture_output=True, text=True
     )
-    errors = [line for line in r.stderr.splitlines() if "error:" in line]
-    assert r.returncode != 0 and errors == [f"phrvla-train: error: target store {missing} does not exist"] * 2
+    # the line once per process that got to say it (torchrun stops the others once the first has failed; two
+    # processes' lines may interleave on stderr), and no other error
+    said = r.stderr.count(f"phrvla-train: error: target store {missing} does not exist")
+    assert r.returncode != 0 and 1 <= said == r.stderr.count("error:") <= 2, r.stderr[-2000:]
     assert "Traceback" not in r.stderr, r.stderr[-2000:]
 
 

@@ -86,24 +86,18 @@ def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, object], ...]:
     return tuple(out)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.threads is not None and args.threads <= 0:
-        raise PhrvlaError(f"--threads must be positive, got {args.threads}")
-    from phrvla.launch import relaunch_if_needed
-
-    rc = relaunch_if_needed("phrvla.cli.train", None if argv is None else list(argv))
-    if rc is not None:  # `accelerate launch --cpu --num_processes N`: the N processes ran
-        return rc
-    from phrvla.store import TargetStore
-    from phrvla.train import TrainConfig, train
+def config_from_args(args: argparse.Namespace, device: str | None = None):
+    """The `TrainConfig` of parsed arguments (its values checked); `device` replaces `--device` (the pipeline checks
+    a config planned for a GPU on a machine without one)."""
+    from phrvla.store import TargetStore, is_store
+    from phrvla.train import TrainConfig
 
     cameras = None
     if args.camera == "multicam":
-        cameras = tuple(TargetStore.open(args.targets).cameras)
+        cameras = tuple(TargetStore.open(args.targets).cameras) if is_store(args.targets) else None
     elif args.camera:
         cameras = (args.camera,)
-    cfg = TrainConfig(
+    return TrainConfig(
         targets=args.targets,
         output_dir=args.output_dir,
         vlm_path=args.vlm_path,
@@ -122,7 +116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         steps=args.steps,
         batch_size=args.batch_size,
         num_workers=args.num_workers,
-        device=args.device,
+        device=device or args.device,
         mixed_precision=args.mixed_precision,
         seed=args.seed,
         save_every=args.save_every,
@@ -133,6 +127,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy_overrides=parse_overrides(args.policy_set),
         progress=not args.no_progress,
     )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.threads is not None and args.threads <= 0:
+        raise PhrvlaError(f"--threads must be positive, got {args.threads}")
+    from phrvla.launch import relaunch_if_needed
+
+    rc = relaunch_if_needed("phrvla.cli.train", None if argv is None else list(argv))
+    if rc is not None:  # `accelerate launch --cpu --num_processes N`: the N processes ran
+        return rc
+    from phrvla.train import train
+
+    cfg = config_from_args(args)
     import torch
     from accelerate import PartialState
 
