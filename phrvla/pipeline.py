@@ -634,7 +634,7 @@ def _tiny_models(p: Pipeline) -> dict[Path, Callable[[Path], object]]:
         todo[models / f"{enc}-tiny"] = lambda where: build(where, **(tiny.DEMO_SIGLIP if enc == "siglip" else {}))
     if TINY in _vlm_paths(p):
         todo[models / "smolvlm-tiny"] = lambda where: tiny.build_smolvlm(where)
-    return {path: build for path, build in todo.items() if not path.exists()}
+    return {path: build for path, build in todo.items() if not (path / "config.json").is_file()}
 
 
 def _build_tiny_models(p: Pipeline) -> None:
@@ -649,6 +649,7 @@ def _built_whole(path: Path, build: Callable[[Path], object]) -> None:
     staging = path.with_name(f".{path.name}.partial")
     shutil.rmtree(staging, ignore_errors=True)
     build(staging)
+    shutil.rmtree(path, ignore_errors=True)  # what an older phrvla's cut build left there (no config.json)
     os.replace(staging, path)
 
 
