@@ -1054,7 +1054,8 @@ def test_torchrun_gives_the_failed_process_exit_code_without_a_traceback(capfd):
 
     from phrvla.launch import torchrun
 
-    code = "import os, sys; print('rank', os.environ['RANK'], 'failed', file=sys.stderr); sys.exit(3)"
+    # one write each (print's pieces of two processes interleave on the shared stderr)
+    code = "import os, sys; os.write(2, f\"rank {os.environ['RANK']} failed\\n\".encode()); sys.exit(3)"
     before = dict(os.environ), signal.getsignal(signal.SIGINT), threading.current_thread().name
     rc = torchrun(
         ["--nproc_per_node", "2", "--nnodes", "1", "--master_port", "0", "--no-python", sys.executable, "-c", code]
