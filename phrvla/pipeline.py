@@ -633,7 +633,7 @@ def _tiny_models(p: Pipeline) -> dict[Path, Callable[[Path], object]]:
         build = tiny.build_siglip if enc == "siglip" else tiny.build_vjepa2
         todo[models / f"{enc}-tiny"] = lambda where: build(where, **(tiny.DEMO_SIGLIP if enc == "siglip" else {}))
     if TINY in _vlm_paths(p):
-        todo[models / "smolvlm-tiny"] = lambda where: tiny.build_smolvlm(where)
+        todo[models / "smolvlm-tiny"] = tiny.build_smolvlm
     return {path: build for path, build in todo.items() if not (path / "config.json").is_file()}
 
 

@@ -521,7 +521,7 @@ def prepare(cfg: TrainConfig) -> Run:
         base = _pretrained_config(cfg.policy_path) if cfg.policy_path is not None else None
         config = _policy_config(cfg, store, src.meta, cameras, base)
         given = "--vlm-path" if cfg.policy_path is None else f"{cfg.policy_path}'s VLM"
-        if "vlm_model_name" in _policy_overrides(cfg):
+        if any(name == "vlm_model_name" for name, _ in cfg.policy_overrides):  # checked by _policy_config
             given = "--policy-set vlm_model_name"
         vlm = _check_vlm(config.vlm_model_name, given)
         _check_image_size(config, vlm)

@@ -105,12 +105,13 @@ def load_policy(path: Path, device: str):
         policy = SmolVLAPolicy.from_pretrained(path, config=config)
     except (OSError, ValueError) as e:  # e.g. the VLM it is built around cannot be found (hub offline, moved)
         why = f"{type(e).__name__}: {first_line(e)[:160]}"
-        vlm = f"reads the VLM's weights and processor from {config.vlm_model_name}"
+        vlm = config.vlm_model_name
         hint = (
-            f"its config says load_vlm_weights: true (as lerobot/smolvla_base's does), so lerobot {vlm} before the "
-            "checkpoint's own: make that hub id reachable or cached, or point vlm_model_name at a local copy"
+            f"its config says load_vlm_weights: true (as lerobot/smolvla_base's does), so lerobot reads the VLM's "
+            f"weights and processor from {vlm} before the checkpoint's own: make that hub id reachable or cached, or "
+            "point vlm_model_name at a local copy"
             if config.load_vlm_weights
-            else f"lerobot {vlm.replace('weights and ', '')}: make it reachable"
+            else f"lerobot reads the VLM's processor from {vlm}: make it reachable"
         )
         raise PhrvlaError(f"cannot load the policy in {path} ({why}); {hint}") from e
     pre, post = make_pre_post_processors(

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import fields
 from pathlib import Path
 
 import torch
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-from phrvla.policy.modeling_phrvla import PHRVLAPolicy
+from phrvla.policy.modeling_phrvla import PHRVLAPolicy, without_vlm_weights
 
 
 def to_smolvla(policy: PHRVLAPolicy) -> SmolVLAPolicy:
@@ -18,11 +18,11 @@ def to_smolvla(policy: PHRVLAPolicy) -> SmolVLAPolicy:
     smol_cfg = SmolVLAConfig(**{f.name: getattr(cfg, f.name) for f in fields(SmolVLAConfig) if f.init})
     state = {k: v for k, v in policy.state_dict().items() if not k.startswith("future_head.")}
     with torch.random.fork_rng(devices=[]):  # the shell's random init (on the CPU): keep the training RNG untouched
-        plain = SmolVLAPolicy(replace(smol_cfg, load_vlm_weights=False))  # a shell: the weights come next
-    plain.config.load_vlm_weights = cfg.load_vlm_weights  # lerobot then rebuilds it exactly as trained
+        # a shell in lerobot's dtypes, its config keeping load_vlm_weights: lerobot rebuilds it exactly as trained
+        plain = without_vlm_weights(SmolVLAPolicy, smol_cfg)
     for name, t in [*plain.named_parameters(), *plain.named_buffers()]:
         if name in state:
-            t.data = t.data.to(state[name].dtype)  # e.g. a bf16 VLM loaded by lerobot stays bf16
+            t.data = t.data.to(state[name].dtype)  # the trained tensors' dtypes, whatever the shell's
     plain.load_state_dict(state, strict=True)
     return plain.to(next(policy.parameters()).device)
 
