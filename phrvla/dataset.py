@@ -1,8 +1,8 @@
 """A LeRobot v3.0 dataset as phrvla reads it: episodes, cameras, a fingerprint, decoded frames.
 
-Metadata comes from lerobot's `LeRobotDatasetMetadata`, frames from lerobot's own cached torchcodec
-decoders with `decode_video_frames_torchcodec`'s frame rule, so phrvla sees exactly the pixels that a
-`LeRobotDataset` item carries (as uint8).
+Metadata comes from lerobot's `LeRobotDatasetMetadata`, video frames from lerobot's own cached torchcodec
+decoders with `decode_video_frames_torchcodec`'s frame rule, image cameras' frames from the images in the data
+files (`phrvla.image_frames`), so phrvla sees exactly the pixels that a `LeRobotDataset` item carries (as uint8).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 import torch
 
 from phrvla.errors import PhrvlaError, first_line
+from phrvla.image_frames import DataFile, decode_images
 
 CODEBASE_VERSION = "v3.0"
 TOLERANCE_S = 1e-4  # LeRobotDataset's default timestamp tolerance
@@ -176,6 +177,7 @@ class LeRobotSource:
         self.cameras = self._read_cameras()
         self._timestamps = self._read_timestamps()
         self._video_offsets, self._video_paths = self._read_videos()
+        self._data_paths = self._read_data_paths()  # per episode: the data file with its image cameras' frames
         self._headers: dict[Path, str | None] = {}  # each video file's `mp4_header_sha` (`frames_digest`)
         self._local = threading.local()  # one decoder cache per thread: torchcodec decoders are not shared
         self._caches: list = []
@@ -247,6 +249,16 @@ class LeRobotSource:
                 paths[(int(i), k)] = self.root / rel
         return offsets, paths
 
+    def _read_data_paths(self) -> dict[int, Path]:
+        """Per episode: the data file holding its rows, where image cameras' frames are (empty without one)."""
+        if all(c.stored_as == "video" for c in self.cameras.values()):
+            return {}
+        cols = self.meta.episodes.select_columns(["episode_index", "data/chunk_index", "data/file_index"]).to_dict()
+        return {
+            int(i): self.root / self.meta.data_path.format(chunk_index=int(c), file_index=int(f))
+            for i, c, f in zip(cols["episode_index"], cols["data/chunk_index"], cols["data/file_index"], strict=True)
+        }
+
     def _read_timestamps(self) -> np.ndarray:
         files = sorted((self.root / "data").rglob("*.parquet"))
         if not files:
@@ -275,19 +287,26 @@ class LeRobotSource:
         return "sha256:" + hashlib.sha256(blob).hexdigest()
 
     def frames_digest(self, episode: int, cameras: list[str]) -> int:
-        """A 64-bit digest of where an episode's frames are: for each camera its video file (relative to the
-        root), its start in that file, and the sha256 of the file's `ftyp` and `moov` boxes (`mp4_header_sha`).
-        Videos re-encoded or re-recorded in place change it; a moved or copied dataset, and a video cut short
-        past its header and restored, do not. 0 (cannot tell) when a file's header cannot be read whole."""
+        """A 64-bit digest of where an episode's frames are: for each camera its file (relative to the root), its
+        start in that file, and a digest of the file's frame tables. For a video the sha256 of its `ftyp` and
+        `moov` boxes (`mp4_header_sha`); for an image camera, of its column's chunk sizes in the data file
+        (`DataFile.digest`). Frames re-encoded or re-recorded in place change it; a moved or copied dataset,
+        and a video cut short past its header and restored, do not. 0 (cannot tell) when a video's header
+        cannot be read whole."""
         h = hashlib.sha256()
         for cam in cameras:
-            path = self._video_paths[(episode, cam)]
-            if path not in self._headers:
-                self._headers[path] = mp4_header_sha(path)
-            if self._headers[path] is None:
-                return 0
-            start = self._video_offsets[(episode, cam)]
-            h.update(json.dumps([path.relative_to(self.root).as_posix(), start, self._headers[path]]).encode())
+            if self.cameras[cam].stored_as != "video":
+                ep = self.episodes[episode]
+                path = self._data_paths[episode]
+                tables, start = self._data_file(path).digest(cam, ep.first, ep.last + 1), ep.first
+            else:
+                path = self._video_paths[(episode, cam)]
+                if path not in self._headers:
+                    self._headers[path] = mp4_header_sha(path)
+                if self._headers[path] is None:
+                    return 0
+                tables, start = self._headers[path], self._video_offsets[(episode, cam)]
+            h.update(json.dumps([path.relative_to(self.root).as_posix(), start, tables]).encode())
         return int.from_bytes(h.digest()[:8], "little") | 1
 
     def identity(self) -> dict:
@@ -303,14 +322,9 @@ class LeRobotSource:
         }
 
     def select_cameras(self, keys: list[str] | None) -> list[str]:
-        """Checks requested camera keys (None means every video camera) and returns them."""
+        """Checks requested camera keys (None means every camera, video or image) and returns them."""
         if keys is None:
-            keys = [k for k, c in self.cameras.items() if c.stored_as == "video"]
-            if self.cameras and not keys:
-                raise PhrvlaError(
-                    f"dataset {self.root} stores its cameras ({', '.join(self.cameras)}) as images, not video; "
-                    "phrvla reads video cameras only: re-record or convert the dataset with video cameras"
-                )
+            keys = list(self.cameras)
         if not keys:
             raise PhrvlaError(f"dataset {self.root} has no camera features")
         for key in keys:
@@ -320,16 +334,6 @@ class LeRobotSource:
                 raise PhrvlaError(f"--cameras names camera '{key}' twice; name each camera once")
             if key not in self.cameras:
                 raise PhrvlaError(f"camera '{key}' is not in the dataset; its cameras are: {', '.join(self.cameras)}")
-            if self.cameras[key].stored_as != "video":
-                videos = [k for k, c in self.cameras.items() if c.stored_as == "video"]
-                what = (
-                    f"pass --cameras with some of: {', '.join(videos)}"
-                    if videos
-                    else "the dataset has no video camera: re-record or convert it with video cameras"
-                )
-                raise PhrvlaError(
-                    f"camera '{key}' is stored as images, not video; phrvla reads video cameras only, {what}"
-                )
         return keys
 
     def select_episodes(self, spec: str | None) -> list[Episode]:
@@ -366,6 +370,12 @@ class LeRobotSource:
     def video_path(self, episode: Episode, camera: str) -> Path:
         return self._video_paths[(episode.index, camera)]
 
+    def frames_file(self, episode: Episode, camera: str) -> Path:
+        """The file holding a camera's frames of an episode: its video, or for an image camera the data file."""
+        if self.cameras[camera].stored_as == "video":
+            return self.video_path(episode, camera)
+        return self._data_paths[episode.index]
+
     def timestamps(self, episode: Episode, camera: str, start: int, stop: int) -> list[float]:
         """Seconds into the camera's video file of frames `start..stop-1` of an episode."""
         offset = self._video_offsets[(episode.index, camera)]
@@ -379,10 +389,17 @@ class LeRobotSource:
         the tolerance. Frames stay uint8: lerobot's per-frame loop and float conversion cost more than
         the decode itself, and `LeRobotDataset` items are exactly these frames / 255 (tested).
 
+        An image camera's frames are its images in the data file, decoded by PIL (`phrvla.image_frames`).
+
         Returns:
             uint8 frames of shape (T, 3, H, W).
         """
         from lerobot.datasets.video_utils import FrameTimestampError
+
+        if self.cameras[camera].stored_as != "video":
+            path = self._data_paths[episode.index]
+            blobs = self._data_file(path).images(camera, episode.first + start, episode.first + stop)
+            return decode_images(blobs, f"camera '{camera}' in {path}")
 
         path = self.video_path(episode, camera)
         ts = self.timestamps(episode, camera, start, stop)
@@ -418,12 +435,22 @@ class LeRobotSource:
         if cache is None or self._local.pid != os.getpid():  # a forked worker must not reuse its parent's files
             cache = self._local.cache = VideoDecoderCache()
             self._local.pid = os.getpid()
+            self._local.data_files = {}
             with self._caches_lock:
-                self._caches.append(cache)
+                self._caches += [cache, self._local.data_files]  # `close` clears both
         return cache
 
+    def _data_file(self, path: Path) -> DataFile:
+        """This thread's open `DataFile` of `path` (as decoders, one per thread and process)."""
+        self._decoder_cache()
+        files = self._local.data_files
+        if path not in files:
+            files.clear()  # episodes come in row order: keep one file open per thread
+            files[path] = DataFile(path)
+        return files[path]
+
     def close(self) -> None:
-        """Closes every thread's video decoders."""
+        """Closes every thread's video decoders and data files."""
         with self._caches_lock:
             for cache in self._caches:
                 cache.clear()

@@ -129,10 +129,11 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
     for cam in store.cameras:
         if cam not in src.cameras:
             problems.append(f"camera {cam} of the store is not in the dataset")
-    changed = store.changed_frames(src)
+    same = a["dataset"]["fingerprint"] == src.fingerprint()  # another dataset's frames differ: reported above
+    changed = store.changed_frames(src) if same else []
     if changed:
         problems.append(
-            f"episodes {listed(changed, 10)} were computed from other frames: their video files have "
+            f"episodes {listed(changed, 10)} were computed from other frames: their video or image files have "
             "changed since (re-encoded or re-recorded); make the store again with phrvla-precompute --overwrite"
         )
     expected_mask = np.ones(store.num_frames, dtype=bool)

@@ -154,7 +154,8 @@ def _frames_mismatch(store: TargetStore, src: LeRobotSource) -> str | None:
     if not changed:
         return None
     return (
-        f"other frames of episodes {listed(changed)}: their video files have changed since (re-encoded or re-recorded)"
+        f"other frames of episodes {listed(changed)}: their video or image files have changed since "
+        "(re-encoded or re-recorded)"
     )
 
 
@@ -217,7 +218,7 @@ class _Pieces(torch.utils.data.Dataset):
         try:
             frames = self.src.decode(ep, cam, start, stop)  # (T, 3, H, W) uint8
         except Exception as e:  # corrupt or truncated video: report this episode, go on with the rest
-            where = f"episode {ep.index}, camera {cam}, file {self.src.video_path(ep, cam)}"
+            where = f"episode {ep.index}, camera {cam}, file {self.src.frames_file(ep, cam)}"
             err = f"{where}: {type(e).__name__}: {first_line(e)}"
             return {"job": i, "pixels": None, "error": err}
         return {"job": i, "pixels": self.preprocess(frames), "error": None}

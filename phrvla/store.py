@@ -451,8 +451,7 @@ class TargetStore:
     def changed_frames(self, src) -> list[int]:
         """Indices of the complete episodes whose frames in `src` are not those their rows were computed from
         (re-encoded or re-recorded in place); [] for older stores."""
-        videos = {k for k, c in src.cameras.items() if c.stored_as == "video"}
-        if not self.records_frames or not set(self.cameras) <= videos:
+        if not self.records_frames or not set(self.cameras) <= set(src.cameras):
             return []  # an older store; or another dataset, which its fingerprint tells
         recorded, done, episodes = self.read("meta", FRAMES_DIGEST), self.complete(), self.episodes()
         changed = []

@@ -101,6 +101,8 @@ class SyntheticSpec:
     square: int = 12  # side of the moving square, in pixels
     seed: int = 0
     video_files_size_in_mb: float | None = None  # small values put each episode in its own video file
+    image_cameras: tuple[str, ...] = ()  # cameras stored as images (PNG in the data files) rather than video
+    data_files_size_in_mb: float | None = None  # small values spread the episodes over several data files
     # "wrap": the square runs diagonally and wraps around; "left-right": even episodes move it right, odd
     # ones left, at `speed` pixels per frame, and the task text says which (so the future is predictable);
     # "fade": the square stays in the middle and even episodes brighten it, odd ones dim it, linearly over the
@@ -174,7 +176,8 @@ def _signals(spec: SyntheticSpec, episode: int, t: int, length: int) -> tuple[np
 
 
 def make_dataset(root: str | Path, *, repo_id: str = "phrvla/synthetic", spec: SyntheticSpec | None = None):
-    """Records a synthetic LeRobot v3.0 dataset with lerobot's own writer (AV1 videos).
+    """Records a synthetic LeRobot v3.0 dataset with lerobot's own writer (AV1 videos; PNG images in the data files
+    for `spec.image_cameras`).
 
     Returns:
         The `LeRobotDataset` that was written.
@@ -183,14 +186,20 @@ def make_dataset(root: str | Path, *, repo_id: str = "phrvla/synthetic", spec: S
 
     spec = spec or SyntheticSpec()
     features = {
-        key: {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+        key: {
+            "dtype": "image" if key in spec.image_cameras else "video",
+            "shape": (h, w, 3),
+            "names": ["height", "width", "channels"],
+        }
         for key, (h, w) in spec.cameras.items()
     }
     features["observation.state"] = {"dtype": "float32", "shape": (4,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (4,), "names": None}
     ds = LeRobotDataset.create(repo_id=repo_id, fps=spec.fps, features=features, root=root)
-    if spec.video_files_size_in_mb is not None:
-        ds.meta.update_chunk_settings(video_files_size_in_mb=spec.video_files_size_in_mb)
+    if spec.video_files_size_in_mb is not None or spec.data_files_size_in_mb is not None:
+        ds.meta.update_chunk_settings(
+            video_files_size_in_mb=spec.video_files_size_in_mb, data_files_size_in_mb=spec.data_files_size_in_mb
+        )  # None keeps lerobot's default
     for e, length in enumerate(spec.episode_lengths):
         for t in range(length):
             frame = {key: synthetic_frame(spec, ci, e, t, hw) for ci, (key, hw) in enumerate(spec.cameras.items())}

@@ -180,8 +180,8 @@ def _check_store_matches_dataset(store: TargetStore, src) -> None:
     if changed:
         raise PhrvlaError(
             f"target store {store.path} holds the latents of other frames of episodes {listed(changed)}: their "
-            f"video files in {src.root} have changed since (re-encoded or re-recorded); make the store again with "
-            "phrvla-precompute --overwrite"
+            f"video or image files in {src.root} have changed since (re-encoded or re-recorded); make the store again "
+            "with phrvla-precompute --overwrite"
         )
 
 

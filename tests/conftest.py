@@ -31,6 +31,16 @@ def dataset_root(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def image_dataset_root(tmp_path_factory) -> Path:
+    """The fixture's episodes with the wrist camera stored as PNG images in the data files (spread over several
+    files), the front camera as video."""
+    root = tmp_path_factory.mktemp("data") / "images"
+    spec = tiny.SyntheticSpec(episode_lengths=LENGTHS, image_cameras=(WRIST,), data_files_size_in_mb=0.001)
+    tiny.make_dataset(root, repo_id=REPO_ID, spec=spec)
+    return root
+
+
+@pytest.fixture(scope="session")
 def split_dataset_root(tmp_path_factory) -> Path:
     """6 episodes, one video file per episode (so one file can be corrupted alone), one camera."""
     root = tmp_path_factory.mktemp("data") / "split"

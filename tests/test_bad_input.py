@@ -255,25 +255,6 @@ def test_an_encoder_out_of_memory_is_one_line_and_the_run_resumes(
     assert check_store(TargetStore.open(out), LeRobotSource(REPO_ID, dataset_root)) == []
 
 
-def test_camera_stored_as_images_is_refused(tmp_path, dataset_root, siglip_dir, capsys):
-    images = copy_tree(dataset_root, tmp_path / "images")
-    info = json.loads((images / "meta" / "info.json").read_text())
-    info["features"][WRIST]["dtype"] = "image"  # as LeRobot records a camera saved as PNG frames
-    (images / "meta" / "info.json").write_text(json.dumps(info))
-    assert precompute(*_base(images, siglip_dir, tmp_path / "s.zarr"), "--cameras", WRIST) == 2
-    line = _error_line(capsys)
-    assert f"camera '{WRIST}' is stored as images, not video" in line and "observation.images.front" in line
-    assert precompute(*_base(images, siglip_dir, tmp_path / "s.zarr")) == 0  # no --cameras: every video camera
-    assert TargetStore.open(tmp_path / "s.zarr").cameras == [FRONT]  # was: refused, as if --cameras named the wrist
-    info["features"][FRONT]["dtype"] = "image"
-    (images / "meta" / "info.json").write_text(json.dumps(info))
-    assert precompute(*_base(images, siglip_dir, tmp_path / "t.zarr")) == 2
-    assert f"stores its cameras ({WRIST}, {FRONT}) as images, not video" in _error_line(capsys)
-    assert precompute(*_base(images, siglip_dir, tmp_path / "t.zarr"), "--cameras", WRIST) == 2
-    line = _error_line(capsys)  # was: "pass --cameras with some of: " and no camera
-    assert line.endswith("only, the dataset has no video camera: re-record or convert it with video cameras")
-
-
 def test_store_of_a_newer_format_version_is_refused_by_the_clis(
     tmp_path, dataset_root, siglip_store, siglip_dir, capsys
 ):

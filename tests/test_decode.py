@@ -9,11 +9,13 @@ from conftest import FRONT, LENGTHS, REPO_ID, WRIST
 from phrvla.dataset import LeRobotSource
 
 
-def test_decoded_pieces_equal_lerobot_dataset_items(dataset_root):
+@pytest.mark.parametrize("root", ["dataset_root", "image_dataset_root"])  # video cameras; an image camera
+def test_decoded_pieces_equal_lerobot_dataset_items(root, request):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = LeRobotDataset(REPO_ID, root=dataset_root)
-    src = LeRobotSource(REPO_ID, dataset_root)
+    images, root = root == "image_dataset_root", request.getfixturevalue(root)
+    ds = LeRobotDataset(REPO_ID, root=root)
+    src = LeRobotSource(REPO_ID, root)
     try:
         for cam in (WRIST, FRONT):
             items = torch.stack([ds[i][cam] for i in range(len(ds))])  # (N, 3, H, W) float in [0, 1]
@@ -25,6 +27,9 @@ def test_decoded_pieces_equal_lerobot_dataset_items(dataset_root):
                     assert frames.dtype == torch.uint8 and frames.shape == truth[start:stop].shape
                     assert torch.equal(frames.float() / 255.0, truth[start:stop])
         assert len(src.episodes) == len(LENGTHS) > 1  # episodes share a video file: offsets matter
+        stored = "image" if images else "video"
+        assert (src.cameras[WRIST].stored_as, src.cameras[FRONT].stored_as) == (stored, "video")
+        assert len(set(src._data_paths.values())) == (3 if images else 0)  # images in each episode's own data file
     finally:
         src.close()
 

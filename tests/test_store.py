@@ -57,6 +57,20 @@ def test_root_attributes_record_dataset_and_encoder(siglip_store, dataset_root, 
     assert a["dtype"] == "float16" and a["phrvla_version"] and a["created"]
 
 
+def test_a_dataset_given_by_root_alone_is_named_after_its_directory(tmp_path, dataset_root, siglip_dir, capsys):
+    out = tmp_path / "s.zarr"
+    assert precompute("--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir, "--out", out) == 0
+    recorded = zarr.open_group(out, mode="r").attrs["dataset"]
+    assert recorded["repo_id"] == dataset_root.name and recorded["root"] == str(dataset_root.resolve())
+    assert recorded["fingerprint"] == LeRobotSource(REPO_ID, dataset_root).fingerprint()  # the same dataset
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:  # neither: argparse's usage line and one error line
+        precompute("--encoder", "siglip", "--encoder-path", siglip_dir, "--out", tmp_path / "t.zarr")
+    assert exit_.value.code == 2 and "pass --dataset REPO_ID" in capsys.readouterr().err
+    assert not (tmp_path / "t.zarr").exists()
+
+
 def test_weights_hash_changes_with_the_weights(tmp_path, siglip_dir):
     from phrvla import tiny
     from phrvla.encoders.base import weights_sha256

@@ -1001,8 +1001,8 @@ def test_frames_changed_in_place_are_refused_a_moved_dataset_is_not(
     base = ["--dataset", REPO_ID, "--encoder", "siglip", "--encoder-path", siglip_dir, "--out", store]
     assert precompute(*base, "--root", redone) == 2  # was: resumed, episode 2's latents from the other frames
     err = capsys.readouterr().err
-    assert "was made with other frames of episodes 0, 1: their video files have changed since" in err
-    with pytest.raises(PhrvlaError, match="holds the latents of other frames of episodes 0, 1, 2: their video files"):
+    assert "was made with other frames of episodes 0, 1: their video or image files have changed since" in err
+    with pytest.raises(PhrvlaError, match="holds the latents of other frames of episodes 0, 1, 2: their video or"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, root=str(redone)))  # was: trained on them
     assert inspect(siglip_store, "--check", "--root", redone) == 1
     assert "episodes 0, 1, 2 were computed from other frames" in capsys.readouterr().out

@@ -19,7 +19,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run a frozen vision encoder once over every frame of a LeRobot v3.0 dataset and write "
         "patch latents, mean latents and their Δ-dynamics to a Zarr v3 target store (resumable).",
     )
-    p.add_argument("--dataset", required=True, help="LeRobot repo id (with --root: the local dataset's id)")
+    p.add_argument(
+        "--dataset", help="LeRobot repo id (with --root: the local dataset's id; default: the --root directory's name)"
+    )
     p.add_argument("--root", type=Path, help="local dataset directory (default: lerobot's cache, else the hub)")
     p.add_argument("--encoder", required=True, help="registered encoder: siglip or vjepa2")
     p.add_argument("--encoder-path", help="hub id or local checkpoint directory (default: the encoder's default)")
@@ -80,7 +82,7 @@ def config_from_args(args: argparse.Namespace):
     }
     layout = {k: v for k, v in options.items() if v is not None}  # the layout options given
     return PrecomputeConfig(
-        dataset=args.dataset,
+        dataset=args.dataset or (args.root and args.root.expanduser().resolve().name),  # as phrvla-inspect names one
         root=args.root,
         encoder=args.encoder,
         encoder_path=args.encoder_path,
@@ -102,7 +104,10 @@ def config_from_args(args: argparse.Namespace):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.dataset is None and args.root is None:
+        parser.error("pass --dataset REPO_ID (lerobot's cache or the hub) or --root DIR (a local dataset), or both")
     from phrvla.precompute import run_precompute
 
     cfg = config_from_args(args)

@@ -1,0 +1,66 @@
+"""Cameras stored as images (PNG in the data files) are read, encoded and guarded like video cameras."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import zarr
+from conftest import FRONT, LENGTHS, REPO_ID, WRIST, copy_tree, inspect, precompute
+from test_latents import _frames_via_lerobot_dataset, _siglip_reference
+
+from phrvla import tiny
+from phrvla.dataset import LeRobotSource
+from phrvla.store import TargetStore
+
+
+def _args(root, siglip_dir, out):
+    return ["--dataset", REPO_ID, "--root", root, "--encoder", "siglip", "--encoder-path", siglip_dir, "--out", out]
+
+
+def test_image_camera_latents_match_a_direct_forward(tmp_path, image_dataset_root, siglip_dir):
+    out = tmp_path / "s.zarr"
+    assert precompute(*_args(image_dataset_root, siglip_dir, out), "--batch-size", 5) == 0
+    g = zarr.open_group(out, mode="r")
+    assert g.attrs["cameras"] == [WRIST, FRONT]  # every camera by default, images and video (was: video only)
+    for cam in (WRIST, FRONT):
+        ref = _siglip_reference(siglip_dir, _frames_via_lerobot_dataset(image_dataset_root, cam))
+        assert g[cam]["patch"].shape == ref.shape == (sum(LENGTHS), 16, 32)
+        np.testing.assert_allclose(g[cam]["patch"][:].astype(np.float32), ref, rtol=2e-3, atol=2e-3)
+        assert np.abs(ref[1:] - ref[:-1]).max() > 0.05  # the frames differ: a shifted row would fail
+    assert inspect(out, "--check") == 0
+
+
+def test_images_changed_in_place_are_refused_a_copied_dataset_is_not(tmp_path, siglip_dir, capsys):
+    spec = tiny.SyntheticSpec(episode_lengths=LENGTHS, cameras={WRIST: (64, 64)}, image_cameras=(WRIST,))
+    root = tmp_path / "ds"
+    tiny.make_dataset(root, repo_id=REPO_ID, spec=spec)
+    out = tmp_path / "s.zarr"
+    assert precompute(*_args(root, siglip_dir, out)) == 0
+    store = TargetStore.open(out)
+    assert store.changed_frames(LeRobotSource(REPO_ID, copy_tree(root, tmp_path / "copy"))) == []
+
+    redone = tmp_path / "redone"  # the same episodes, lengths, tasks and info.json; other images
+    tiny.make_dataset(redone, repo_id=REPO_ID, spec=tiny.SyntheticSpec(**{**spec.__dict__, "seed": 1}))
+    assert store.changed_frames(LeRobotSource(REPO_ID, redone)) == [0, 1, 2]
+    assert inspect(out, "--check", "--root", redone) == 1
+    assert "episodes 0, 1, 2 were computed from other frames: their video or image files" in capsys.readouterr().out
+
+
+def test_an_undecodable_image_fails_only_its_episode(tmp_path, image_dataset_root, siglip_dir, capsys):
+    root = copy_tree(image_dataset_root, tmp_path / "ds")
+    src = LeRobotSource(REPO_ID, root)
+    episode = src.episodes[1]
+    path = src.frames_file(episode, WRIST)
+    assert path.suffix == ".parquet" and path != src.frames_file(src.episodes[0], WRIST)
+    table = pq.read_table(path)
+    column = table.column(WRIST).to_pylist()
+    column[2]["bytes"] = b"not a png"  # one frame of episode 1
+    bad = pa.array(column, type=table.schema.field(WRIST).type)
+    pq.write_table(table.set_column(table.schema.get_field_index(WRIST), WRIST, bad), path)
+    out = tmp_path / "s.zarr"
+    assert precompute(*_args(root, siglip_dir, out), "--cameras", WRIST) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert f"failed: episode 1, camera {WRIST}, file {path}" in err and "cannot be decoded" in err
+    assert zarr.open_group(out, mode="r")["meta"]["complete"][:].tolist() == [True, False, True]
