@@ -289,8 +289,9 @@ def format_summary(summary: dict) -> str:
         f"fingerprint {s['dataset']['fingerprint'][:23]}",
         f"  encoder {e['name']} {e['model_class']} from {e['checkpoint']} ({e['source']}), {e['num_parameters']:,} "
         f"parameters, weights {e['weights_sha256'][:23]}",
-        f"    image {e['image_size'][0]}x{e['image_size'][1]}, patch {e['patch_size']}, grid "
-        f"{e['patch_grid'][0]}x{e['patch_grid'][1]} = {e['num_patches']} patches, dim {e['dim']}",
+        f"    image {e['image_size'][1]}x{e['image_size'][0]} (W x H), patch "
+        f"{e['patch_size']}, grid {e['patch_grid'][1]}x{e['patch_grid'][0]} = {e['num_patches']} patches, "
+        f"dim {e['dim']}",
     ]
     if e.get("random_init"):
         lines.append("    WARNING: randomly initialised encoder (tests/demo): latents carry no pretrained meaning")

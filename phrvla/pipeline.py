@@ -53,6 +53,16 @@ _NOT_BUILT: set[str] = set()  # the tiny models of this (dry) run not built yet
 HEAD_ONLY = ("target_granularity", "target_type", "target_horizon", "target_stride", "target_cameras",
              "target_num_patches", "target_dim")  # fmt: skip
 # phrvla-train options the pipeline gives each run itself
+# what a checkpoint records (`RUN_SETTINGS`, the PHR config) -> the [train] key that sets it
+CONFIG_NAMES = {
+    "global_batch": "batch_size",
+    "lambda_align": "lambda",
+    "target_granularity": "granularity",
+    "target_type": "target",
+    "target_horizon": "horizon",
+    "target_stride": "stride",
+    "target_cameras": "camera",
+}
 PIPELINE_SETS = {"targets", "output_dir", "resume", "dataset", "root"}
 PIPELINE_SETS_HELP = (
     "targets: [precompute] out; output_dir: the output directory's runs/; resume: when a run is short of its steps; "
@@ -571,7 +581,8 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
     asked |= {k: list(v) if isinstance(v, tuple) else v for k, v in parse_overrides(args.policy_set)}  # as JSON
     for key, value in asked.items():
         if key in recorded and recorded[key] != value:
-            return step, f"{key} {json.dumps(recorded[key])}, the config asks for {json.dumps(value)}"
+            name = CONFIG_NAMES.get(key, key)  # as the config writes it
+            return step, f"{name} = {json.dumps(recorded[key])}, the config asks for {name} = {json.dumps(value)}"
     if step > args.steps:
         return step, f"{step} steps, the config asks for steps = {args.steps}"
     made = store.attrs.get("created") if store is not None else None  # the store was made (again) then

@@ -222,14 +222,14 @@ def test_the_runner_runs_every_stage_and_a_rerun_skips_what_is_done(trained, rer
 @pytest.mark.parametrize(
     "old, new, step, why",
     [
-        ("lambda = 0.02", "lambda = 0.5", "train phr-s0", "lambda_align 0.02, the config asks for 0.5"),
-        ("horizon = 3", "horizon = 4", "train phr-s0", "target_horizon 3, the config asks for 4"),
-        ("batch_size = 2", "batch_size = 1", "train phr-s0", "global_batch 2, the config asks for 1"),
-        ("chunk_size = 10", "chunk_size = 20", "train phr-s0", "chunk_size 10, the config asks for 20"),
+        ("lambda = 0.02", "lambda = 0.5", "train phr-s0", "lambda = 0.02, the config asks for lambda = 0.5"),
+        ("horizon = 3", "horizon = 4", "train phr-s0", "horizon = 3, the config asks for horizon = 4"),
+        ("batch_size = 2", "batch_size = 1", "train phr-s0", "batch_size = 2, the config asks for batch_size = 1"),
+        ("chunk_size = 10", "chunk_size = 20", "train phr-s0", "chunk_size = 10, the config asks for chunk_size = 20"),
         ("\nsteps = 2", "\nsteps = 1", "train phr-s0", "2 steps, the config asks for steps = 1"),
         ("num_workers = 0", 'num_workers = 0\npolicy_cameras = ["observation.images.front"]', "train phr-s0",
-         'policy_cameras ["observation.images.front", "observation.images.wrist"], the config asks for '
-         '["observation.images.front"]'),
+         'policy_cameras = ["observation.images.front", "observation.images.wrist"], the config asks for '
+         'policy_cameras = ["observation.images.front"]'),
         (SIGLIP, 'encoder = "vjepa2"', "precompute targets", "encoder siglip, the config asks for vjepa2"),
         (SIGLIP, SIGLIP + '\ndtype = "float32"', "precompute targets", "dtype float16, this run asks for float32"),
         ('encoder_path = "', 'encoder_path = "google/siglip-base-patch16-224"  # "', "precompute targets",
@@ -281,12 +281,15 @@ def test_a_run_on_other_episodes_or_cameras_than_the_defaults_give_now_is_refuse
     )
     # trained on another camera than the default (the wrist-like one), or seeing fewer cameras than all
     refused((config, lambda c: {**c, "target_cameras": [FRONT]}),
-            f'target_cameras ["{FRONT}"], the config asks for ["{WRIST}"]')  # fmt: skip
+            f'camera = ["{FRONT}"], the config asks for camera = ["{WRIST}"]')  # fmt: skip
     # started from another VLM or pretrained policy than the config names now (was: "skip (done)")
     refused((record, lambda r: {**r, "start": {"vlm_path": "/elsewhere/smolvlm", "policy_path": None}}),
             "vlm_path /elsewhere/smolvlm, the config gives vlm_path ")  # fmt: skip
     wrist_only = lambda c: {**c, "input_features": {k: v for k, v in c["input_features"].items() if k != FRONT}}  # noqa: E731
-    refused((config, wrist_only), f'policy_cameras ["{WRIST}"], the config asks for ["{FRONT}", "{WRIST}"]')
+    refused(
+        (config, wrist_only),
+        f'policy_cameras = ["{WRIST}"], the config asks for policy_cameras = ["{FRONT}", "{WRIST}"]',
+    )
 
 
 def _eval_results(out: Path, tags=("phr-s0", "baseline-s0")) -> None:
