@@ -176,9 +176,51 @@ def _check_train_values(args, where: str) -> None:
         check_device(args.device)
         cfg = config_from_args(args, device="cpu")
         TargetSpec(cfg.cameras or ("",), cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride)
-        _policy_overrides(cfg)
+        chunk = _policy_overrides(cfg).get("chunk_size", _chunk_size(cfg.policy_path))
     except PhrvlaError as e:
         raise PhrvlaError(f"{where}: {e}") from e
+    if isinstance(chunk, int) and cfg.horizon * cfg.stride > chunk:  # as PHRVLAConfig judges it (was: at the run)
+        raise PhrvlaError(
+            f"{where}: horizon x stride = {cfg.horizon * cfg.stride} frames is longer than the action chunk "
+            f"({chunk}); lower horizon or stride, or raise policy_set chunk_size"
+        )
+
+
+def _chunk_size(policy_path: str | None) -> int | None:
+    """The action chunk a run gets without `policy_set chunk_size`: SmolVLA's default, or the pretrained policy's
+    where its config is on disk (None: not known before the run)."""
+    from phrvla.policy.configuration_phrvla import PHRVLAConfig
+
+    if policy_path is None:
+        return PHRVLAConfig.__dataclass_fields__["chunk_size"].default
+    try:
+        return json.loads((Path(policy_path) / "config.json").read_text()).get("chunk_size")
+    except (OSError, ValueError, AttributeError):
+        return None  # a hub id, or a config the run itself will refuse
+
+
+def _check_camera(p: Pipeline, opts: dict, where: str) -> None:
+    """A run's target camera is one the store will hold: among [precompute] `cameras`, or else the dataset's
+    cameras where it is on disk (was: found when that run started, after the steps before it)."""
+    camera = opts.get("camera")
+    if not camera or camera == "multicam":
+        return
+    cameras = p.precompute.get("cameras")
+    if isinstance(cameras, str):
+        cameras = [c.strip() for c in cameras.split(",")]
+    source = "[precompute] cameras"
+    info = Path(p.data["root"]) / "meta" / "info.json"
+    if cameras is None and info.is_file():  # recorded already, or given
+        try:
+            features = json.loads(info.read_text())["features"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return  # phrvla-precompute names what is wrong with it
+        cameras, source = [k for k, f in features.items() if f.get("dtype") in ("video", "image")], "the dataset"
+    if cameras is not None and camera not in cameras:
+        raise PhrvlaError(
+            f"{where}: camera {camera} is not among the cameras of {source} ({', '.join(cameras)}), so not in the "
+            "store; pick one of them or multicam"
+        )
 
 
 def _read(path: Path, depth: int = 0) -> dict:
@@ -374,6 +416,7 @@ def plan(p: Pipeline) -> list[Step]:
             train = f"train {tag}"
             if "policy_set" in opts:
                 _check_policy_set(opts["policy_set"], _where(p, train))
+            _check_camera(p, opts, _where(p, train))
             todo = partial(_train_todo, argv, _where(p, train), _episodes_arg(p.precompute))
             steps.append(Step(train, "phrvla-train", argv, todo))
             policy = run_dir / "checkpoints" / "last" / "pretrained_model"

@@ -140,6 +140,10 @@ DATA = '[data]\nrepo_id = "{repo}"\nroot = "{root}"\n'.format(repo=REPO_ID, root
         ("horizon = 3", 'horizon = 3\ngranularity = "avg"', "--granularity must be one of patch, mean, got 'avg'"),
         ("num_workers = 0", 'num_workers = 0\ndevice = "gpu"', "--device must be cpu, cuda or cuda:N, got 'gpu'"),
         ("chunk_size = 10", 'chunk_size = "ten"', "--policy-set chunk_size: expects an integer, got \"ten\""),
+        ("horizon = 3", "horizon = 11", "step 'train phr-s0': horizon x stride = 11 frames is longer than the action "
+                                        "chunk (10); lower horizon or stride"),  # was: found when the run started
+        ('store.zarr"\n[train]\n', f'store.zarr"\ncameras = ["{FRONT}"]\n[train]\ncamera = "{WRIST}"\n',
+         f"step 'train phr-s0': camera {WRIST} is not among the cameras of [precompute] cameras ({FRONT})"),
         ("steps = 2", 'steps = 2\ntargets = "x.zarr"', "[train] sets `targets`, which the pipeline sets itself"),
         ("steps = 2", "steps = 2\nresume = true", "[train] sets `resume`, which the pipeline sets itself"),
         ('name = "phr"', 'name = "phr"\nseed = 3', "run 'phr' sets `seed`, which the pipeline sets itself"),
@@ -158,6 +162,15 @@ def test_a_config_of_the_wrong_shape_is_one_line_naming_the_key(tmp_path, capsys
     line = _error(rc, err)
     assert line.startswith(f"phrvla-pipeline: error: pipeline config {tmp_path / 'exp.toml'}") and why in line
     assert printed == ""  # refused before any step
+
+
+def test_a_target_camera_the_dataset_lacks_is_refused_before_any_step(tmp_path, capsys, dataset_root):
+    text = BASE.format(out=tmp_path, repo=REPO_ID, root=dataset_root, siglip="x", vlm="y", policy_set=_policy_set())
+    text = text.replace("horizon = 3", 'horizon = 3\ncamera = "observation.images.top"')
+    rc, printed, err = _cli(capsys, _write(tmp_path, text), "--dry-run")
+    line = _error(rc, err)
+    assert f"camera observation.images.top is not among the cameras of the dataset ({WRIST}, {FRONT})" in line
+    assert printed == ""  # no plan printed: was refused only when the run started, after precomputing the store
 
 
 @pytest.fixture(scope="module")
