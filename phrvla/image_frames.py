@@ -33,7 +33,7 @@ class DataFile:
         self._starts = np.cumsum([0] + [meta.row_group(g).num_rows for g in range(meta.num_row_groups)])  # [G + 1]
         self._order = np.argsort(index, kind="stable")
         self._sorted = index[self._order]
-        self._groups: dict[tuple[str, int], object] = {}  # (camera, row group) -> its image bytes, the last read
+        self._groups: dict[str, dict[int, object]] = {}  # camera -> {row group: its image bytes}, of its last read
 
     def positions(self, first: int, stop: int) -> np.ndarray:
         """Row positions in the file of global frames `first..stop-1`."""
@@ -50,11 +50,13 @@ class DataFile:
         """The encoded images of `camera` for global frames `first..stop-1`."""
         pos = self.positions(first, stop)
         groups = np.searchsorted(self._starts, pos, side="right") - 1
-        cache = {(camera, int(g)): self._group(camera, int(g)) for g in np.unique(groups)}
-        self._groups = cache  # keep only the row groups of this read: an episode's pieces come in order
+        last = self._groups.get(camera, {})
+        # keep each camera's row groups of this read only: an episode's pieces come in order
+        cache = {g: last[g] if g in last else self._group(camera, g) for g in set(groups.tolist())}
+        self._groups[camera] = cache
         out = []
         for i, (p, g) in enumerate(zip(pos.tolist(), groups.tolist(), strict=True)):
-            blob = cache[(camera, g)][p - int(self._starts[g])].as_py()
+            blob = cache[g][p - int(self._starts[g])].as_py()
             if blob is None:
                 raise PhrvlaError(
                     f"frame {first + i} of camera '{camera}' in {self.path} has no image bytes (a path only); "
@@ -64,16 +66,14 @@ class DataFile:
         return out
 
     def _group(self, camera: str, group: int):
-        key = (camera, group)
-        if key not in self._groups:
-            try:
-                column = self._file.read_row_group(group, columns=[camera]).column(0).combine_chunks()
-            except Exception as e:
-                raise PhrvlaError(
-                    f"cannot read camera '{camera}' in {self.path} ({type(e).__name__}: {e}); restore the dataset"
-                ) from e
-            return column.field("bytes")
-        return self._groups[key]
+        """The image bytes of `camera` in one row group."""
+        try:
+            column = self._file.read_row_group(group, columns=[camera]).column(0).combine_chunks()
+        except Exception as e:
+            raise PhrvlaError(
+                f"cannot read camera '{camera}' in {self.path} ({type(e).__name__}: {e}); restore the dataset"
+            ) from e
+        return column.field("bytes")
 
     def digest(self, camera: str, first: int, stop: int) -> str:
         """sha256 of the sizes and value counts of `camera`'s column chunks in the row groups holding frames

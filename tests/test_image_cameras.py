@@ -64,3 +64,23 @@ def test_an_undecodable_image_fails_only_its_episode(tmp_path, image_dataset_roo
     assert "Traceback" not in err
     assert f"failed: episode 1, camera {WRIST}, file {path}" in err and "cannot be decoded" in err
     assert zarr.open_group(out, mode="r")["meta"]["complete"][:].tolist() == [True, False, True]
+
+
+def test_row_groups_that_straddle_episodes_are_read_by_frame_index(tmp_path):
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    spec = tiny.SyntheticSpec(episode_lengths=LENGTHS, cameras={WRIST: (64, 64)}, image_cameras=(WRIST,))
+    root = tmp_path / "ds"
+    tiny.make_dataset(root, repo_id=REPO_ID, spec=spec)
+    path = root / "data" / "chunk-000" / "file-000.parquet"  # every episode, one row group each
+    table = pq.read_table(path)
+    pq.write_table(table, path, row_group_size=5)  # as a whole-file conversion may write them
+    assert pq.ParquetFile(path).metadata.num_row_groups == 5  # groups of 5 frames across episodes
+    items = torch.stack([x[WRIST] for x in LeRobotDataset(REPO_ID, root=root)])  # (N, 3, H, W) in [0, 1]
+    src = LeRobotSource(REPO_ID, root)
+    for ep in src.episodes:
+        for start, stop in [(0, ep.length), (2, ep.length - 1)]:
+            frames = src.decode(ep, WRIST, start, stop)
+            assert torch.equal(frames.float() / 255, items[ep.first + start : ep.first + stop])
+    src.close()
