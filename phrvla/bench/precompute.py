@@ -2,7 +2,8 @@
 
 pipeline_fps          frames through `run_precompute` (decode + preprocess + encode + Δ + write)
 encoder_fps           the same encoder's forward alone on the same frames, decoded and preprocessed beforehand
-lerobot_decode_fps    lerobot's `decode_video_frames_torchcodec` alone (what a `LeRobotDataset` item runs)
+lerobot_decode_fps    lerobot's `decode_video_frames_torchcodec` alone (what a `LeRobotDataset` item runs); with
+                      --images, the item's own image decode (its `hf_dataset` rows: PIL, then ToTensor)
 decode_fps            phrvla's own decode alone (`LeRobotSource.decode`: the same frames as uint8, ~2x faster)
 ratio                 pipeline_fps / encoder_fps (target ≥ 0.95 with the SigLIP-base architecture)
 vs_lerobot_decode     pipeline_fps / lerobot_decode_fps (target ≥ 0.8 with a tiny encoder)
@@ -53,6 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--decode-workers", type=int, help="the pipeline's decode processes (default: 1 tiny, the pipeline's own base)"
     )
+    p.add_argument("--images", action="store_true", help="store the camera as PNG images in the data files, not video")
     p.add_argument("--rounds", type=int, default=3, help="interleaved repetitions (medians are reported)")
     p.add_argument("--work", type=Path, help="scratch directory (default: a temporary one)")
 
@@ -73,8 +75,11 @@ def run(args: argparse.Namespace) -> int:
         tmp = Path(tmp)
         length = 50
         lengths = [length] * (num_frames // length) + ([num_frames % length] if num_frames % length else [])
+        cam = "observation.images.cam"
         spec = tiny.SyntheticSpec(
-            episode_lengths=lengths, cameras={"observation.images.cam": (args.resolution, args.resolution)}
+            episode_lengths=lengths,
+            cameras={cam: (args.resolution, args.resolution)},
+            image_cameras=(cam,) if args.images else (),
         )
         tiny.make_dataset(tmp / "data", repo_id="bench/precompute", spec=spec)
         encoder = load_encoder("siglip", str(tiny.build_siglip(tmp / "siglip", **SIZES[args.size])), args.device)
@@ -82,13 +87,19 @@ def run(args: argparse.Namespace) -> int:
 
         n = PrecomputeConfig.piece_frames  # the pipeline's own decode calls: its default pieces
         pieces = [(ep, s, min(s + n, ep.length)) for ep in src.episodes for s in range(0, ep.length, n)]
-        cam = "observation.images.cam"
+        if args.images:
+            from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+            rows = LeRobotDataset("bench/precompute", root=tmp / "data").hf_dataset
 
         def decode_all() -> list[torch.Tensor]:  # the pipeline's own decode call, one thread
             return [src.decode(ep, cam, s, e) for ep, s, e in pieces]
 
         def lerobot_decode_all() -> list[torch.Tensor]:  # what a LeRobotDataset item runs, same frames
             from lerobot.datasets.video_utils import decode_video_frames_torchcodec
+
+            if args.images:  # (3, H, W) float per frame, as an item carries it
+                return [torch.stack(rows[ep.first + s : ep.first + e][cam]) for ep, s, e in pieces]
 
             cache = src._decoder_cache()
             return [
@@ -142,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
         "device": args.device,
         "frames": num_frames,
         "resolution": args.resolution,
+        "stored_as": "image" if args.images else "video",
         "batch_size": args.batch_size,
         "decode_workers": args.decode_workers,
         "encoder_parameters": encoder.info.num_parameters,
@@ -159,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
     workers = "the default" if args.decode_workers is None else args.decode_workers
     print(
         f"{args.size} SigLIP ({encoder.info.num_parameters:,} params, random weights) on {args.device}, "
-        f"{num_frames} frames {args.resolution}x{args.resolution}, batch {args.batch_size}, "
+        f"{num_frames} frames {args.resolution}x{args.resolution} ({result['stored_as']}), batch {args.batch_size}, "
         f"{torch.get_num_threads()} torch threads, {workers} decode workers, "
         f"median of {args.rounds} interleaved rounds\n"
         f"  lerobot decode {result['lerobot_decode_fps']:10.1f} frames/s\n"
