@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import assert_same_store, precompute
+from conftest import REPO_ID, assert_same_store, precompute
 
 from phrvla.dataset import Episode, LeRobotSource
 from phrvla.distributed import CRASH_ENV, plan_tasks
@@ -125,6 +125,18 @@ def test_separate_scheduler_and_workers_write_the_single_process_store(
     assert _counts(capsys.readouterr().out) == (6, 0, sum(LENGTHS))
     assert_same_store(out, reference)
     _check(split_dataset_root, out)
+
+
+@pytest.mark.slow
+def test_image_cameras_on_separate_workers_give_the_single_process_store(
+    tmp_path, image_dataset_root, siglip_dir, loopback_cluster, capsys
+):
+    args = ["--dataset", REPO_ID, "--root", image_dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir]
+    assert precompute(*args, *LAYOUT, "--out", tmp_path / "single.zarr") == 0
+    assert precompute(*args, *LAYOUT, "--out", tmp_path / "dask.zarr", "--scheduler", loopback_cluster) == 0
+    assert _counts(capsys.readouterr().out)[0] == 3  # every episode on the workers, none in this process
+    assert_same_store(tmp_path / "dask.zarr", tmp_path / "single.zarr")
+    assert LeRobotSource(REPO_ID, image_dataset_root).cameras["observation.images.wrist"].stored_as == "image"
 
 
 @pytest.mark.slow
