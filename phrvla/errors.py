@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import re
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -111,3 +112,7 @@ def run_cli(
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; {resume_hint}", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader of stdout went away (`phrvla-inspect ... | head`): stop quietly, as cat does
+        if argv is None:  # Python's flush at exit would raise it again, with a traceback
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what the shell reports for a writer its pipe stopped

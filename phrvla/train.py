@@ -199,6 +199,7 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
     """The run's policy config; `base`: the config of the pretrained SmolVLA it starts from (`--policy-path`)."""
     from lerobot.configs.types import FeatureType
     from lerobot.datasets.utils import dataset_to_policy_features
+    from lerobot.utils.constants import OBS_PREFIX
 
     features = dataset_to_policy_features(meta.features)
     if cfg.policy_cameras is not None:  # e.g. keep a wrist camera as a source of targets only
@@ -211,6 +212,13 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
                 f"--policy-cameras: '{(unknown or [''])[0]}' is not a camera of the dataset; it has {', '.join(visual)}"
             )
         features = {k: f for k, f in features.items() if f.type is not FeatureType.VISUAL or k in cfg.policy_cameras}
+    unseen = [k for k, f in features.items() if f.type is FeatureType.VISUAL and not k.startswith(OBS_PREFIX)]
+    if unseen:  # lerobot's processors pass a batch's `observation.*` keys only (was: left out without a word)
+        raise PhrvlaError(
+            f"camera '{unseen[0]}' has no '{OBS_PREFIX}' prefix, and lerobot's processors drop such batch keys, so "
+            f"SmolVLA would never see it: name it e.g. '{OBS_PREFIX}images.{unseen[0]}' in the dataset, or leave it "
+            "out with --policy-cameras (it can still supply targets, --camera)"
+        )
     inputs = {k: f for k, f in features.items() if f.type is not FeatureType.ACTION}
     outputs = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
     kwargs = {}

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -187,3 +191,12 @@ def test_check_says_how_many_episodes_it_checked_and_finds_lost_completion_flags
         "meta/complete has lost its chunk file: every episode reads as incomplete, complete ones included; "
         "re-run phrvla-precompute to recompute them"
     ]
+
+
+def test_a_reader_that_stops_early_ends_the_output_quietly(siglip_store):
+    read, write = os.pipe()
+    os.close(read)  # as `phrvla-inspect STORE | head -1` once head has its line: every write fails
+    cli = Path(sys.executable).parent / "phrvla-inspect"
+    proc = subprocess.run([cli, siglip_store], stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
+    os.close(write)
+    assert proc.returncode == 141 and proc.stderr == ""  # was: a BrokenPipeError traceback

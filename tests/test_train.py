@@ -717,6 +717,27 @@ def test_accelerate_cpu_launcher_with_an_unknown_process_count_is_refused(
     assert not (tmp_path / "x").exists()
 
 
+def test_a_camera_without_the_observation_prefix_is_kept_out_of_the_policy_or_refused(
+    tmp_path, siglip_dir, vlm_dir, capsys
+):
+    from conftest import precompute
+
+    from phrvla import tiny
+
+    root = tmp_path / "ds"  # lerobot records a camera keyed "top"; its processors drop it from every batch
+    tiny.make_dataset(root, repo_id=REPO_ID, spec=tiny.SyntheticSpec(cameras={"top": (48, 64), WRIST: (64, 64)}))
+    store = tmp_path / "s.zarr"
+    args = ["--dataset", REPO_ID, "--root", root, "--encoder", "siglip", "--encoder-path", siglip_dir]
+    assert precompute(*args, "--out", store) == 0
+    base = ["--targets", store, "--vlm-path", vlm_dir, "--steps", 1, "--batch-size", 2, "--horizon", 3]
+    base += [a for k, v in TINY_POLICY for a in ("--policy-set", f"{k}={json.dumps(v)}")]
+    rc, err = _cli(capsys, *base, "--output-dir", tmp_path / "a")
+    assert rc == 2 and "camera 'top' has no 'observation.' prefix, and lerobot's processors drop such" in err
+    assert not (tmp_path / "a").exists()  # was: trained and exported a policy that never saw the camera
+    history = train(_cfg(store, tmp_path / "b", vlm_dir, steps=1, cameras=("top",), policy_cameras=(WRIST,)))
+    assert history[0]["loss_align"] > 0  # it still supplies targets
+
+
 def test_policy_cameras_keep_a_target_camera_out_of_the_policy(tmp_path, siglip_store, vlm_dir, capsys):
     from conftest import FRONT
 
