@@ -38,6 +38,17 @@ def listed(items: Sequence, limit: int = 5) -> str:
     return ", ".join(map(str, items[:limit])) + more
 
 
+def spans(indices: Sequence[int]) -> str:
+    """Sorted integers as ranges, in --episodes' own syntax: [0, 1, 2, 5, 7, 8] -> "0-2,5,7-8"; "none" when empty."""
+    parts: list[list[int]] = []
+    for i in sorted(indices):
+        if parts and i == parts[-1][1] + 1:
+            parts[-1][1] = i
+        else:
+            parts.append([i, i])
+    return ",".join(f"{a}" if a == b else f"{a}-{b}" for a, b in parts) or "none"
+
+
 def first_line(error: BaseException) -> str:
     """The first line of an exception's message ("" when it has none), for one-line errors that name a cause."""
     text = str(error).strip()

@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
 from phrvla.dataset import store_source, wrist_like
-from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory
+from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory, spans
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.export import to_smolvla
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy, without_vlm_weights
@@ -637,6 +637,7 @@ def prepare(cfg: TrainConfig) -> Run:
         what, cfg.batch_size * accelerator.num_processes, cfg.batch_size, accelerator.num_processes,
         accelerator.mixed_precision,
     )  # fmt: skip
+    log.info("%s", _episodes_line(store, episodes, train_eps, held_eps, len(dataset)))
     target_mean = torch.zeros(reader.shape[1:])
     if heldout is not None and with_head:
         target_mean = _mean_target(dataset, reader)
@@ -829,6 +830,20 @@ def _split_episodes(
             cfg.holdout_episodes, len(episodes),
         )  # fmt: skip
     return episodes[: len(episodes) - num_held], episodes[len(episodes) - num_held :]
+
+
+def _episodes_line(store: TargetStore, complete: list[int], train_eps: list[int], held_eps: list[int], frames: int):
+    """The episodes a run trains on and holds out, and the dataset's others: not (yet) precomputed, or complete in
+    the store but not used by a resumed run (it keeps its own split)."""
+    line = f"episodes {spans(train_eps)} train ({frames} frames), {spans(held_eps)} held out"
+    missing = [e.index for e, done in zip(store.episodes(), store.complete(), strict=True) if not done]
+    if missing:
+        total = len(missing) + len(complete)
+        line += f"; {spans(missing)} of the dataset's {total} are not complete in {store.path}, unused"
+    unused = sorted(set(complete) - set(train_eps) - set(held_eps))
+    if unused:
+        line += f"; {spans(unused)} complete in the store but not in this resumed run (a new --output-dir uses them)"
+    return line
 
 
 def _has_target_steps(cfg: TrainConfig, store: TargetStore, train_eps: list[int], held_eps: list[int]) -> bool:

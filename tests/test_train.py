@@ -738,6 +738,22 @@ def test_a_camera_without_the_observation_prefix_is_kept_out_of_the_policy_or_re
     assert history[0]["loss_align"] > 0  # it still supplies targets
 
 
+def test_the_start_names_the_episodes_used_and_those_left_out(tmp_path, siglip_store, vlm_dir, capsys):
+    import zarr
+
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    zarr.open_array(store / "meta" / "complete", mode="r+")[2] = False  # episode 2 not precomputed (yet)
+    base = ["--targets", store, "--vlm-path", vlm_dir, "--batch-size", 2, "--horizon", 3, "--holdout-episodes", 1]
+    base += [a for k, v in TINY_POLICY for a in ("--policy-set", f"{k}={json.dumps(v)}")]
+    base += ["--output-dir", tmp_path / "run"]
+    rc, err = _cli(capsys, *base, "--steps", 1)
+    assert rc == 0
+    assert f"episodes 0 train (7 frames), 1 held out; 2 of the dataset's 3 are not complete in {store}, unused" in err
+    zarr.open_array(store / "meta" / "complete", mode="r+")[2] = True  # precomputed since
+    rc, err = _cli(capsys, *base, "--steps", 2, "--resume")
+    assert rc == 0 and "episodes 0 train (7 frames), 1 held out; 2 complete in the store but not in this resumed" in err
+
+
 def test_policy_cameras_keep_a_target_camera_out_of_the_policy(tmp_path, siglip_store, vlm_dir, capsys):
     from conftest import FRONT
 
