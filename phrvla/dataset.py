@@ -25,6 +25,7 @@ from phrvla.errors import PhrvlaError, first_line
 from phrvla.image_frames import DataFile, decode_images
 
 CODEBASE_VERSION = "v3.0"
+OPEN_DATA_FILES = 4  # data files each thread keeps open (the digests of finished episodes read behind the decode)
 TOLERANCE_S = 1e-4  # LeRobotDataset's default timestamp tolerance
 WRIST_LIKE = ("wrist", "gripper", "hand", "eye_in_hand")  # camera key parts of a wrist-mounted camera
 
@@ -174,6 +175,7 @@ class LeRobotSource:
         self.fps = int(self.meta.fps)
         self.total_frames = int(self.meta.total_frames)
         self.episodes = self._read_episodes()
+        self._by_index = {e.index: e for e in self.episodes}
         self.cameras = self._read_cameras()
         self._timestamps = self._read_timestamps()
         self._video_offsets, self._video_paths = self._read_videos()
@@ -296,7 +298,7 @@ class LeRobotSource:
         h = hashlib.sha256()
         for cam in cameras:
             if self.cameras[cam].stored_as != "video":
-                ep = self.episodes[episode]
+                ep = self._by_index[episode]
                 path = self._data_paths[episode]
                 tables, start = self._data_file(path).digest(cam, ep.first, ep.last + 1), ep.first
             else:
@@ -320,6 +322,13 @@ class LeRobotSource:
             "total_episodes": len(self.episodes),
             "fingerprint": self.fingerprint(),
         }
+
+    def check_frames(self, cameras: list[str]) -> None:
+        """Decodes the first frame of each image camera: images phrvla cannot encode (16-bit, float) are refused
+        before anything is computed, rather than failing every episode."""
+        for cam in cameras:
+            if self.cameras[cam].stored_as != "video":
+                self.decode(self.episodes[0], cam, 0, 1)
 
     def select_cameras(self, keys: list[str] | None) -> list[str]:
         """Checks requested camera keys (None means every camera, video or image) and returns them."""
@@ -445,13 +454,14 @@ class LeRobotSource:
         self._decoder_cache()
         files = self._local.data_files
         if path not in files:
-            files.clear()  # episodes come in row order: keep one file open per thread
+            while len(files) >= OPEN_DATA_FILES:  # episodes come in row order: a few files open per thread
+                del files[next(iter(files))]
             files[path] = DataFile(path)
         return files[path]
 
     def close(self) -> None:
-        """Closes every thread's video decoders and data files."""
+        """Closes every thread's video decoders and data files (a later decode opens them again, and a later
+        `close` closes those too: the threads' caches stay registered)."""
         with self._caches_lock:
             for cache in self._caches:
                 cache.clear()
-            self._caches.clear()

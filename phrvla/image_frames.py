@@ -2,7 +2,7 @@
 
 lerobot stores a camera of `dtype: image` as a struct column {bytes, path} of its data files (`embed_images`), and
 a `LeRobotDataset` item carries PIL's decode of those bytes / 255 (the `datasets` Image feature, then ToTensor).
-phrvla reads the same bytes, a row group at a time, and decodes them with PIL to uint8.
+phrvla reads the same bytes, streamed from the memory-mapped file, and decodes them with PIL to uint8.
 """
 
 from __future__ import annotations
@@ -16,16 +16,37 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 
-from phrvla.errors import PhrvlaError
+from phrvla.errors import PhrvlaError, first_line
+
+BATCH_ROWS = 64  # rows of a camera's column decoded at a time: the pipeline's piece
+
+
+class _Cursor:
+    """A forward scan of one camera's column in one row group, a batch of rows at a time (memory: one batch)."""
+
+    def __init__(self, file: pq.ParquetFile, camera: str, group: int):
+        self.group, self.start, self.stop = group, 0, 0  # the current batch holds rows start..stop-1 of the group
+        self._batches = file.iter_batches(batch_size=BATCH_ROWS, row_groups=[group], columns=[camera])
+        self._bytes = None
+
+    def row(self, r: int):
+        """The image bytes (None: not embedded) of row `r` of the group, `r` >= `start`."""
+        while r >= self.stop:
+            batch = next(self._batches)
+            self._bytes = batch.column(0).field("bytes")
+            self.start, self.stop = self.stop, self.stop + batch.num_rows
+        return self._bytes[r - self.start].as_py()
 
 
 class DataFile:
-    """One data parquet file of a dataset: where each global frame `index` is, and its image columns by row group."""
+    """One data parquet file of a dataset: where each global frame `index` is, and its image columns, read by a
+    forward scan per camera (a worker's pieces of an episode come in order) from the memory-mapped file, so that a
+    worker never holds more than a batch of a camera's images, however long the row group."""
 
     def __init__(self, path: Path):
         self.path = path
         try:
-            self._file = pq.ParquetFile(path)
+            self._file = pq.ParquetFile(path, memory_map=True)
             index = self._file.read(columns=["index"]).column(0).to_numpy()
         except Exception as e:  # cut short, not parquet, no `index` column: name the file
             raise PhrvlaError(f"cannot read the frames in {path} ({type(e).__name__}: {e}); restore the dataset") from e
@@ -33,7 +54,7 @@ class DataFile:
         self._starts = np.cumsum([0] + [meta.row_group(g).num_rows for g in range(meta.num_row_groups)])  # [G + 1]
         self._order = np.argsort(index, kind="stable")
         self._sorted = index[self._order]
-        self._groups: dict[str, dict[int, object]] = {}  # camera -> {row group: its image bytes}, of its last read
+        self._cursors: dict[str, _Cursor] = {}  # camera -> its scan
 
     def positions(self, first: int, stop: int) -> np.ndarray:
         """Row positions in the file of global frames `first..stop-1`."""
@@ -50,13 +71,20 @@ class DataFile:
         """The encoded images of `camera` for global frames `first..stop-1`."""
         pos = self.positions(first, stop)
         groups = np.searchsorted(self._starts, pos, side="right") - 1
-        last = self._groups.get(camera, {})
-        # keep each camera's row groups of this read only: an episode's pieces come in order
-        cache = {g: last[g] if g in last else self._group(camera, g) for g in set(groups.tolist())}
-        self._groups[camera] = cache
         out = []
         for i, (p, g) in enumerate(zip(pos.tolist(), groups.tolist(), strict=True)):
-            blob = cache[g][p - int(self._starts[g])].as_py()
+            r = p - int(self._starts[g])
+            cursor = self._cursors.get(camera)
+            if cursor is None or cursor.group != g or r < cursor.start:  # another group, or back: scan anew
+                cursor = self._cursors[camera] = _Cursor(self._file, camera, g)
+            try:
+                blob = cursor.row(r)
+            except Exception as e:  # pyarrow's errors: a damaged page, a column that is not {bytes, path}
+                del self._cursors[camera]
+                raise PhrvlaError(
+                    f"cannot read camera '{camera}' in {self.path} ({type(e).__name__}: {first_line(e)}); restore or "
+                    "re-convert the dataset"
+                ) from e
             if blob is None:
                 raise PhrvlaError(
                     f"frame {first + i} of camera '{camera}' in {self.path} has no image bytes (a path only); "
@@ -65,20 +93,12 @@ class DataFile:
             out.append(blob)
         return out
 
-    def _group(self, camera: str, group: int):
-        """The image bytes of `camera` in one row group."""
-        try:
-            column = self._file.read_row_group(group, columns=[camera]).column(0).combine_chunks()
-        except Exception as e:
-            raise PhrvlaError(
-                f"cannot read camera '{camera}' in {self.path} ({type(e).__name__}: {e}); restore the dataset"
-            ) from e
-        return column.field("bytes")
-
     def digest(self, camera: str, first: int, stop: int) -> str:
         """sha256 of the sizes and value counts of `camera`'s column chunks in the row groups holding frames
-        `first..stop-1`: like an MP4's sample tables, any re-encode or re-recording of those images changes them,
-        and a rewrite of the file's other columns does not."""
+        `first..stop-1`: like an MP4's sample tables, any re-encode or re-recording of those images changes them.
+        Read from the file's footer alone. A rewrite of the file that regroups its rows changes it too, the
+        images unchanged (a false alarm, as for a remuxed video), and so does a change to another episode of
+        the same row group."""
         meta = self._file.metadata
         leaf = f"{camera}.bytes"
         pos = self.positions(first, stop)
@@ -94,10 +114,15 @@ class DataFile:
         return hashlib.sha256(json.dumps(parts).encode()).hexdigest()
 
 
+EIGHT_BIT = {"1", "L", "LA", "P", "PA", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr"}  # PIL modes of 8-bit channels
+
+
 def decode_images(blobs: list[bytes], where: str) -> torch.Tensor:
-    """(T, 3, H, W) uint8 frames of encoded images as PIL opens them (`LeRobotDataset` items are these / 255).
-    Modes other than RGB (grayscale, RGBA) are converted to RGB, as the encoders take three channels."""
-    from PIL import Image
+    """(T, 3, H, W) uint8 frames of encoded images as `datasets`' Image feature opens them for a `LeRobotDataset`
+    item (PIL, turned by its EXIF orientation; the item is these / 255). 8-bit modes other than RGB (grayscale,
+    RGBA, palette) are converted to RGB, as the encoders take three channels; 16-bit or float images (depth) are
+    refused, their values would not survive the conversion."""
+    from PIL import Image, ImageOps
 
     frames = []
     for blob in blobs:
@@ -106,5 +131,12 @@ def decode_images(blobs: list[bytes], where: str) -> torch.Tensor:
             img.load()
         except Exception as e:
             raise PhrvlaError(f"an image of {where} cannot be decoded ({type(e).__name__}: {e}); restore it") from e
+        if img.mode not in EIGHT_BIT:
+            raise PhrvlaError(
+                f"the images of {where} are {img.mode} (16-bit or float, e.g. depth), and the encoders take 8-bit "
+                "RGB; leave this camera out with --cameras"
+            )
+        if img.getexif().get(Image.ExifTags.Base.Orientation) is not None:  # as `datasets` decodes it
+            img = ImageOps.exif_transpose(img)
         frames.append(torch.from_numpy(np.array(img if img.mode == "RGB" else img.convert("RGB"))))  # (H, W, 3)
     return torch.stack(frames).permute(0, 3, 1, 2).contiguous()  # (T, 3, H, W)

@@ -506,10 +506,10 @@ def _store_mismatch(store, src, args) -> str | None:
     from phrvla.cli.precompute import config_from_args
     from phrvla.encoders import ENCODERS
     from phrvla.encoders.base import config_sha256, weights_sha256
-    from phrvla.precompute import _identity_mismatch
+    from phrvla.precompute import _identity_mismatch, default_cameras
 
     cfg = config_from_args(args)  # as phrvla-precompute would run
-    cameras = src.select_cameras(list(cfg.cameras) if cfg.cameras is not None else None)
+    cameras = src.select_cameras(default_cameras(cfg, src, None if cfg.overwrite else store))  # as it would run
     why = _identity_mismatch(store, src, cameras, cfg)
     enc = store.attrs["encoder"]
     if why or enc["name"] != args.encoder:

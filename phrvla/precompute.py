@@ -58,7 +58,7 @@ class PrecomputeConfig:
     encoder: str = "siglip"  # registered encoder name
     root: Path | None = None  # local dataset directory; None: lerobot's cache or the hub
     encoder_path: str | None = None  # hub id or directory; None: the encoder's default checkpoint
-    cameras: tuple[str, ...] | None = None  # camera keys; None: every video feature
+    cameras: tuple[str, ...] | None = None  # camera keys; None: a resumed store's, else every camera
     episodes: str | None = None  # episode spec like "0-9,15"; None: all
     batch_size: int = 32  # frames per encoder forward
     device: str = "cpu"  # "cpu" or "cuda" (bf16 autocast)
@@ -138,9 +138,13 @@ def _identity_mismatch(store: TargetStore, src: LeRobotSource, cameras: list[str
     a, dataset = store.attrs, src.identity()
     if a["dataset"]["fingerprint"] != dataset["fingerprint"]:
         old = a["dataset"]
+
+        def size(d: dict) -> str:  # a dataset recorded into again (more episodes) shows here
+            return f"{d['total_frames']} frames, {d.get('total_episodes', '?')} episodes"
+
         return (  # the roots too: the same repo id at another --root is the usual mistake
-            f"dataset {old['repo_id']} at {old['root']} ({old['fingerprint'][:19]}), "
-            f"this run reads {dataset['repo_id']} at {dataset['root']} ({dataset['fingerprint'][:19]})"
+            f"dataset {old['repo_id']} at {old['root']} ({old['fingerprint'][:19]}, {size(old)}), "
+            f"this run reads {dataset['repo_id']} at {dataset['root']} ({dataset['fingerprint'][:19]}, {size(dataset)})"
         )
     if sorted(a["cameras"]) != sorted(cameras):
         return f"cameras {', '.join(a['cameras'])}, this run asks for {', '.join(cameras)}"
@@ -597,18 +601,30 @@ def open_source(cfg: PrecomputeConfig) -> tuple[LeRobotSource, list[str], list[E
     """
     src = LeRobotSource(cfg.dataset, cfg.root)
     try:
-        cameras = src.select_cameras(list(cfg.cameras) if cfg.cameras else None)
-        episodes = src.select_episodes(cfg.episodes)
         out = Path(cfg.out)
         _check_out_path(out)
-        if is_store(out) and not cfg.overwrite:  # fail before loading a large encoder
-            why = _identity_mismatch(TargetStore.open(out), src, cameras, cfg)
+        store = TargetStore.open(out) if is_store(out) and not cfg.overwrite else None
+        cameras = src.select_cameras(default_cameras(cfg, src, store))
+        episodes = src.select_episodes(cfg.episodes)
+        if store is not None:  # fail before loading a large encoder
+            why = _identity_mismatch(store, src, cameras, cfg)
             if why:
                 raise _refuse(out, why)
+        src.check_frames(cameras)
     except BaseException:
         src.close()
         raise
     return src, cameras, episodes
+
+
+def default_cameras(cfg: PrecomputeConfig, src: LeRobotSource, store: TargetStore | None) -> list[str] | None:
+    """`--cameras`, else the cameras of the store a run resumes (made from this dataset), else None: every camera
+    of the dataset. A store made without `--cameras` before image cameras were read holds the video ones only."""
+    if cfg.cameras:
+        return list(cfg.cameras)
+    if store is not None and store.attrs["dataset"]["fingerprint"] == src.fingerprint():
+        return list(store.cameras) if set(store.cameras) <= set(src.cameras) else None
+    return None
 
 
 def episodes_to_do(store: TargetStore, episodes: list[Episode]) -> list[Episode]:

@@ -146,7 +146,7 @@ def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
         (_base(dataset_root, other_norm, store), "config_sha256"),  # was: resumed, mixing two encoders' latents
         (_base(dataset_root, siglip_dir, store) + ["--cameras", WRIST], "cameras"),
         (["--dataset", "phrvla/split", "--root", split_dataset_root, "--encoder", "siglip",
-          "--encoder-path", siglip_dir, "--out", store], "dataset"),
+          "--encoder-path", siglip_dir, "--out", store], "24 frames, 3 episodes), this run reads phrvla/split"),
     ]  # fmt: skip
     for args, what in cases:
         assert precompute(*args) == 2

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -47,17 +49,29 @@ def test_images_changed_in_place_are_refused_a_copied_dataset_is_not(tmp_path, s
     assert "episodes 0, 1, 2 were computed from other frames: their video or image files" in capsys.readouterr().out
 
 
+def _rewrite_images(path, rewrite) -> None:
+    """Replaces the wrist camera's images in a data file: `rewrite(row, png_bytes)` gives each one's new bytes."""
+    table = pq.read_table(path)
+    column = table.column(WRIST).to_pylist()
+    for row, image in enumerate(column):
+        image["bytes"] = rewrite(row, image["bytes"])
+    new = pa.array(column, type=table.schema.field(WRIST).type)
+    pq.write_table(table.set_column(table.schema.get_field_index(WRIST), WRIST, new), path)
+
+
+def _png(image) -> bytes:
+    out = io.BytesIO()
+    image.save(out, format="PNG")
+    return out.getvalue()
+
+
 def test_an_undecodable_image_fails_only_its_episode(tmp_path, image_dataset_root, siglip_dir, capsys):
     root = copy_tree(image_dataset_root, tmp_path / "ds")
     src = LeRobotSource(REPO_ID, root)
     episode = src.episodes[1]
     path = src.frames_file(episode, WRIST)
     assert path.suffix == ".parquet" and path != src.frames_file(src.episodes[0], WRIST)
-    table = pq.read_table(path)
-    column = table.column(WRIST).to_pylist()
-    column[2]["bytes"] = b"not a png"  # one frame of episode 1
-    bad = pa.array(column, type=table.schema.field(WRIST).type)
-    pq.write_table(table.set_column(table.schema.get_field_index(WRIST), WRIST, bad), path)
+    _rewrite_images(path, lambda row, png: b"not a png" if row == 2 else png)  # one frame of episode 1
     out = tmp_path / "s.zarr"
     assert precompute(*_args(root, siglip_dir, out), "--cameras", WRIST) == 1
     err = capsys.readouterr().err
@@ -84,3 +98,61 @@ def test_row_groups_that_straddle_episodes_are_read_by_frame_index(tmp_path):
             frames = src.decode(ep, WRIST, start, stop)
             assert torch.equal(frames.float() / 255, items[ep.first + start : ep.first + stop])
     src.close()
+
+
+def test_images_are_turned_by_their_exif_orientation_as_lerobot_items_are(tmp_path, image_dataset_root):
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from PIL import Image
+
+    root = copy_tree(image_dataset_root, tmp_path / "ds")
+    src = LeRobotSource(REPO_ID, root)
+    path = src.frames_file(src.episodes[0], WRIST)
+
+    def rotated(row, png):  # a camera that records its mounting in EXIF (orientation 6: turn 90 degrees)
+        image, exif = Image.open(io.BytesIO(png)), Image.Exif()
+        exif[Image.ExifTags.Base.Orientation] = 6
+        out = io.BytesIO()
+        image.save(out, format="PNG", exif=exif)
+        return out.getvalue()
+
+    stored = src.decode(src.episodes[0], WRIST, 3, 4)[0]  # (3, H, W) as recorded
+    _rewrite_images(path, rotated)
+    item = LeRobotDataset(REPO_ID, root=root)[3][WRIST]  # lerobot's item: turned
+    frame = LeRobotSource(REPO_ID, root).decode(src.episodes[0], WRIST, 3, 4)[0]
+    assert torch.equal(frame.float() / 255, item)  # was: the frame as stored, not turned
+    assert torch.equal(frame, torch.rot90(stored, -1, dims=(1, 2)))  # a quarter turn clockwise
+
+
+def test_sixteen_bit_images_are_refused_before_anything_is_computed(tmp_path, image_dataset_root, siglip_dir, capsys):
+    from PIL import Image
+
+    root = copy_tree(image_dataset_root, tmp_path / "ds")
+    src = LeRobotSource(REPO_ID, root)
+    depth = _png(Image.new("I;16", (64, 64), 1000))  # a depth camera's frame, in millimetres
+    for path in {src.frames_file(e, WRIST) for e in src.episodes}:
+        _rewrite_images(path, lambda row, png: depth)
+    out = tmp_path / "s.zarr"
+    assert precompute(*_args(root, siglip_dir, out)) == 2
+    err = capsys.readouterr().err
+    assert "are I;16 (16-bit or float, e.g. depth), and the encoders take 8-bit RGB; leave this camera out" in err
+    assert not out.exists()  # was: every frame clipped to 0 or 255, and encoded
+    assert precompute(*_args(root, siglip_dir, out), "--cameras", FRONT) == 0
+
+
+def test_a_store_resumed_without_cameras_keeps_its_own(tmp_path, image_dataset_root, siglip_dir):
+    out = tmp_path / "s.zarr"  # made from the video camera alone (as the default was before image cameras)
+    assert precompute(*_args(image_dataset_root, siglip_dir, out), "--cameras", FRONT, "--episodes", "0") == 0
+    assert precompute(*_args(image_dataset_root, siglip_dir, out)) == 0  # was: refused, "this run asks for" both
+    store = TargetStore.open(out)
+    assert store.cameras == [FRONT] and store.complete().all()
+
+
+def test_close_closes_the_data_files_a_later_decode_opened(image_dataset_root):
+    src = LeRobotSource(REPO_ID, image_dataset_root)
+    src.decode(src.episodes[0], WRIST, 0, 1)
+    src.close()
+    src.decode(src.episodes[1], WRIST, 0, 1)  # opened again after the close
+    assert len(src._local.data_files) == 1
+    src.close()
+    assert not src._local.data_files  # was: left open, the thread's cache no longer registered

@@ -64,6 +64,9 @@ def test_a_dataset_given_by_root_alone_is_named_after_its_directory(tmp_path, da
     assert recorded["repo_id"] == dataset_root.name and recorded["root"] == str(dataset_root.resolve())
     assert recorded["fingerprint"] == LeRobotSource(REPO_ID, dataset_root).fingerprint()  # the same dataset
 
+    out = tmp_path / "d.zarr"  # the directory as --dataset: the same (was: looked for on the hub)
+    assert precompute("--dataset", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir, "--out", out) == 0
+    assert zarr.open_group(out, mode="r").attrs["dataset"] == recorded
     capsys.readouterr()
     with pytest.raises(SystemExit) as exit_:  # neither: argparse's usage line and one error line
         precompute("--encoder", "siglip", "--encoder-path", siglip_dir, "--out", tmp_path / "t.zarr")

@@ -25,7 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", type=Path, help="local dataset directory (default: lerobot's cache, else the hub)")
     p.add_argument("--encoder", required=True, help="registered encoder: siglip or vjepa2")
     p.add_argument("--encoder-path", help="hub id or local checkpoint directory (default: the encoder's default)")
-    p.add_argument("--cameras", help="comma-separated camera keys (default: every video feature)")
+    p.add_argument(
+        "--cameras", help="comma-separated camera keys (default: a resumed store's cameras, else every camera)"
+    )
     p.add_argument("--episodes", help="episodes to compute, e.g. '0-9,15,20-' (default: all)")
     p.add_argument("--out", type=Path, required=True, help="target store directory, e.g. stores/NAME.zarr")
     p.add_argument("--batch-size", type=int, default=32, help="frames per encoder forward (default: 32)")
@@ -108,6 +110,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.dataset is None and args.root is None:
         parser.error("pass --dataset REPO_ID (lerobot's cache or the hub) or --root DIR (a local dataset), or both")
+    if args.root is None and (Path(args.dataset).expanduser() / "meta" / "info.json").is_file():
+        args.root, args.dataset = Path(args.dataset), None  # a dataset directory given as --dataset, as --root
     from phrvla.precompute import run_precompute
 
     cfg = config_from_args(args)
