@@ -195,7 +195,10 @@ def open_any(path: str, root: str | Path | None = None) -> TargetStore | LeRobot
             "(with metrics.jsonl)"
         )
     if path.count("/") == 1:
-        return LeRobotSource(path, root)
+        try:
+            return LeRobotSource(path, root)
+        except PhrvlaError as e:  # e.g. a mistyped runs/NAME: say that no such path exists first
+            raise PhrvlaError(f"{path} is no path here, and as a dataset repo id: {e}") from e
     raise PhrvlaError(f"{path} does not exist; pass a target store, a dataset directory or a dataset repo id")
 
 

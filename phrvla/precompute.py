@@ -611,6 +611,13 @@ def open_source(cfg: PrecomputeConfig) -> tuple[LeRobotSource, list[str], list[E
             if why:
                 raise _refuse(out, why)
         src.check_frames(cameras)
+        lacking = [k for k in ("observation.state", "action") if k not in src.meta.features]
+        if lacking:  # the store is fine, but the time spent on it would be lost on this dataset
+            log.warning(
+                "the dataset has no %s feature, which SmolVLA needs: phrvla-train will refuse it as it is "
+                "(convert it so that the robot state is 'observation.state' and the actions 'action')",
+                " or ".join(f"'{k}'" for k in lacking),
+            )
     except BaseException:
         src.close()
         raise

@@ -247,7 +247,10 @@ def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[st
     try:
         config = PHRVLAConfig(**kwargs)
     except ValueError as e:
-        raise PhrvlaError(str(e)) from e
+        hint = ""
+        if "n_action_steps" in str(e) and "chunk_size" in str(e):  # lerobot's own check, in its own words
+            hint = "; set --policy-set n_action_steps=N too, with N at most chunk_size"
+        raise PhrvlaError(f"{e}{hint}") from e
     if base is None:
         _check_dataset_fits(config, inputs, outputs)
     return config
@@ -569,6 +572,8 @@ def prepare(cfg: TrainConfig) -> Run:
             + (f" or lower --holdout-episodes (now {num_held})" if num_held else "")
         )
     heldout = None
+    if cfg.eval_every and not held_eps:
+        log.warning("--eval-every %d: no episode is held out (--holdout-episodes 0), no R² to report", cfg.eval_every)
     if _has_target_steps(cfg, store, train_eps, held_eps):  # and refuses training samples that have none
         held = LeRobotDataset(src.repo_id, root=src.root, episodes=held_eps, delta_timestamps=delta_timestamps)
         heldout = torch.utils.data.DataLoader(

@@ -200,3 +200,12 @@ def test_a_reader_that_stops_early_ends_the_output_quietly(siglip_store):
     proc = subprocess.run([cli, siglip_store], stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
     os.close(write)
     assert proc.returncode == 141 and proc.stderr == ""  # was: a BrokenPipeError traceback
+
+
+def test_a_mistyped_path_that_reads_like_a_repo_id_says_it_is_no_path(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    assert inspect("runs/nonexist") == 2
+    assert "runs/nonexist is no path here, and as a dataset repo id: dataset 'runs/nonexist' is not at" in (
+        capsys.readouterr().err
+    )  # was: only the hub's refusal, as if a dataset had been meant

@@ -74,6 +74,18 @@ def test_a_dataset_given_by_root_alone_is_named_after_its_directory(tmp_path, da
     assert not (tmp_path / "t.zarr").exists()
 
 
+def test_a_dataset_smolvla_cannot_train_on_is_computed_with_a_warning(tmp_path, dataset_root, siglip_dir, capsys):
+    import shutil
+
+    root = Path(shutil.copytree(dataset_root, tmp_path / "ds"))
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["features"]["observation.joints"] = info["features"].pop("observation.state")  # another name for it
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    args = ["--root", root, "--encoder", "siglip", "--encoder-path", siglip_dir, "--episodes", "0"]
+    assert precompute(*args, "--out", tmp_path / "s.zarr") == 0
+    assert "the dataset has no 'observation.state' feature, which SmolVLA needs" in capsys.readouterr().err
+
+
 def test_weights_hash_changes_with_the_weights(tmp_path, siglip_dir):
     from phrvla import tiny
     from phrvla.encoders.base import weights_sha256

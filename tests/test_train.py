@@ -363,6 +363,8 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and '--policy-set optimizer_lr: expects a number, got "abc"' in err
     rc, err = _cli(capsys, *base, "--policy-set", "chunk_size=10.5")
     assert rc == 2 and "--policy-set chunk_size: expects an integer, got 10.5" in err
+    rc, err = _cli(capsys, *base, "--policy-set", "chunk_size=4")  # below SmolVLA's n_action_steps, 50
+    assert rc == 2 and "set --policy-set n_action_steps=N too, with N at most chunk_size" in err
     # frames SmolVLM's pixel shuffle cannot take (were: reshape and TypeError tracebacks at the first step)
     rc, err = _cli(capsys, *base, "--policy-set", "resize_imgs_with_padding=[48,64]")
     assert rc == 2 and "resize_imgs_with_padding=[48, 64]: frames of height 64 and width 48 make 4 x 3 patches" in err
@@ -752,6 +754,9 @@ def test_the_start_names_the_episodes_used_and_those_left_out(tmp_path, siglip_s
     zarr.open_array(store / "meta" / "complete", mode="r+")[2] = True  # precomputed since
     rc, err = _cli(capsys, *base, "--steps", 2, "--resume")
     assert rc == 0 and "episodes 0 train (7 frames), 1 held out; 2 complete in the store but not in this resumed" in err
+    base[base.index("--holdout-episodes") + 1] = 0
+    rc, err = _cli(capsys, *base[:-1], tmp_path / "all", "--steps", 1, "--eval-every", 1)
+    assert rc == 0 and "--eval-every 1: no episode is held out (--holdout-episodes 0), no R² to report" in err
 
 
 def test_policy_cameras_keep_a_target_camera_out_of_the_policy(tmp_path, siglip_store, vlm_dir, capsys):
