@@ -288,8 +288,9 @@ def format_summary(summary: dict) -> str:
     lines += [
         f"target store {s['path']} (format v{s['format_version']}, phrvla {s['phrvla_version']}, "
         f"created {s['created']})",
-        f"  dataset {s['dataset']['repo_id']} at {s['dataset']['root']}, {s['num_frames']} frames, "
-        f"fingerprint {s['dataset']['fingerprint'][:23]}",
+        f"  dataset {s['dataset']['repo_id']} at {s['dataset']['root']}"
+        + ("" if Path(s["dataset"]["root"]).exists() else " (not there any more: pass --root with its new place)")
+        + f", {s['num_frames']} frames, fingerprint {s['dataset']['fingerprint'][:23]}",
         f"  encoder {e['name']} {e['model_class']} from {e['checkpoint']} ({e['source']}), {e['num_parameters']:,} "
         f"parameters, weights {e['weights_sha256'][:23]}",
         f"    image {e['image_size'][1]}x{e['image_size'][0]} (W x H), patch "

@@ -209,3 +209,13 @@ def test_a_mistyped_path_that_reads_like_a_repo_id_says_it_is_no_path(tmp_path, 
     assert "runs/nonexist is no path here, and as a dataset repo id: dataset 'runs/nonexist' is not at" in (
         capsys.readouterr().err
     )  # was: only the hub's refusal, as if a dataset had been meant
+
+
+def test_a_store_whose_dataset_moved_says_so_in_its_summary(tmp_path, siglip_store, capsys):
+    store = copy_tree(siglip_store, tmp_path / "s.zarr")
+    meta = json.loads((store / "zarr.json").read_text())
+    meta["attributes"]["dataset"]["root"] = str(tmp_path / "gone")  # recorded where it no longer is
+    (store / "zarr.json").write_text(json.dumps(meta))
+    assert inspect(store) == 0
+    assert f"at {tmp_path / 'gone'} (not there any more: pass --root with its new place)" in capsys.readouterr().out
+    assert inspect(siglip_store) == 0 and "not there any more" not in capsys.readouterr().out
