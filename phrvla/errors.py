@@ -112,7 +112,9 @@ def run_cli(
     logger.addHandler(handler)
     logger.propagate = False  # lerobot configures the root logger too: print each line once
     try:
-        return main(argv)
+        rc = main(argv)
+        sys.stdout.flush()  # output still buffered for a pipe goes now, where a stopped reader is handled below
+        return rc
     except PhrvlaError as e:
         print(f"{prog}: error: {_message(e)}", file=sys.stderr)
         if argv is None:  # the process exits next: stay one line
@@ -124,6 +126,20 @@ def run_cli(
         print(f"{prog}: interrupted; {resume_hint}", file=sys.stderr)
         return 130
     except BrokenPipeError:  # the reader of stdout went away (`phrvla-inspect ... | head`): stop quietly, as cat does
-        if argv is None:  # Python's flush at exit would raise it again, with a traceback
+        if not _stdout_broken():
+            raise  # another pipe (a worker's, a socket): not ours to hide
+        if argv is None:  # Python's flush at exit would raise it again
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141  # 128 + SIGPIPE, what the shell reports for a writer its pipe stopped
+
+
+def _stdout_broken() -> bool:
+    """True when stdout is a pipe (or socket) whose reader is gone: poll reports an error on its write end."""
+    import select
+
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & (select.POLLERR | select.POLLHUP) for _, events in poll.poll(0))
+    except (OSError, ValueError, AttributeError):  # no file descriptor (captured), or closed
+        return False

@@ -52,7 +52,6 @@ _NOT_BUILT: set[str] = set()  # the tiny models of this (dry) run not built yet
 # what a lambda = 0 run (plain SmolVLA, no head) records but never uses
 HEAD_ONLY = ("target_granularity", "target_type", "target_horizon", "target_stride", "target_cameras",
              "target_num_patches", "target_dim")  # fmt: skip
-# phrvla-train options the pipeline gives each run itself
 # what a checkpoint records (`RUN_SETTINGS`, the PHR config) -> the [train] key that sets it
 CONFIG_NAMES = {
     "global_batch": "batch_size",
@@ -62,7 +61,10 @@ CONFIG_NAMES = {
     "target_horizon": "horizon",
     "target_stride": "stride",
     "target_cameras": "camera",
+    "vlm_model_name": "vlm_path",
 }
+FROM_STORE = ("target_num_patches", "target_dim")  # what the store, not the config, gives a run
+# phrvla-train options the pipeline gives each run itself
 PIPELINE_SETS = {"targets", "output_dir", "resume", "dataset", "root"}
 PIPELINE_SETS_HELP = (
     "targets: [precompute] out; output_dir: the output directory's runs/; resume: when a run is short of its steps; "
@@ -200,26 +202,34 @@ def _chunk_size(policy_path: str | None) -> int | None:
 
 
 def _check_camera(p: Pipeline, opts: dict, where: str) -> None:
-    """A run's target camera is one the store will hold: among [precompute] `cameras`, or else the dataset's
-    cameras where it is on disk (was: found when that run started, after the steps before it)."""
+    """A run's target camera is one the store will hold: among [precompute] `cameras`, else the cameras of the store
+    a precompute would resume (`default_cameras`), else the dataset's where it is on disk (was: found when that run
+    started, after the steps before it)."""
+    from phrvla.store import TargetStore, is_store
+
     camera = opts.get("camera")
-    if not camera or camera == "multicam":
+    names = camera if isinstance(camera, list) else [camera]  # a list is passed on joined, as phrvla-train reads it
+    names = [c for c in names if c and c != "multicam"]
+    if not names:
         return
-    cameras = p.precompute.get("cameras")
+    cameras, source = p.precompute.get("cameras"), "[precompute] cameras"
     if isinstance(cameras, str):
         cameras = [c.strip() for c in cameras.split(",")]
-    source = "[precompute] cameras"
     info = Path(p.data["root"]) / "meta" / "info.json"
-    if cameras is None and info.is_file():  # recorded already, or given
-        try:
+    try:
+        if cameras is None and is_store(p.store) and not p.precompute.get("overwrite"):
+            cameras, source = TargetStore.open(p.store).cameras, f"the store {p.store} (a precompute resumes them)"
+        elif cameras is None and info.is_file():  # recorded already, or given
             features = json.loads(info.read_text())["features"]
-        except (OSError, ValueError, KeyError, TypeError):
-            return  # phrvla-precompute names what is wrong with it
-        cameras, source = [k for k, f in features.items() if f.get("dtype") in ("video", "image")], "the dataset"
-    if cameras is not None and camera not in cameras:
+            cameras = [k for k, f in features.items() if f.get("dtype") in ("video", "image")]
+            source = "the dataset"
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, PhrvlaError):
+        return  # phrvla-precompute names what is wrong with them
+    missing = [c for c in names if cameras is not None and c not in cameras]
+    if missing:
         raise PhrvlaError(
-            f"{where}: camera {camera} is not among the cameras of {source} ({', '.join(cameras)}), so not in the "
-            "store; pick one of them or multicam"
+            f"{where}: camera {missing[0]} is not among the cameras of {source} ({', '.join(cameras)}), so not in "
+            "the store; pick one of them or multicam"
         )
 
 
@@ -624,14 +634,24 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
     asked |= {k: list(v) if isinstance(v, tuple) else v for k, v in parse_overrides(args.policy_set)}  # as JSON
     for key, value in asked.items():
         if key in recorded and recorded[key] != value:
+            if key in FROM_STORE:
+                return step, f"{key} {recorded[key]}, the targets of {args.targets} have {value} now"
             name = CONFIG_NAMES.get(key, key)  # as the config writes it
-            return step, f"{name} = {json.dumps(recorded[key])}, the config asks for {name} = {json.dumps(value)}"
+            old, new = (_as_written(key, v) for v in (recorded[key], value))
+            return step, f"{name} = {old}, the config asks for {name} = {new}"
     if step > args.steps:
         return step, f"{step} steps, the config asks for steps = {args.steps}"
     made = store.attrs.get("created") if store is not None else None  # the store was made (again) then
     if made and datetime.fromisoformat(made).timestamp() > (state / TRAINING_STEP).stat().st_mtime:
         return step, f"the targets of an earlier {args.targets} (made again at {store.attrs['created']})"
     return step, None
+
+
+def _as_written(key: str, value) -> str:
+    """A recorded value as the config writes it: target cameras as `camera` takes them (one key, or multicam)."""
+    if key == "target_cameras" and isinstance(value, list):
+        return json.dumps(value[0]) if len(value) == 1 else f'"multicam" ({", ".join(value)})'
+    return json.dumps(value)
 
 
 @functools.cache

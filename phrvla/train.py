@@ -572,8 +572,8 @@ def prepare(cfg: TrainConfig) -> Run:
             + (f" or lower --holdout-episodes (now {num_held})" if num_held else "")
         )
     heldout = None
-    if cfg.eval_every and not held_eps:
-        log.warning("--eval-every %d: no episode is held out (--holdout-episodes 0), no R² to report", cfg.eval_every)
+    if cfg.eval_every and not held_eps and accelerator.is_main_process:
+        log.warning("--eval-every %d: this run holds no episode out, so there is no R² to report", cfg.eval_every)
     if _has_target_steps(cfg, store, train_eps, held_eps):  # and refuses training samples that have none
         held = LeRobotDataset(src.repo_id, root=src.root, episodes=held_eps, delta_timestamps=delta_timestamps)
         heldout = torch.utils.data.DataLoader(
@@ -837,13 +837,15 @@ def _split_episodes(
     return episodes[: len(episodes) - num_held], episodes[len(episodes) - num_held :]
 
 
-def _episodes_line(store: TargetStore, complete: list[int], train_eps: list[int], held_eps: list[int], frames: int):
+def _episodes_line(
+    store: TargetStore, complete: list[int], train_eps: list[int], held_eps: list[int], frames: int
+) -> str:
     """The episodes a run trains on and holds out, and the dataset's others: not (yet) precomputed, or complete in
     the store but not used by a resumed run (it keeps its own split)."""
     line = f"episodes {spans(train_eps)} train ({frames} frames), {spans(held_eps)} held out"
     missing = [e.index for e, done in zip(store.episodes(), store.complete(), strict=True) if not done]
     if missing:
-        total = len(missing) + len(complete)
+        total = len(store.episodes())
         line += f"; {spans(missing)} of the dataset's {total} are not complete in {store.path}, unused"
     unused = sorted(set(complete) - set(train_eps) - set(held_eps))
     if unused:

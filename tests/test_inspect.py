@@ -197,9 +197,13 @@ def test_a_reader_that_stops_early_ends_the_output_quietly(siglip_store):
     read, write = os.pipe()
     os.close(read)  # as `phrvla-inspect STORE | head -1` once head has its line: every write fails
     cli = Path(sys.executable).parent / "phrvla-inspect"
-    proc = subprocess.run([cli, siglip_store], stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # a pipe's stdout is buffered then
+    for unbuffered in ({}, {"PYTHONUNBUFFERED": "1"}):
+        proc = subprocess.run(
+            [cli, siglip_store], stdout=write, stderr=subprocess.PIPE, text=True, timeout=120, env=env | unbuffered
+        )
+        assert proc.returncode == 141 and proc.stderr == ""  # was: a BrokenPipeError traceback, or exit 120
     os.close(write)
-    assert proc.returncode == 141 and proc.stderr == ""  # was: a BrokenPipeError traceback
 
 
 def test_a_mistyped_path_that_reads_like_a_repo_id_says_it_is_no_path(tmp_path, monkeypatch, capsys):
@@ -219,3 +223,13 @@ def test_a_store_whose_dataset_moved_says_so_in_its_summary(tmp_path, siglip_sto
     assert inspect(store) == 0
     assert f"at {tmp_path / 'gone'} (not there any more: pass --root with its new place)" in capsys.readouterr().out
     assert inspect(siglip_store) == 0 and "not there any more" not in capsys.readouterr().out
+
+
+def test_a_broken_pipe_other_than_stdout_is_not_hidden():
+    from phrvla.errors import run_cli
+
+    def main(argv):  # e.g. a worker's pipe or a socket: stdout itself is fine
+        raise BrokenPipeError(32, "Broken pipe")
+
+    with pytest.raises(BrokenPipeError):
+        run_cli("phrvla-inspect", main, [])

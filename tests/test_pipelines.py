@@ -164,6 +164,22 @@ def test_a_config_of_the_wrong_shape_is_one_line_naming_the_key(tmp_path, capsys
     assert printed == ""  # refused before any step
 
 
+def test_a_target_camera_the_store_will_not_hold_is_refused_before_any_step(tmp_path, capsys, dataset_root, siglip_dir):
+    from conftest import precompute
+
+    text = BASE.format(
+        out=tmp_path, repo=REPO_ID, root=dataset_root, siglip=siglip_dir, vlm="y", policy_set=_policy_set()
+    )
+    listed = text.replace("horizon = 3", f'horizon = 3\ncamera = ["{WRIST}"]')  # a list of one: as phrvla-train
+    assert _cli(capsys, _write(tmp_path, listed), "--dry-run")[0] == 0  # was: refused, the list not in the cameras
+    store = tmp_path / "store.zarr"  # made from the front camera alone: a precompute without `cameras` resumes it
+    args = ["--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir, "--cameras", FRONT]
+    assert precompute(*args, "--out", store) == 0
+    rc, printed, err = _cli(capsys, _write(tmp_path, listed), "--dry-run")
+    line = _error(rc, err)
+    assert f"camera {WRIST} is not among the cameras of the store {store} (a precompute resumes them)" in line
+
+
 def test_a_target_camera_the_dataset_lacks_is_refused_before_any_step(tmp_path, capsys, dataset_root):
     text = BASE.format(out=tmp_path, repo=REPO_ID, root=dataset_root, siglip="x", vlm="y", policy_set=_policy_set())
     text = text.replace("horizon = 3", 'horizon = 3\ncamera = "observation.images.top"')
@@ -294,7 +310,7 @@ def test_a_run_on_other_episodes_or_cameras_than_the_defaults_give_now_is_refuse
     )
     # trained on another camera than the default (the wrist-like one), or seeing fewer cameras than all
     refused((config, lambda c: {**c, "target_cameras": [FRONT]}),
-            f'camera = ["{FRONT}"], the config asks for camera = ["{WRIST}"]')  # fmt: skip
+            f'camera = "{FRONT}", the config asks for camera = "{WRIST}"')  # fmt: skip
     # started from another VLM or pretrained policy than the config names now (was: "skip (done)")
     refused((record, lambda r: {**r, "start": {"vlm_path": "/elsewhere/smolvlm", "policy_path": None}}),
             "vlm_path /elsewhere/smolvlm, the config gives vlm_path ")  # fmt: skip

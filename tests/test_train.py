@@ -756,7 +756,7 @@ def test_the_start_names_the_episodes_used_and_those_left_out(tmp_path, siglip_s
     assert rc == 0 and "episodes 0 train (7 frames), 1 held out; 2 complete in the store but not in this resumed" in err
     base[base.index("--holdout-episodes") + 1] = 0
     rc, err = _cli(capsys, *base[:-1], tmp_path / "all", "--steps", 1, "--eval-every", 1)
-    assert rc == 0 and "--eval-every 1: no episode is held out (--holdout-episodes 0), no R² to report" in err
+    assert rc == 0 and "--eval-every 1: this run holds no episode out, so there is no R² to report" in err
 
 
 def test_policy_cameras_keep_a_target_camera_out_of_the_policy(tmp_path, siglip_store, vlm_dir, capsys):

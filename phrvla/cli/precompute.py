@@ -84,7 +84,7 @@ def config_from_args(args: argparse.Namespace):
     }
     layout = {k: v for k, v in options.items() if v is not None}  # the layout options given
     return PrecomputeConfig(
-        dataset=args.dataset or (args.root and args.root.expanduser().resolve().name),  # as phrvla-inspect names one
+        dataset=args.dataset or (args.root and args.root.expanduser().resolve().name),  # the directory's own name
         root=args.root,
         encoder=args.encoder,
         encoder_path=args.encoder_path,
@@ -111,7 +111,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.dataset is None and args.root is None:
         parser.error("pass --dataset REPO_ID (lerobot's cache or the hub) or --root DIR (a local dataset), or both")
     if args.root is None and (Path(args.dataset).expanduser() / "meta" / "info.json").is_file():
-        args.root, args.dataset = Path(args.dataset), None  # a dataset directory given as --dataset, as --root
+        # a dataset directory given as --dataset is its --root; a repo id that is also a path here keeps its name
+        repo_like = args.dataset.count("/") == 1 and not args.dataset.startswith(("/", ".", "~"))
+        args.root, args.dataset = Path(args.dataset), (args.dataset if repo_like else None)
     from phrvla.precompute import run_precompute
 
     cfg = config_from_args(args)
