@@ -22,7 +22,7 @@ import pyarrow.parquet as pq
 import torch
 
 from phrvla.errors import PhrvlaError, first_line
-from phrvla.image_frames import DataFile, decode_images
+from phrvla.image_frames import DataFile, UnsupportedImages, decode_images
 
 CODEBASE_VERSION = "v3.0"
 OPEN_DATA_FILES = 4  # data files each thread keeps open (the digests of finished episodes read behind the decode)
@@ -325,10 +325,16 @@ class LeRobotSource:
 
     def check_frames(self, cameras: list[str]) -> None:
         """Decodes the first frame of each image camera: images phrvla cannot encode (16-bit, float) are refused
-        before anything is computed, rather than failing every episode."""
+        before anything is computed, rather than failing every episode. A damaged image fails its episode only,
+        when the run reaches it."""
         for cam in cameras:
             if self.cameras[cam].stored_as != "video":
-                self.decode(self.episodes[0], cam, 0, 1)
+                try:
+                    self.decode(self.episodes[0], cam, 0, 1)
+                except UnsupportedImages:
+                    raise
+                except PhrvlaError:
+                    pass
 
     def select_cameras(self, keys: list[str] | None) -> list[str]:
         """Checks requested camera keys (None means every camera, video or image) and returns them."""

@@ -114,6 +114,10 @@ class DataFile:
         return hashlib.sha256(json.dumps(parts).encode()).hexdigest()
 
 
+class UnsupportedImages(PhrvlaError):
+    """Images the encoders cannot take (16-bit or float): the whole camera is refused, not an episode."""
+
+
 EIGHT_BIT = {"1", "L", "LA", "P", "PA", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr"}  # PIL modes of 8-bit channels
 
 
@@ -132,7 +136,7 @@ def decode_images(blobs: list[bytes], where: str) -> torch.Tensor:
         except Exception as e:
             raise PhrvlaError(f"an image of {where} cannot be decoded ({type(e).__name__}: {e}); restore it") from e
         if img.mode not in EIGHT_BIT:
-            raise PhrvlaError(
+            raise UnsupportedImages(
                 f"the images of {where} are {img.mode} (16-bit or float, e.g. depth), and the encoders take 8-bit "
                 "RGB; leave this camera out with --cameras"
             )

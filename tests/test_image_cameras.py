@@ -72,12 +72,15 @@ def test_an_undecodable_image_fails_only_its_episode(tmp_path, image_dataset_roo
     path = src.frames_file(episode, WRIST)
     assert path.suffix == ".parquet" and path != src.frames_file(src.episodes[0], WRIST)
     _rewrite_images(path, lambda row, png: b"not a png" if row == 2 else png)  # one frame of episode 1
+    first = src.frames_file(src.episodes[0], WRIST)
+    _rewrite_images(first, lambda row, png: b"not a png" if row == 0 else png)  # and the very first frame
     out = tmp_path / "s.zarr"
     assert precompute(*_args(root, siglip_dir, out), "--cameras", WRIST) == 1
     err = capsys.readouterr().err
     assert "Traceback" not in err
     assert f"failed: episode 1, camera {WRIST}, file {path}" in err and "cannot be decoded" in err
-    assert zarr.open_group(out, mode="r")["meta"]["complete"][:].tolist() == [True, False, True]
+    assert f"failed: episode 0, camera {WRIST}, file {first}" in err  # not refused as a whole by the first check
+    assert zarr.open_group(out, mode="r")["meta"]["complete"][:].tolist() == [False, False, True]
 
 
 def test_row_groups_that_straddle_episodes_are_read_by_frame_index(tmp_path):
