@@ -968,9 +968,11 @@ def heldout_r2(run: Run) -> dict:
     gen = torch.Generator().manual_seed(cfg.seed)
     mean = run.target_mean.to(run.accelerator.device)
     sse = sse_mean = sse_zero = 0.0
+    steps = 0  # valid (sample, horizon step) pairs the figures rest on
     for raw in run.heldout:  # episodes with a target step inside them (`_has_target_steps`): no 0 / 0 below
         batch, t = _split_targets(run, raw)
         b = t[TARGET].shape[0]
+        steps += int(t[TARGET_MASK].sum())
         noise = torch.randn(b, policy.config.chunk_size, policy.config.max_action_dim, generator=gen).to(
             run.accelerator.device
         )
@@ -983,7 +985,7 @@ def heldout_r2(run: Run) -> dict:
         )
     vs_zero, vs_mean = 1 - sse / max(sse_zero, 1e-12), 1 - sse / max(sse_mean, 1e-12)
     main = vs_zero if policy.config.target_type == "dynamics" else vs_mean
-    return {"heldout_r2": main, "heldout_r2_vs_zero": vs_zero, "heldout_r2_vs_mean": vs_mean}
+    return {"heldout_r2": main, "heldout_r2_vs_zero": vs_zero, "heldout_r2_vs_mean": vs_mean, "heldout_steps": steps}
 
 
 def squared_errors(pred, target, mask, mean) -> tuple[float, float, float]:

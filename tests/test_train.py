@@ -546,6 +546,7 @@ def test_heldout_r2_against_its_trivial_predictors(tmp_path, siglip_store, vlm_d
     answers = iter([torch.zeros_like(b) for b in batches])  # predicting no change = the trivial predictor
     r = heldout_r2(run)
     assert r["heldout_r2"] == pytest.approx(0.0, abs=1e-9) and r["heldout_r2_vs_zero"] == r["heldout_r2"]
+    assert r["heldout_steps"] == 3 + 3 + 2 + 1 + 0  # frames 0-4 of the 5-frame episode, steps k = 1..3 inside it
     answers = iter([2 * b for b in batches])  # double the motion: SSE equals the zero predictor's
     assert heldout_r2(run)["heldout_r2"] == pytest.approx(0.0, abs=1e-6)
 

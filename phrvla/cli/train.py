@@ -160,7 +160,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if "heldout_r2" in last:
             print(
                 f"phrvla-train: held-out R² of the future head {last['heldout_r2']:.4f} "
-                f"(vs zero {last['heldout_r2_vs_zero']:.4f}, vs mean target {last['heldout_r2_vs_mean']:.4f})"
+                f"(vs zero {last['heldout_r2_vs_zero']:.4f}, vs mean target {last['heldout_r2_vs_mean']:.4f}), over "
+                f"{last['heldout_steps']} held-out target steps"
             )
     return 0
 
