@@ -67,10 +67,14 @@ class DataFile:
             )
         return self._order[at]
 
+    def _groups(self, pos: np.ndarray) -> np.ndarray:
+        """The row group of each row position."""
+        return np.searchsorted(self._starts, pos, side="right") - 1
+
     def images(self, camera: str, first: int, stop: int) -> list[bytes]:
         """The encoded images of `camera` for global frames `first..stop-1`."""
         pos = self.positions(first, stop)
-        groups = np.searchsorted(self._starts, pos, side="right") - 1
+        groups = self._groups(pos)
         out = []
         for i, (p, g) in enumerate(zip(pos.tolist(), groups.tolist(), strict=True)):
             r = p - int(self._starts[g])
@@ -103,7 +107,7 @@ class DataFile:
         leaf = f"{camera}.bytes"
         pos = self.positions(first, stop)
         parts = []
-        for g in np.unique(np.searchsorted(self._starts, pos, side="right") - 1).tolist():
+        for g in np.unique(self._groups(pos)).tolist():
             rg = meta.row_group(g)
             chunks = [rg.column(j) for j in range(rg.num_columns) if rg.column(j).path_in_schema == leaf]
             if not chunks:

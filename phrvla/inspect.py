@@ -113,11 +113,10 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
     from tqdm import tqdm
 
     problems: list[str] = []
-    a = store.attrs
-    if a["dataset"]["fingerprint"] != src.fingerprint():
-        problems.append(
-            f"dataset fingerprint differs: store has {a['dataset']['fingerprint']}, dataset {src.fingerprint()}"
-        )
+    a, fingerprint = store.attrs, src.fingerprint()
+    same = a["dataset"]["fingerprint"] == fingerprint
+    if not same:
+        problems.append(f"dataset fingerprint differs: store has {a['dataset']['fingerprint']}, dataset {fingerprint}")
     if store.num_frames != src.total_frames:
         problems.append(f"frame count differs: store has {store.num_frames} rows, dataset {src.total_frames} frames")
         return problems
@@ -129,8 +128,7 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
     for cam in store.cameras:
         if cam not in src.cameras:
             problems.append(f"camera {cam} of the store is not in the dataset")
-    same = a["dataset"]["fingerprint"] == src.fingerprint()  # another dataset's frames differ: reported above
-    changed = store.changed_frames(src) if same else []
+    changed = store.changed_frames(src) if same else []  # another dataset's frames differ: reported above
     if changed:
         problems.append(
             f"episodes {listed(changed, 10)} were computed from other frames: their video or image files have "

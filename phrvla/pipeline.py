@@ -201,31 +201,35 @@ def _chunk_size(policy_path: str | None) -> int | None:
         return None  # a hub id, or a config the run itself will refuse
 
 
-def _check_camera(p: Pipeline, opts: dict, where: str) -> None:
-    """A run's target camera is one the store will hold: among [precompute] `cameras`, else the cameras of the store
-    a precompute would resume (`default_cameras`), else the dataset's where it is on disk (was: found when that run
-    started, after the steps before it)."""
+def _store_cameras(p: Pipeline) -> tuple[list[str] | None, str]:
+    """The cameras the store will hold, and where that is read: [precompute] `cameras`, else those of the store a
+    precompute would resume (`default_cameras`), else the dataset's where it is on disk; None when not known yet."""
     from phrvla.store import TargetStore, is_store
 
-    camera = opts.get("camera")
-    names = camera if isinstance(camera, list) else [camera]  # a list is passed on joined, as phrvla-train reads it
-    names = [c for c in names if c and c != "multicam"]
-    if not names:
-        return
-    cameras, source = p.precompute.get("cameras"), "[precompute] cameras"
+    cameras = p.precompute.get("cameras")
     if isinstance(cameras, str):
         cameras = [c.strip() for c in cameras.split(",")]
+    if cameras is not None:
+        return cameras, "[precompute] cameras"
     info = Path(p.data["root"]) / "meta" / "info.json"
     try:
-        if cameras is None and is_store(p.store) and not p.precompute.get("overwrite"):
-            cameras, source = TargetStore.open(p.store).cameras, f"the store {p.store} (a precompute resumes them)"
-        elif cameras is None and info.is_file():  # recorded already, or given
+        if is_store(p.store) and not p.precompute.get("overwrite"):
+            return TargetStore.open(p.store).cameras, f"the store {p.store} (a precompute resumes them)"
+        if info.is_file():  # recorded already, or given
             features = json.loads(info.read_text())["features"]
-            cameras = [k for k, f in features.items() if f.get("dtype") in ("video", "image")]
-            source = "the dataset"
+            return [k for k, f in features.items() if f.get("dtype") in ("video", "image")], "the dataset"
     except (OSError, ValueError, KeyError, TypeError, AttributeError, PhrvlaError):
-        return  # phrvla-precompute names what is wrong with them
-    missing = [c for c in names if cameras is not None and c not in cameras]
+        pass  # phrvla-precompute names what is wrong with them
+    return None, ""
+
+
+def _check_camera(opts: dict, held: tuple[list[str] | None, str], where: str) -> None:
+    """A run's target camera is one the store will hold (`held`: `_store_cameras`; was: found when that run
+    started, after the steps before it)."""
+    camera = opts.get("camera")
+    names = camera if isinstance(camera, list) else [camera]  # a list is passed on joined, as phrvla-train reads it
+    cameras, source = held
+    missing = [c for c in names if c and c != "multicam" and cameras is not None and c not in cameras]
     if missing:
         raise PhrvlaError(
             f"{where}: camera {missing[0]} is not among the cameras of {source} ({', '.join(cameras)}), so not in "
@@ -415,6 +419,7 @@ def plan(p: Pipeline) -> list[Step]:
     steps.append(Step(name, "phrvla-precompute", argv, partial(_precompute_todo, argv, _where(p, name))))
     # the dataset where [data] says it is now (the store records where it was when the targets were made)
     data = ["--dataset", p.data["repo_id"], "--root", str(root)]
+    held = _store_cameras(p)  # once: every run's target camera is checked against them
     for run in p.runs:
         for seed in p.seeds:
             tag = f"{run['name']}-s{seed}"
@@ -426,7 +431,7 @@ def plan(p: Pipeline) -> list[Step]:
             train = f"train {tag}"
             if "policy_set" in opts:
                 _check_policy_set(opts["policy_set"], _where(p, train))
-            _check_camera(p, opts, _where(p, train))
+            _check_camera(opts, held, _where(p, train))
             todo = partial(_train_todo, argv, _where(p, train), _episodes_arg(p.precompute))
             steps.append(Step(train, "phrvla-train", argv, todo))
             policy = run_dir / "checkpoints" / "last" / "pretrained_model"

@@ -843,10 +843,10 @@ def _episodes_line(
     """The episodes a run trains on and holds out, and the dataset's others: not (yet) precomputed, or complete in
     the store but not used by a resumed run (it keeps its own split)."""
     line = f"episodes {spans(train_eps)} train ({frames} frames), {spans(held_eps)} held out"
-    missing = [e.index for e, done in zip(store.episodes(), store.complete(), strict=True) if not done]
+    every = [e.index for e in store.episodes()]
+    missing = sorted(set(every) - set(complete))  # from the run's own snapshot of the flags
     if missing:
-        total = len(store.episodes())
-        line += f"; {spans(missing)} of the dataset's {total} are not complete in {store.path}, unused"
+        line += f"; {spans(missing)} of the dataset's {len(every)} are not complete in {store.path}, unused"
     unused = sorted(set(complete) - set(train_eps) - set(held_eps))
     if unused:
         line += f"; {spans(unused)} complete in the store but not in this resumed run (a new --output-dir uses them)"
