@@ -538,12 +538,12 @@ def prepare(cfg: TrainConfig) -> Run:
         _check_image_size(config, vlm)
         policy = PHRVLAPolicy(config) if cfg.policy_path is None else without_vlm_weights(PHRVLAPolicy, config)
         if cfg.policy_path is not None:
-            from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+            from phrvla.policy.loading import load_smolvla
 
             # its own architecture on the CPU, without loading its VLM's weights: the checkpoint holds all of them
             shell = replace(base, load_vlm_weights=False, device="cpu")
             try:
-                pretrained = SmolVLAPolicy.from_pretrained(cfg.policy_path, config=shell)
+                pretrained = load_smolvla(cfg.policy_path, shell)
             except (OSError, ValueError) as e:  # e.g. a directory without model.safetensors
                 first = first_line(e) or type(e).__name__
                 raise PhrvlaError(f"cannot load the weights of pretrained policy {cfg.policy_path} ({first})") from e

@@ -151,3 +151,11 @@ def assert_same_store(a_path, b_path) -> None:
         assert a[WRIST][name].metadata.to_dict() == b[WRIST][name].metadata.to_dict()  # chunks, shards, codecs
     strip = lambda attrs: {k: v for k, v in attrs.items() if k != "created"}  # noqa: E731
     assert strip(dict(a.attrs)) == strip(dict(b.attrs))
+
+
+def drop_tensors(weights: Path, part: str) -> None:
+    """Rewrites a safetensors file without the tensors whose names contain `part` (a checkpoint cut short)."""
+    from safetensors.torch import load_file, save_file
+
+    kept = {k: v for k, v in load_file(weights).items() if part not in k}
+    save_file(kept, weights, metadata={"format": "pt"})

@@ -12,7 +12,7 @@ import av
 import numpy as np
 import pytest
 import torch
-from conftest import hold_lock, stop_holder
+from conftest import drop_tensors, hold_lock, stop_holder
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from phrvla import tiny
@@ -301,4 +301,10 @@ def test_bad_input(tmp_path, checkpoint, vlm_dir, capsys):
     err = _one_line_error(capsys, "phrvla-eval")  # was: lerobot's traceback
     assert err.startswith(f"phrvla-eval: error: cannot load the policy in {tmp_path / 'moved'} (")
     assert f"so lerobot reads the VLM's weights and processor from {tmp_path / 'no-vlm'} before" in err
+    # a checkpoint whose weights file lacks tensors: lerobot would log them and evaluate random ones
+    shutil.copytree(checkpoint, tmp_path / "partial")
+    drop_tensors(tmp_path / "partial" / "model.safetensors", "action_out_proj")
+    assert _eval("--policy-path", tmp_path / "partial", "--tasks", "reach-v3", *ev) == 2
+    err = _one_line_error(capsys, "phrvla-eval")
+    assert "lacks 2 of the policy's tensors (model.action_out_proj.bias, model.action_out_proj.weight)" in err
     assert not (tmp_path / "r").exists()

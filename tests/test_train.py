@@ -20,6 +20,7 @@ from conftest import (
     TINY_POLICY,
     WRIST,
     copy_tree,
+    drop_tensors,
     hold_lock,
     inspect,
     precompute,
@@ -519,6 +520,11 @@ def test_pretrained_policy_that_cannot_fit_the_dataset_is_refused(tmp_path, sigl
     (tmp_path / "no-weights" / "model.safetensors").unlink()
     rc, err = _cli(capsys, *base, "--policy-path", tmp_path / "no-weights")
     assert rc == 2 and f"cannot load the weights of pretrained policy {tmp_path / 'no-weights'}" in err
+    shutil.copytree(tmp_path / "fits", tmp_path / "partial")  # fits, but lacks two tensors: random ones, not loaded
+    drop_tensors(tmp_path / "partial" / "model.safetensors", "action_out_proj")
+    rc, err = _cli(capsys, *base, "--policy-path", tmp_path / "partial")
+    assert rc == 2 and "model.safetensors lacks 2 of the policy's tensors (model.action_out_proj.bias, model." in err
+    assert not (tmp_path / "o" / "metrics.jsonl").exists()
     # built around the VLM, the same limits (were: a tensor-size traceback at the first step)
     small = _policy_set((*TINY_POLICY, ("max_state_dim", 3)))
     rc, err = _cli(capsys, *base, "--vlm-path", vlm_dir, *small)

@@ -71,7 +71,8 @@ def load_policy(path: Path, device: str):
     """The SmolVLA of an exported checkpoint and its saved processors, as lerobot-eval builds them."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
-    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    from phrvla.policy.loading import load_smolvla
 
     try:
         kind = json.loads((path / "config.json").read_text()).get("type")
@@ -102,7 +103,7 @@ def load_policy(path: Path, device: str):
         raise PhrvlaError(f"{path} has no policy_preprocessor.json; export it with its processors (phrvla-train does)")
     config.device = device
     try:
-        policy = SmolVLAPolicy.from_pretrained(path, config=config)
+        policy = load_smolvla(path, config)
     except (OSError, ValueError) as e:  # e.g. the VLM it is built around cannot be found (hub offline, moved)
         why = f"{type(e).__name__}: {first_line(e)[:160]}"
         vlm = config.vlm_model_name
