@@ -171,14 +171,14 @@ def _check_train_values(args, where: str) -> None:
     `--policy-set` fields; `--device cuda` is checked as written, not against this machine."""
     from phrvla.cli.train import config_from_args
     from phrvla.errors import check_device
+    from phrvla.policy_build import policy_overrides
     from phrvla.targets import TargetSpec
-    from phrvla.train import _policy_overrides
 
     try:
         check_device(args.device)
         cfg = config_from_args(args, device="cpu")
         TargetSpec(cfg.cameras or ("",), cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride)
-        chunk = _policy_overrides(cfg).get("chunk_size", _chunk_size(cfg.policy_path))
+        chunk = policy_overrides(cfg).get("chunk_size", _chunk_size(cfg.policy_path))
     except PhrvlaError as e:
         raise PhrvlaError(f"{where}: {e}") from e
     if isinstance(chunk, int) and cfg.horizon * cfg.stride > chunk:  # as PHRVLAConfig judges it (was: at the run)
@@ -546,7 +546,7 @@ def _train_todo(argv: list[str], where: str, episodes: str | None = None) -> lis
     is short of `--steps`; [] (a new run) when the run has no checkpoint. Other settings stop the pipeline.
     `episodes`: the precompute step's selection (None: all), complete in the store once that step has run."""
     args = _parser("phrvla-train").build_parser().parse_args(argv)
-    from phrvla.train import last_checkpoint
+    from phrvla.resume import last_checkpoint
 
     last = last_checkpoint(args.output_dir)
     if last is None:  # as the trainer judges it: no run yet, or one whose first save was cut (it starts over)
@@ -578,8 +578,10 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
 
     from phrvla.cli.train import parse_overrides
     from phrvla.errors import listed
+    from phrvla.policy_build import local_path
+    from phrvla.resume import PHR_STATE_DIR, RUN_SETTINGS, same_start
     from phrvla.store import TargetStore, is_store
-    from phrvla.train import PHR_STATE_DIR, RUN_SETTINGS, _same_start, default_target_camera, local_path
+    from phrvla.train import default_target_camera
 
     step = load_training_step(state)
     recorded = json.loads((state / PHR_STATE_DIR / "config.json").read_text())
@@ -629,7 +631,7 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
             return step, (
                 f"episodes {listed(used)} of {args.targets}, which holds {listed(sorted(complete))} once complete"
             )
-    if "start" in recorded and not _same_start(recorded["start"], args):  # --vlm-path / --policy-path
+    if "start" in recorded and not same_start(recorded["start"], args):  # --vlm-path / --policy-path
         key, theirs = next((k, v) for k, v in recorded["start"].items() if v is not None)
         given = ("vlm_path", args.vlm_path) if args.vlm_path is not None else ("policy_path", args.policy_path)
         return step, (  # by absolute path, as phrvla-train records it: a copy elsewhere is another start

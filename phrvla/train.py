@@ -6,6 +6,9 @@ The trainer never imports or loads the frozen encoder: targets come from the sto
     train_step(...)   one optimisation step (forward, backward, clip, step), lerobot's update_policy
     save(run, step)   lerobot's checkpoint layout; pretrained_model/ is a plain SmolVLA
 
+The policy a new run builds, and its checks, are `phrvla.policy_build`'s; what `--resume` reads and
+checks is `phrvla.resume`'s.
+
 Data-parallel through `accelerate`, as lerobot's own trainer does:
 `accelerate launch --multi_gpu --num_processes W -m phrvla.cli.train ...` (W processes, on CPU too
 with `--device cpu`), or `accelerate launch --cpu --num_processes W -m phrvla.cli.train ...`
@@ -22,8 +25,8 @@ import logging
 import math
 import os
 import time
-from contextlib import contextmanager, nullcontext
-from dataclasses import dataclass, field, fields, replace
+from contextlib import nullcontext
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -31,17 +34,28 @@ from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
 from phrvla.dataset import store_source, wrist_like
-from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory, spans
-from phrvla.policy.configuration_phrvla import PHRVLAConfig
+from phrvla.errors import PhrvlaError, check_device, listed, naming_out_of_memory, spans
 from phrvla.policy.export import to_smolvla
-from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy, without_vlm_weights
+from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy
+from phrvla.policy_build import build_policy, warn_if_untrained
+from phrvla.resume import (
+    PHR_STATE_DIR,
+    RUN_SETTINGS,
+    check_resumable,
+    check_resumed_settings,
+    last_checkpoint,
+    policy_start,
+    reading_checkpoint,
+    resumed_policy,
+    run_settings,
+    stats_digest,
+    store_identity,
+)
 from phrvla.store import TargetStore, reading
 from phrvla.targets import PHRDataset, TargetReader, TargetSpec, collate
 
 log = logging.getLogger(__name__)
 MIXED_PRECISION = ("bf16", "no")  # accelerate's names; fp16 would need a loss scaler
-PHR_STATE_DIR = "phrvla_policy"  # inside training_state/: the full policy, head included, for --resume
-RUN_SETTINGS = "phrvla_run.json"  # inside training_state/: what a resumed run must repeat to reproduce the batches
 
 
 @dataclass(frozen=True)
@@ -195,214 +209,6 @@ def default_target_camera(cameras: list[str], warn: bool = True) -> str:
     return choice
 
 
-def _policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str, ...], base=None) -> PHRVLAConfig:
-    """The run's policy config; `base`: the config of the pretrained SmolVLA it starts from (`--policy-path`)."""
-    from lerobot.configs.types import FeatureType
-    from lerobot.datasets.utils import dataset_to_policy_features
-    from lerobot.utils.constants import OBS_PREFIX
-
-    features = dataset_to_policy_features(meta.features)
-    if cfg.policy_cameras is not None:  # e.g. keep a wrist camera as a source of targets only
-        visual = [k for k, f in features.items() if f.type is FeatureType.VISUAL]
-        unknown = [c for c in cfg.policy_cameras if c not in visual]
-        if len(set(cfg.policy_cameras)) < len(cfg.policy_cameras):
-            raise PhrvlaError(f"--policy-cameras names a camera twice: {', '.join(cfg.policy_cameras)}")
-        if unknown or not cfg.policy_cameras:
-            raise PhrvlaError(
-                f"--policy-cameras: '{(unknown or [''])[0]}' is not a camera of the dataset; it has {', '.join(visual)}"
-            )
-        features = {k: f for k, f in features.items() if f.type is not FeatureType.VISUAL or k in cfg.policy_cameras}
-    unseen = [k for k, f in features.items() if f.type is FeatureType.VISUAL and not k.startswith(OBS_PREFIX)]
-    if unseen:  # lerobot's processors pass a batch's `observation.*` keys only (was: left out without a word)
-        raise PhrvlaError(
-            f"camera '{unseen[0]}' has no '{OBS_PREFIX}' prefix, and lerobot's processors drop such batch keys, so "
-            f"SmolVLA would never see it: name it e.g. '{OBS_PREFIX}images.{unseen[0]}' in the dataset, or leave it "
-            "out with --policy-cameras (it can still supply targets, --camera)"
-        )
-    inputs = {k: f for k, f in features.items() if f.type is not FeatureType.ACTION}
-    outputs = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
-    kwargs = {}
-    if base is not None:  # start from a pretrained SmolVLA: its own settings, fitted to the data
-        _check_pretrained_fits(cfg.policy_path, base, inputs, outputs)
-        kwargs = {f.name: getattr(base, f.name) for f in fields(base) if f.init}
-    kwargs.update(
-        # a local VLM by its absolute path: a resume or an evaluation from another directory finds it too
-        vlm_model_name=kwargs.get("vlm_model_name", local_path(cfg.vlm_path)),
-        # around a VLM: load its pretrained weights (never a silently random backbone); from a pretrained SmolVLA:
-        # its own value (lerobot's dtypes follow it), its checkpoint holding every weight (`without_vlm_weights`)
-        load_vlm_weights=base.load_vlm_weights if base is not None else True,
-        device=cfg.device,
-        input_features=inputs,
-        output_features=outputs,
-        target_cameras=cameras,
-        target_granularity=cfg.granularity,
-        target_type=cfg.target_type,
-        lambda_align=cfg.lambda_align,
-        target_horizon=cfg.horizon,
-        target_stride=cfg.stride,
-        target_num_patches=int(store.attrs["num_patches"]),
-        target_dim=int(store.attrs["dim"]),
-    )
-    kwargs.update(_policy_overrides(cfg))
-    try:
-        config = PHRVLAConfig(**kwargs)
-    except ValueError as e:
-        hint = ""
-        if "n_action_steps" in str(e) and "chunk_size" in str(e):  # lerobot's own check, in its own words
-            hint = "; set --policy-set n_action_steps=N too, with N at most chunk_size"
-        raise PhrvlaError(f"{e}{hint}") from e
-    if base is None:
-        _check_dataset_fits(config, inputs, outputs)
-    return config
-
-
-def _check_dataset_fits(config: PHRVLAConfig, inputs: dict, outputs: dict) -> None:
-    """SmolVLA built around a VLM (`--vlm-path`) takes the dataset's state, action and cameras, its states and actions
-    zero-padded to max_state_dim / max_action_dim: larger ones, or none, cannot fit (was: a traceback at step 1)."""
-    from lerobot.configs.types import FeatureType
-
-    state, action = _state_and_action(inputs, outputs)
-    if state > config.max_state_dim or action > config.max_action_dim:
-        raise PhrvlaError(
-            f"the dataset's states have {state} and its actions {action} dimensions, SmolVLA's max_state_dim is "
-            f"{config.max_state_dim} and max_action_dim {config.max_action_dim}; raise them, e.g. --policy-set "
-            f"max_state_dim={max(state, config.max_state_dim)} --policy-set "
-            f"max_action_dim={max(action, config.max_action_dim)}"
-        )
-    if not any(f.type is FeatureType.VISUAL for f in inputs.values()):
-        raise PhrvlaError("SmolVLA needs camera images; the dataset has no camera the policy sees")
-
-
-def _policy_overrides(cfg: TrainConfig) -> dict:
-    """`--policy-set` as config fields, each checked (the last of a field given twice wins)."""
-    known = {f.name for f in fields(PHRVLAConfig) if f.init}
-    unknown = [k for k, _ in cfg.policy_overrides if k not in known]
-    if unknown:
-        raise PhrvlaError(f"--policy-set: '{unknown[0]}' is not a SmolVLA/PHR config field; see PHRVLAConfig")
-    for name, value in cfg.policy_overrides:
-        _check_override(name, value)
-    return dict(cfg.policy_overrides)
-
-
-def _check_override(name: str, value) -> None:
-    """A `--policy-set` value of its field's annotated type (None, and types JSON cannot write, are left to the
-    config to judge): e.g. optimizer_lr=abc is refused here rather than failing deep inside lerobot."""
-    import types
-    import typing
-
-    kinds = {bool: ((bool,), "true or false"), int: ((int,), "an integer"), float: ((int, float), "a number"),
-             str: ((str,), "a string"), Path: ((str,), "a path"), tuple: ((tuple,), "a JSON list"),
-             list: ((tuple,), "a JSON list"), dict: ((dict,), "a JSON object")}  # fmt: skip
-    hint = typing.get_type_hints(PHRVLAConfig)[name]
-    arms = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
-    arms = [typing.get_origin(a) or a for a in arms if a is not type(None)]
-    if value is None or any(a not in kinds for a in arms):
-        return
-    for accepted, _ in (kinds[a] for a in arms):
-        if isinstance(value, accepted) and not (isinstance(value, bool) and bool not in accepted):
-            return
-    words = " or ".join(kinds[a][1] for a in arms)
-    raise PhrvlaError(f"--policy-set {name}: expects {words}, got {json.dumps(value)}")
-
-
-def _state_and_action(inputs: dict, outputs: dict) -> tuple[int, int]:
-    """The dataset's state and action widths, what SmolVLA pads and projects; both features must be there."""
-    from lerobot.utils.constants import ACTION, OBS_STATE
-
-    if OBS_STATE not in inputs or ACTION not in outputs:
-        raise PhrvlaError(f"SmolVLA needs '{OBS_STATE}' and '{ACTION}' features; the dataset has {sorted(inputs)}")
-    return inputs[OBS_STATE].shape[0], outputs[ACTION].shape[0]
-
-
-def _check_pretrained_fits(path: str, base, inputs: dict, outputs: dict) -> None:
-    """What lerobot's `make_policy` allows when it fine-tunes a pretrained SmolVLA on a dataset: the dataset's own
-    features (states and actions are zero-padded to the checkpoint's max_state_dim / max_action_dim, frames
-    resized to its resize_imgs_with_padding), so only larger states or actions, or no camera at all, cannot fit."""
-    from lerobot.configs.types import FeatureType
-
-    state, action = _state_and_action(inputs, outputs)
-    if state > base.max_state_dim or action > base.max_action_dim:
-        raise PhrvlaError(
-            f"pretrained policy {path} expects features of states up to {base.max_state_dim} and actions up to "
-            f"{base.max_action_dim} dimensions, the dataset has {state} and {action}; use --vlm-path to train from "
-            "the VLM, or a policy with larger max_state_dim / max_action_dim"
-        )
-    ours = [k for k, f in inputs.items() if f.type is FeatureType.VISUAL]
-    theirs = [k for k, f in base.input_features.items() if f.type is FeatureType.VISUAL]
-    if not ours:
-        raise PhrvlaError(f"pretrained policy {path} expects features with camera images; the dataset has none")
-    if ours != theirs:
-        log.info("pretrained policy %s saw cameras %s; it is fine-tuned on the dataset's %s", path, theirs, ours)
-
-
-def _check_vlm(name: str, what: str, todo: str = ""):
-    """The VLM's config, which loads (SmolVLA builds its architecture from it), else one line instead of a
-    traceback."""
-    from transformers import AutoConfig
-
-    vlm = None
-    try:
-        vlm = AutoConfig.from_pretrained(name)
-        kind = vlm.model_type
-    except (OSError, ValueError) as e:  # no such directory, no such hub id, no network (huggingface_hub errors)
-        kind = f"none ({type(e).__name__})"
-    if Path(name).is_dir() and not (Path(name) / "config.json").is_file():
-        kind = "none: the directory has no config.json"  # not the type AutoConfig guessed from its name
-    if kind not in ("smolvlm", "idefics3"):  # AutoConfig also guesses a type from the name of an empty directory
-        raise PhrvlaError(
-            f"{what} {name}: cannot load a SmolVLM config (model type {kind}); "
-            + (todo or "give a SmolVLM directory, or a hub id that is cached or reachable from here")
-        )
-    return vlm
-
-
-def _check_image_size(config: PHRVLAConfig, vlm) -> None:
-    """The frames SmolVLM (`vlm`, its config) sees (`resize_imgs_with_padding`, else each camera's own size) make a
-    square grid of patches (its patch convolution drops leftover pixels) whose side its pixel shuffle divides (was:
-    a reshape or convolution traceback at the first step)."""
-    from lerobot.configs.types import FeatureType
-
-    patch, scale = vlm.vision_config.patch_size, vlm.scale_factor
-    size = config.resize_imgs_with_padding
-    if size is not None:
-        sizes_ok = isinstance(size, list | tuple) and len(size) == 2
-        if not (sizes_ok and all(type(x) is int and x > 0 for x in size)):
-            raise PhrvlaError(f"--policy-set resize_imgs_with_padding: expects [width, height], got {json.dumps(size)}")
-        width, height = size  # lerobot's resize_with_pad(img, width, height)
-        frames = {f"resize_imgs_with_padding={json.dumps(list(size))}": (height, width)}
-    else:  # frames go in at their own size
-        frames = {k: tuple(f.shape[-2:]) for k, f in config.input_features.items() if f.type is FeatureType.VISUAL}
-    for what, (height, width) in frames.items():
-        rows, cols = height // patch, width // patch
-        if rows != cols or rows < 1 or rows % scale:
-            side = max(1, -(-max(rows, cols) // scale)) * scale * patch
-            raise PhrvlaError(
-                f"{what}: frames of height {height} and width {width} make {rows} x {cols} patches of {patch} pixels; "
-                f"{config.vlm_model_name} needs a square grid whose side is a multiple of {scale}, e.g. --policy-set "
-                f"resize_imgs_with_padding=[{side},{side}]"
-            )
-
-
-def _pretrained_config(path: str):
-    from lerobot.configs.policies import PreTrainedConfig
-
-    try:
-        config = PreTrainedConfig.from_pretrained(path)
-    except Exception as e:
-        raise PhrvlaError(
-            f"cannot load a pretrained policy config from {path} ({type(e).__name__}); --policy-path takes a SmolVLA "
-            "checkpoint, e.g. OUTPUT_DIR/checkpoints/last/pretrained_model or the hub id lerobot/smolvla_base"
-        ) from e
-    if config.type not in ("smolvla", "phrvla"):
-        raise PhrvlaError(f"{path} holds a '{config.type}' policy; --policy-path needs a SmolVLA")
-    return config
-
-
-def last_checkpoint(output_dir: Path) -> Path | None:
-    link = Path(output_dir) / "checkpoints" / "last"
-    return link.resolve() if link.exists() else None
-
-
 def make_accelerator(device: str, mixed_precision: str):
     """lerobot's trainer settings: scheduler stepped by us, unused parameters allowed; `mixed_precision` is
     accelerate's ("bf16" or "no", `TrainConfig.precision`; an `accelerate launch --mixed_precision` flag does not
@@ -451,36 +257,6 @@ def make_accelerator(device: str, mixed_precision: str):
     return accelerator
 
 
-@contextmanager
-def _reading_checkpoint(checkpoint: Path):
-    """Files of a checkpoint that are missing, cut short or unreadable become one line."""
-    from safetensors import SafetensorError
-
-    try:
-        yield
-    except (OSError, ValueError, KeyError, SafetensorError) as e:  # json.JSONDecodeError is a ValueError
-        raise PhrvlaError(
-            f"--resume: checkpoint {checkpoint} is damaged or incomplete ({type(e).__name__}: {first_line(e)}); point "
-            f"checkpoints/last at an earlier checkpoint to resume from it, or start a new --output-dir"
-        ) from e
-
-
-def _resume_policy(path: Path) -> PHRVLAPolicy:
-    """The full policy of a checkpoint, every weight loaded (lerobot's default, strict=False, would leave
-    weights the checkpoint lacks at their random init, e.g. a future head of another phrvla version)."""
-    from lerobot.configs.policies import PreTrainedConfig
-
-    try:
-        config = PreTrainedConfig.from_pretrained(path)
-        policy = without_vlm_weights(PHRVLAPolicy, config)  # the checkpoint holds the VLM's weights too
-        return PHRVLAPolicy._load_as_safetensor(policy, str(path / "model.safetensors"), "cpu", strict=True)
-    except RuntimeError as e:
-        raise PhrvlaError(
-            f"--resume: the checkpoint in {path} does not match this phrvla's policy ({first_line(e)}); it was written "
-            "by another phrvla version: start a new --output-dir"
-        ) from e
-
-
 def prepare(cfg: TrainConfig) -> Run:
     """Checks the store against the dataset and builds everything a run needs (or resumes one)."""
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -501,8 +277,8 @@ def prepare(cfg: TrainConfig) -> Run:
         raise PhrvlaError(f"--resume: no checkpoint in {cfg.output_dir}/checkpoints; start without --resume")
     resumed = saved_config = None  # the checkpoint's RUN_SETTINGS, and its policy's config as saved
     if checkpoint is not None:
-        with _reading_checkpoint(checkpoint):
-            resumed = _check_resumable(cfg, accelerator, checkpoint / "training_state", store)
+        with reading_checkpoint(checkpoint):
+            resumed = check_resumable(cfg, accelerator, checkpoint / "training_state", store)
             saved_config = json.loads((checkpoint / "training_state" / PHR_STATE_DIR / "config.json").read_text())
     cameras = cfg.cameras
     if cameras is None and checkpoint is not None:  # the run's own cameras (the default was another before session 7)
@@ -513,49 +289,11 @@ def prepare(cfg: TrainConfig) -> Run:
     reader = TargetReader(store, TargetSpec(cameras, cfg.granularity, cfg.target_type, cfg.horizon, cfg.stride))
     torch.manual_seed(cfg.seed)
     if checkpoint is not None:
-        # its architecture, tokenizer and processor come from the VLM it was built around (every weight from the
-        # checkpoint): a VLM moved or deleted since is named here, not read as a damaged checkpoint
-        vlm = saved_config["vlm_model_name"]
-        where = (
-            "put it back there"
-            if Path(vlm).is_absolute()
-            else "make it reachable (resume from the directory the run started in, or make the hub id cached)"
-        )
-        _check_vlm(
-            vlm,
-            "--resume: the checkpoint's policy was built around the VLM",
-            f"{where} to resume (its config, tokenizer and processor are read from it)",
-        )
-        with _reading_checkpoint(checkpoint):
-            policy = _resume_policy(checkpoint / "training_state" / PHR_STATE_DIR)
+        policy = resumed_policy(checkpoint, saved_config["vlm_model_name"])
+        check_resumed_settings(cfg, policy.config, saved_config, cameras)
     else:
-        base = _pretrained_config(cfg.policy_path) if cfg.policy_path is not None else None
-        config = _policy_config(cfg, store, src.meta, cameras, base)
-        given = "--vlm-path" if cfg.policy_path is None else f"{cfg.policy_path}'s VLM"
-        if any(name == "vlm_model_name" for name, _ in cfg.policy_overrides):  # checked by _policy_config
-            given = "--policy-set vlm_model_name"
-        vlm = _check_vlm(config.vlm_model_name, given)
-        _check_image_size(config, vlm)
-        policy = PHRVLAPolicy(config) if cfg.policy_path is None else without_vlm_weights(PHRVLAPolicy, config)
-        if cfg.policy_path is not None:
-            from phrvla.policy.loading import load_smolvla
-
-            # its own architecture on the CPU, without loading its VLM's weights: the checkpoint holds all of them
-            shell = replace(base, load_vlm_weights=False, device="cpu")
-            try:
-                pretrained = load_smolvla(cfg.policy_path, shell)
-            except (OSError, ValueError) as e:  # e.g. a directory without model.safetensors
-                first = first_line(e) or type(e).__name__
-                raise PhrvlaError(f"cannot load the weights of pretrained policy {cfg.policy_path} ({first})") from e
-            try:
-                missing, unexpected = policy.load_state_dict(pretrained.state_dict(), strict=False)
-            except RuntimeError as e:  # tensor sizes: a --policy-set that changed the architecture
-                first = str(e).split("\n\t")[1] if "\n\t" in str(e) else str(e)
-                raise PhrvlaError(f"weights of {cfg.policy_path} do not fit this SmolVLA config ({first})") from e
-            if unexpected or any(not k.startswith("future_head.") for k in missing):
-                raise PhrvlaError(f"weights of {cfg.policy_path} do not fit SmolVLA ({(unexpected or missing)[0]})")
-    _check_resumed_settings(cfg, policy.config, saved_config, cameras) if checkpoint is not None else None
-    _warn_if_untrained(store, policy.config.vlm_model_name)
+        policy = build_policy(cfg, store, src.meta, cameras)
+    warn_if_untrained(store, policy.config.vlm_model_name)
     # where lerobot's preprocessor puts batches: this run's device (a resumed config holds the one it started on),
     # as its type, as lerobot_train passes it ("cuda": the GPU accelerate made current for this process)
     policy.config.device = accelerator.device.type
@@ -580,7 +318,7 @@ def prepare(cfg: TrainConfig) -> Run:
             PHRDataset(held, reader), batch_size=cfg.batch_size, num_workers=0, collate_fn=collate
         )
     src.close()
-    stats = _stats_digest(src.meta.stats)  # not in the dataset's fingerprint: a recomputed meta/stats.json
+    stats = stats_digest(src.meta.stats)  # not in the dataset's fingerprint: a recomputed meta/stats.json
     if resumed is not None and resumed.get("stats") not in (None, stats):  # recorded since session 13
         raise PhrvlaError(
             f"--resume: the dataset's normalisation stats ({src.root / 'meta' / 'stats.json'}) are not those the "
@@ -605,7 +343,7 @@ def prepare(cfg: TrainConfig) -> Run:
     if checkpoint is not None:
         from lerobot.utils.train_utils import load_training_state
 
-        with _reading_checkpoint(checkpoint):
+        with reading_checkpoint(checkpoint):
             _take_saved_kernel_flags(optimizer, checkpoint)
             start, optimizer, scheduler = load_training_state(checkpoint, optimizer, scheduler)
         _fused_on_cpu(optimizer, cfg.device)  # the saved groups replaced the built ones
@@ -647,9 +385,9 @@ def prepare(cfg: TrainConfig) -> Run:
     if heldout is not None and with_head:
         target_mean = _mean_target(dataset, reader)
     model, optimizer = accelerator.prepare(policy, optimizer)
-    record = {**_run_settings(cfg, accelerator), "train_episodes": train_eps, "heldout_episodes": held_eps}
-    record["store"] = _store_identity(store)
-    record["start"] = _start(cfg)
+    record = {**run_settings(cfg, accelerator), "train_episodes": train_eps, "heldout_episodes": held_eps}
+    record["store"] = store_identity(store)
+    record["start"] = policy_start(cfg)
     record["schedule_steps"] = schedule_steps
     record["stats"] = stats
     return Run(
@@ -711,105 +449,6 @@ def _open_metrics(path: Path, start: int):
     tmp.write_text("".join(kept))
     tmp.replace(path)
     return path.open("a")
-
-
-def _run_settings(cfg: TrainConfig, accelerator) -> dict:
-    """The settings that decide a run's samples, batches and noise, step by step (`StepBatches`, `step_noise`)."""
-    return {
-        "global_batch": cfg.batch_size * accelerator.num_processes, "seed": cfg.seed,
-        "holdout_episodes": cfg.holdout_episodes, "shuffle_targets": cfg.shuffle_targets,
-    }  # fmt: skip
-
-
-def _stats_digest(stats: dict) -> str:
-    """sha256 of a dataset's normalisation stats (`meta.stats`: feature -> statistic -> array, as float64; None, for
-    a dataset without meta/stats.json, which lerobot's normaliser takes as no stats, hashes as empty)."""
-    import hashlib
-
-    import numpy as np
-
-    digest = hashlib.sha256()
-    for key in sorted(stats or {}):
-        for name in sorted(stats[key]):
-            digest.update(f"{key}/{name}:".encode())
-            digest.update(np.ascontiguousarray(np.asarray(stats[key][name], dtype=np.float64)).tobytes())
-    return digest.hexdigest()
-
-
-def _store_identity(store: TargetStore) -> dict:
-    """What decides the values of a store's targets: its dataset and its encoder."""
-    e = store.attrs["encoder"]
-    return {
-        "fingerprint": store.attrs["dataset"]["fingerprint"],
-        **{k: e.get(k) for k in ("name", "weights_sha256", "config_sha256", "image_size", "num_patches", "dim")},
-    }
-
-
-def local_path(name: str | None) -> str | None:
-    """A hub id or directory as a run records it: an existing directory as its absolute path (symbolic links kept,
-    so that e.g. `checkpoints/last` stays the same start when it moves on), anything else as given."""
-    return os.path.abspath(name) if name is not None and Path(name).exists() else name
-
-
-def _start(cfg: TrainConfig) -> dict:
-    """What the run's policy was built from: `--vlm-path` or `--policy-path` (`local_path`)."""
-    return {"vlm_path": local_path(cfg.vlm_path), "policy_path": local_path(cfg.policy_path)}
-
-
-def _same_start(recorded: dict, cfg: TrainConfig) -> bool:
-    """This command names the start the checkpoint recorded: the same string or absolute path (a directory moved
-    away since, given as before), or the same directory by another path (a symbolic link to it)."""
-    for key, given in (("vlm_path", cfg.vlm_path), ("policy_path", cfg.policy_path)):
-        theirs = recorded[key]
-        if (theirs is None) != (given is None):
-            return False
-        if given is None or theirs in (given, os.path.abspath(given)):
-            continue
-        if not (Path(theirs).exists() and Path(given).exists() and os.path.samefile(theirs, given)):
-            return False
-    return True
-
-
-def _check_resumable(cfg: TrainConfig, accelerator, state: Path, store: TargetStore) -> dict | None:
-    """Before anything is built: the checkpoint has steps left, and this command repeats its run's settings and
-    reads the targets it trained on. Returns the checkpoint's RUN_SETTINGS (None where it predates them)."""
-    from lerobot.utils.train_utils import load_training_step
-
-    step = load_training_step(state)
-    if step >= cfg.steps:
-        raise PhrvlaError(f"--resume: the checkpoint is at step {step}, --steps {cfg.steps} leaves nothing to run")
-    saved = state / RUN_SETTINGS
-    if not saved.is_file():
-        log.warning("the checkpoint predates %s: its batch, seed and held-out episodes are not checked", saved.name)
-        return None
-    record, ours = json.loads(saved.read_text()), _run_settings(cfg, accelerator)
-    theirs = {k: record.get(k) for k in ours}
-    if theirs != ours:
-        raise PhrvlaError(
-            f"--resume: the checkpoint was trained with {theirs}, this command asks for {ours}; a resumed run "
-            "must repeat them to see the same samples and batches (or start a new --output-dir)"
-        )
-    if "store" not in record:  # written before session 11
-        log.warning("the checkpoint does not record its store and episodes: they are not checked")
-        return None
-    theirs, ours = record.get("start"), _start(cfg)  # written since session 12
-    if theirs is not None and not _same_start(theirs, cfg):
-        flag = "--vlm-path" if theirs["vlm_path"] is not None else "--policy-path"
-        asked = "--vlm-path" if ours["vlm_path"] is not None else "--policy-path"
-        raise PhrvlaError(
-            f"--resume: the checkpoint's policy was built from {flag} {theirs['vlm_path'] or theirs['policy_path']}, "
-            f"this command gives {asked} {ours['vlm_path'] or ours['policy_path']}; a resumed run keeps its policy: "
-            "give the same, or start a new --output-dir"
-        )
-    here = _store_identity(store)
-    for key, value in record["store"].items():
-        if here.get(key) != value:
-            what = "dataset fingerprint" if key == "fingerprint" else f"encoder {key}"
-            raise PhrvlaError(
-                f"--resume: the checkpoint was trained on targets of another store ({what} {value}, {store.path} "
-                f"has {here.get(key)}); resume with the --targets it trained on, or start a new --output-dir"
-            )
-    return record
 
 
 def _split_episodes(
@@ -876,57 +515,6 @@ def _has_target_steps(cfg: TrainConfig, store: TargetStore, train_eps: list[int]
         )  # fmt: skip
         return False
     return bool(held_eps)
-
-
-def _check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, saved: dict, cameras: tuple[str, ...]) -> None:
-    """This command repeats the checkpoint's target settings, and asks for no other policy (`saved`: the policy's
-    config.json as the checkpoint holds it)."""
-    ours = (cameras, cfg.granularity, cfg.target_type, cfg.lambda_align, cfg.horizon, cfg.stride)
-    theirs = (
-        tuple(config.target_cameras), config.target_granularity, config.target_type,
-        config.lambda_align, config.target_horizon, config.target_stride,
-    )  # fmt: skip
-    if cfg.lambda_align == 0 and config.lambda_align == 0:  # plain SmolVLA: no head, the target settings unused
-        ours, theirs = ours[3], theirs[3]
-    if ours != theirs:
-        raise PhrvlaError(
-            f"--resume: the checkpoint was trained with cameras/granularity/target/lambda/horizon/stride {theirs}, "
-            f"this command asks for {ours}; use the same settings or a new --output-dir"
-        )
-    # the policy comes from the checkpoint: a --policy-set or --policy-cameras it does not have would go unused.
-    # Compared as JSON, as the checkpoint saved them (nested configs and enums included); not the device, which
-    # is this run's (--device)
-    for name, value in _policy_overrides(cfg).items():
-        theirs = saved.get(name)
-        if name != "device" and theirs != json.loads(json.dumps(value)):
-            raise PhrvlaError(
-                f"--resume: the checkpoint's policy has {name}={json.dumps(theirs)}, this command sets "
-                f"--policy-set {name}={json.dumps(value)}; a resumed run keeps its policy: drop it or start a new "
-                "--output-dir"
-            )
-    if cfg.policy_cameras is not None:
-        from lerobot.configs.types import FeatureType
-
-        seen = sorted(  # SmolVLA's placeholder cameras (`empty_cameras`) are its own, not the dataset's
-            k
-            for k, f in config.input_features.items()
-            if f.type is FeatureType.VISUAL and not k.startswith("observation.images.empty_camera_")
-        )
-        if sorted(cfg.policy_cameras) != seen:
-            raise PhrvlaError(
-                f"--resume: the checkpoint's policy sees {', '.join(seen)}, this command asks for --policy-cameras "
-                f"{','.join(cfg.policy_cameras)}; a resumed run keeps its policy: drop it or start a new --output-dir"
-            )
-
-
-def _warn_if_untrained(store: TargetStore, vlm: str) -> None:
-    from phrvla import RANDOM_INIT_FLAG
-
-    if store.attrs["encoder"].get("random_init"):
-        log.warning("WARNING: the store's targets come from a randomly initialised encoder (tests/demo)")
-    config = Path(vlm) / "config.json"
-    if config.is_file() and json.loads(config.read_text()).get(RANDOM_INIT_FLAG):
-        log.warning("WARNING: the VLM at %s is randomly initialised (built by phrvla.tiny for tests and demos)", vlm)
 
 
 def _mean_target(dataset, reader: TargetReader, max_samples: int = 512) -> torch.Tensor:

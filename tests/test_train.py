@@ -1079,12 +1079,12 @@ def test_the_frame_sizes_smolvlm_takes_are_those_its_patch_grid_and_pixel_shuffl
     from transformers import AutoConfig
 
     from phrvla.policy.configuration_phrvla import PHRVLAConfig
-    from phrvla.train import _check_image_size
+    from phrvla.policy_build import check_image_size
 
     def check(resize, cameras=None):
         features = {k: PolicyFeature(type=FeatureType.VISUAL, shape=(3, *hw)) for k, hw in (cameras or {}).items()}
         config = PHRVLAConfig(vlm_model_name=str(vlm_dir), resize_imgs_with_padding=resize, input_features=features)
-        _check_image_size(config, AutoConfig.from_pretrained(vlm_dir))
+        check_image_size(config, AutoConfig.from_pretrained(vlm_dir))
 
     # the tiny VLM: 16-pixel patches, pixel shuffle by 2; leftover pixels are dropped by the patch convolution
     for fits in ((64, 64), (72, 64), (40, 40), (128, 128)):  # 4 x 4, 4 x 4, 2 x 2, 8 x 8 patches
