@@ -31,6 +31,7 @@ it evaluates. An output made with other settings stops the pipeline, naming the 
 from __future__ import annotations
 
 import functools
+import io
 import json
 import logging
 import os
@@ -49,6 +50,7 @@ from phrvla.errors import PhrvlaError
 log = logging.getLogger(__name__)
 TINY = "tiny"
 _NOT_BUILT: set[str] = set()  # the tiny models of this (dry) run not built yet
+_REPLACED: dict[str, str] = {}  # the stores this run's precompute step replaces (overwrite = true) -> why
 # what a lambda = 0 run (plain SmolVLA, no head) records but never uses
 HEAD_ONLY = ("target_granularity", "target_type", "target_horizon", "target_stride", "target_cameras",
              "target_num_patches", "target_dim")  # fmt: skip
@@ -509,6 +511,8 @@ def _precompute_todo(argv: list[str], where: str) -> list[str] | None:
         raise PhrvlaError(
             f"{where}: {args.out} was made with {why}; delete it, or set overwrite = true in [precompute] to replace it"
         )
+    if why:
+        _REPLACED[str(args.out)] = why  # the runs trained on it are refused before it is replaced
     position = {e.index: i for i, e in enumerate(store.episodes())}
     complete = store.complete()
     return [] if why or not all(complete[position[e.index]] for e in episodes) else None
@@ -584,6 +588,11 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
     from phrvla.train import default_target_camera
 
     step = load_training_step(state)
+    if str(args.targets) in _REPLACED:  # the precompute step would replace the targets it trained on
+        return step, (
+            f"the targets of {args.targets} as it is, which [precompute] overwrite = true replaces (it was made with "
+            f"{_REPLACED[str(args.targets)]})"
+        )
     recorded = json.loads((state / PHR_STATE_DIR / "config.json").read_text())
     if (state / RUN_SETTINGS).is_file():  # absent from checkpoints older than it
         recorded |= json.loads((state / RUN_SETTINGS).read_text())
@@ -646,12 +655,44 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
             name = CONFIG_NAMES.get(key, key)  # as the config writes it
             old, new = (_as_written(key, v) for v in (recorded[key], value))
             return step, f"{name} = {old}, the config asks for {name} = {new}"
+    if store is not None:  # the rest of the policy config, e.g. a policy_set field removed from the config
+        fresh = _new_run_config(args, store, tuple(asked.get("target_cameras", recorded["target_cameras"])))
+        ignored = {"device", *(HEAD_ONLY if "target_granularity" not in asked else ())}
+        for key, value in (fresh or {}).items():  # the fields the config sets are equal (above)
+            if key not in ignored and key in recorded and recorded[key] != value:
+                old, new = json.dumps(recorded[key]), json.dumps(value)
+                return step, f"{key} = {old}, where a run started with this config gets {key} = {new} (policy_set)"
     if step > args.steps:
         return step, f"{step} steps, the config asks for steps = {args.steps}"
     made = store.attrs.get("created") if store is not None else None  # the store was made (again) then
     if made and datetime.fromisoformat(made).timestamp() > (state / TRAINING_STEP).stat().st_mtime:
         return step, f"the targets of an earlier {args.targets} (made again at {store.attrs['created']})"
     return step, None
+
+
+def _new_run_config(args, store, cameras: tuple[str, ...]) -> dict | None:
+    """The policy config a run started now with phrvla-train `args` would get, as its config.json writes it; None
+    where it cannot be told here (a `policy_path` whose config cannot be read: a hub id not cached)."""
+    import draccus
+
+    from phrvla.cli.train import config_from_args
+    from phrvla.policy_build import policy_config, pretrained_config
+
+    cfg = config_from_args(args, device="cpu")
+    quiet = logging.getLogger("phrvla.policy_build")  # its notes are the trainer's, for a run it starts
+    level = quiet.level
+    quiet.setLevel(logging.WARNING)
+    try:
+        base = pretrained_config(cfg.policy_path) if cfg.policy_path is not None else None
+        config = policy_config(cfg, store, _dataset(args, store).meta, cameras, base)
+    except PhrvlaError:
+        return None
+    finally:
+        quiet.setLevel(level)
+    out = io.StringIO()
+    with draccus.config_type("json"):
+        draccus.dump(config, out)
+    return json.loads(out.getvalue())
 
 
 def _as_written(key: str, value) -> str:
@@ -743,8 +784,12 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
     _NOT_BUILT.clear()  # a dry run builds nothing: a store made with such a model is compared once it is built
     _NOT_BUILT.update(str(path) for path in _tiny_models(p))
     _source.cache_clear()  # read again for this run: a dataset may have been recorded or replaced since
-    for s in p.steps:  # a run the config changed is refused before any step runs (a precompute would extend the
-        if s.cli == "phrvla-train":  # store it trained on, and restoring the config could not undo that)
+    _REPLACED.clear()
+    # a store or run the config changed is refused before any step runs: a precompute would extend or replace the
+    # store a run trained on, and restoring the config could not undo that (the precompute steps first: they say
+    # which stores they replace). The main loop asks each step again: a recording may have changed its answer
+    for s in p.steps:
+        if s.cli in ("phrvla-precompute", "phrvla-train"):
             s.todo()
     ran = set()  # the steps run (or, in a dry run, that would run)
     for s in p.steps:

@@ -13,7 +13,7 @@ from functools import partial
 from pathlib import Path
 
 import pytest
-from conftest import FRONT, REPO_ID, TINY_POLICY, WRIST
+from conftest import FRONT, REPO_ID, TINY_POLICY, WRIST, tree_digest
 
 from phrvla.cli import pipeline as pipeline_cli
 from phrvla.errors import PhrvlaError, run_cli
@@ -245,6 +245,9 @@ def test_the_runner_runs_every_stage_and_a_rerun_skips_what_is_done(trained, rer
     assert rc == 0
     for step in ("precompute targets", "train phr-s0", "train baseline-s0"):
         assert f"skip (done): {step}" in printed
+    # a policy_set field removed whose value is the trainer's own (SmolVLA's default) changes nothing
+    rc, printed, _ = _cli(capsys, rerun((', attention_mode = "cross_attn"', "")))
+    assert rc == 0 and "skip (done): train phr-s0" in printed
 
 
 @pytest.mark.slow
@@ -256,6 +259,9 @@ def test_the_runner_runs_every_stage_and_a_rerun_skips_what_is_done(trained, rer
         ("batch_size = 2", "batch_size = 1", "train phr-s0", "batch_size = 2, the config asks for batch_size = 1"),
         ("chunk_size = 10", "chunk_size = 20", "train phr-s0", "chunk_size = 10, the config asks for chunk_size = 20"),
         ("\nsteps = 2", "\nsteps = 1", "train phr-s0", "2 steps, the config asks for steps = 1"),
+        # a policy_set field removed: a run started now would get the trainer's value (was: "skip (done)")
+        ("head_num_heads = 2, ", "", "train phr-s0",
+         "head_num_heads = 2, where a run started with this config gets head_num_heads = 4 (policy_set)"),
         ("num_workers = 0", 'num_workers = 0\npolicy_cameras = ["observation.images.front"]', "train phr-s0",
          'policy_cameras = ["observation.images.front", "observation.images.wrist"], the config asks for '
          'policy_cameras = ["observation.images.front"]'),
@@ -314,6 +320,10 @@ def test_a_run_on_other_episodes_or_cameras_than_the_defaults_give_now_is_refuse
     # started from another VLM or pretrained policy than the config names now (was: "skip (done)")
     refused((record, lambda r: {**r, "start": {"vlm_path": "/elsewhere/smolvlm", "policy_path": None}}),
             "vlm_path /elsewhere/smolvlm, the config gives vlm_path ")  # fmt: skip
+    # trained with policy_set load_vlm_weights = false (a random backbone), which the config leaves out now: a
+    # --vlm-path run loads the VLM's weights (was: "skip (done)", and a raised `steps` resumed it)
+    refused((config, lambda c: {**c, "load_vlm_weights": False}),
+            "load_vlm_weights = false, where a run started with this config gets load_vlm_weights = true")  # fmt: skip
     wrist_only = lambda c: {**c, "input_features": {k: v for k, v in c["input_features"].items() if k != FRONT}}  # noqa: E731
     refused(
         (config, wrist_only),
@@ -381,11 +391,28 @@ def test_runs_trained_on_a_store_made_again_are_refused(rerun, capsys):
 
     attrs = zarr.open_group(out / "store.zarr", mode="r+").attrs
     attrs["created"] = datetime.fromtimestamp(state.stat().st_mtime - 10, UTC).isoformat(timespec="seconds")
+    assert _cli(capsys, rerun())[0] == 0  # the store it trained on
+    # phrvla-precompute made it again by hand since: a run trained on the earlier store is refused
+    attrs["created"] = datetime.now(UTC).isoformat(timespec="seconds")
+    rc, printed, err = _cli(capsys, rerun())  # was: "skip (done)" for every step, the old store kept
+    assert f"step 'train phr-s0': {out / 'runs' / 'phr-s0'} was trained with the targets of an earlier" in _error(
+        rc, err
+    )
+    # a config whose precompute step would replace the store: refused before it does, in a dry run too (was: the
+    # store was replaced first, then the runs refused, so restoring the config could not bring their targets back)
+    attrs["created"] = datetime.fromtimestamp(state.stat().st_mtime - 20, UTC).isoformat(timespec="seconds")
+    before = tree_digest(out / "store.zarr")
     new_store = (SIGLIP, SIGLIP + '\ncameras = ["observation.images.wrist"]\noverwrite = true')
-    rc, printed, err = _cli(capsys, rerun(new_store))  # was: "skip (done)" for every step, the old store kept
-    line = _error(rc, err)
-    assert "pipeline exp: precompute targets\n" in printed  # phrvla-precompute replaced the store
-    assert f"step 'train phr-s0': {out / 'runs' / 'phr-s0'} was trained with the targets of an earlier" in line
+    for dry in ((), ("--dry-run",)):
+        rc, printed, err = _cli(capsys, rerun(new_store), *dry)
+        line = _error(rc, err)
+        assert "precompute targets" not in printed and "skip (done)" not in printed
+        assert (
+            f"step 'train phr-s0': {out / 'runs' / 'phr-s0'} was trained with the targets of {out / 'store.zarr'}"
+            in line
+        )
+        assert "as it is, which [precompute] overwrite = true replaces (it was made with cameras" in line
+    assert tree_digest(out / "store.zarr") == before
 
 
 def test_results_put_runs_side_by_side_with_the_spread_over_seeds(tmp_path, dataset_root):
