@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections import Counter
 from pathlib import Path
@@ -12,6 +13,8 @@ import numpy as np
 from phrvla.dataset import LeRobotSource
 from phrvla.errors import PhrvlaError, listed
 from phrvla.store import ARRAYS, FRAMES_DIGEST, DamagedStoreError, TargetStore, being_read, being_written
+
+log = logging.getLogger(__name__)
 
 
 def summarize_dataset(src: LeRobotSource) -> dict:
@@ -213,10 +216,12 @@ def read_metrics(run_dir: str | Path) -> list[dict]:
     """
     path = Path(run_dir).expanduser() / "metrics.jsonl"
     try:
-        lines = path.read_text().splitlines()
+        data = path.read_bytes()
+        lines = data.decode().splitlines()
     except (OSError, UnicodeDecodeError) as e:
         raise PhrvlaError(f"cannot read {path}: {e}") from e
     by_step: dict[int, dict] = {}
+    last = max((n for n, line in enumerate(lines, start=1) if line.strip()), default=0)
     for n, line in enumerate(lines, start=1):
         if not line.strip():
             continue
@@ -224,6 +229,9 @@ def read_metrics(run_dir: str | Path) -> list[dict]:
             record = json.loads(line)
         except json.JSONDecodeError:
             record = None
+            if n == last and not data.endswith(b"\n"):  # a crash cut the last write short
+                log.warning("%s: its last line (%d) was cut short (the run crashed writing it); left out", path, n)
+                continue
         if not isinstance(record, dict) or not isinstance(record.get("step"), int):
             raise PhrvlaError(f"{path} line {n} is not a JSON object with an integer 'step'; is it a phrvla-train log?")
         by_step[record["step"]] = record
@@ -244,7 +252,8 @@ def _last(records: list[dict], key: str) -> float | None:
 
 
 def summarize_run(path: str | Path, label: str, records: list[dict]) -> dict:
-    """Steps logged and the last losses and held-out R² of a training run."""
+    """Steps logged and the last losses and held-out R² of a training run, with what its last checkpoint says of
+    the R²'s trivial predictor (`r2_against`: zero dynamics or the mean absolute latent) and `shuffle_targets`."""
     return {
         "path": str(path),
         "label": label,
@@ -252,7 +261,26 @@ def summarize_run(path: str | Path, label: str, records: list[dict]) -> dict:
         "first_step": records[0]["step"],
         "last_step": records[-1]["step"],
         **{key: _last(records, key) for key in ("loss", "loss_vla", "loss_align", "heldout_r2")},
+        **_run_setup(Path(path).expanduser()),
     }
+
+
+def _run_setup(run_dir: Path) -> dict:
+    """`r2_against` and `shuffle_targets` from the run's last checkpoint (None where it has none, or older)."""
+    from phrvla.resume import PHR_STATE_DIR, RUN_SETTINGS, last_checkpoint
+
+    setup = {"r2_against": None, "shuffle_targets": None}
+    last = last_checkpoint(run_dir)
+    if last is None:
+        return setup
+    try:
+        config = json.loads((last / "training_state" / PHR_STATE_DIR / "config.json").read_text())
+        setup["r2_against"] = {"dynamics": "zero", "absolute": "mean"}.get(config.get("target_type"))
+        settings = json.loads((last / "training_state" / RUN_SETTINGS).read_text())
+        setup["shuffle_targets"] = settings.get("shuffle_targets")
+    except (OSError, ValueError, AttributeError):  # a checkpoint without them, or cut short: left unsaid
+        pass
+    return setup
 
 
 def format_summary(summary: dict) -> str:
@@ -265,7 +293,11 @@ def format_summary(summary: dict) -> str:
                 f"({r['first_step']}..{r['last_step']})"
             )
             values = ", ".join(f"{k} {_fmt(r[k])}" for k in ("loss", "loss_vla", "loss_align", "heldout_r2"))
-            lines.append(f"  last {values}")
+            against = {"zero": " (against zero dynamics)", "mean": " (against the mean latent)"}
+            scored = r["heldout_r2"] is not None
+            lines.append(f"  last {values}{against.get(r.get('r2_against'), '') if scored else ''}")
+            if r.get("shuffle_targets"):
+                lines.append("  a control: --shuffle-targets (each sample trained on another sample's targets)")
         return "\n".join(lines)
     if summary["kind"] == "dataset":
         s = summary

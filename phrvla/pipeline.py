@@ -53,7 +53,7 @@ _NOT_BUILT: set[str] = set()  # the tiny models of this (dry) run not built yet
 _REPLACED: dict[str, str] = {}  # the stores this run's precompute step replaces (overwrite = true) -> why
 # what a lambda = 0 run (plain SmolVLA, no head) records but never uses
 HEAD_ONLY = ("target_granularity", "target_type", "target_horizon", "target_stride", "target_cameras",
-             "target_num_patches", "target_dim")  # fmt: skip
+             "target_num_patches", "target_dim", "head_width", "head_num_heads")  # fmt: skip
 # what a checkpoint records (`RUN_SETTINGS`, the PHR config) -> the [train] key that sets it
 CONFIG_NAMES = {
     "global_batch": "batch_size",
@@ -658,6 +658,8 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
     if store is not None:  # the rest of the policy config, e.g. a policy_set field removed from the config
         fresh = _new_run_config(args, store, tuple(asked.get("target_cameras", recorded["target_cameras"])))
         ignored = {"device", *(HEAD_ONLY if "target_granularity" not in asked else ())}
+        if fresh is not None and fresh["head_width"] is None:  # its VLM's config not readable here: not resolved
+            ignored.add("head_width")
         for key, value in (fresh or {}).items():  # the fields the config sets are equal (above)
             if key not in ignored and key in recorded and recorded[key] != value:
                 old, new = json.dumps(recorded[key]), json.dumps(value)
@@ -676,15 +678,20 @@ def _new_run_config(args, store, cameras: tuple[str, ...]) -> dict | None:
     import draccus
 
     from phrvla.cli.train import config_from_args
-    from phrvla.policy_build import policy_config, pretrained_config
+    from phrvla.policy_build import as_built, check_vlm, policy_config
 
     cfg = config_from_args(args, device="cpu")
     quiet = logging.getLogger("phrvla.policy_build")  # its notes are the trainer's, for a run it starts
     level = quiet.level
     quiet.setLevel(logging.WARNING)
     try:
-        base = pretrained_config(cfg.policy_path) if cfg.policy_path is not None else None
+        base = _pretrained_config(cfg.policy_path) if cfg.policy_path is not None else None
         config = policy_config(cfg, store, _dataset(args, store).meta, cameras, base)
+        try:
+            vlm = check_vlm(config.vlm_model_name, "vlm_path")
+        except PhrvlaError:  # not readable here (a hub id not cached): the head width is not compared
+            vlm = None
+        config = as_built(config, vlm)
     except PhrvlaError:
         return None
     finally:
@@ -700,6 +707,14 @@ def _as_written(key: str, value) -> str:
     if key == "target_cameras" and isinstance(value, list):
         return json.dumps(value[0]) if len(value) == 1 else f'"multicam" ({", ".join(value)})'
     return json.dumps(value)
+
+
+@functools.cache
+def _pretrained_config(path: str):
+    """A `policy_path`'s config, read once per pipeline run (a hub id: one look-up; `run` clears it)."""
+    from phrvla.policy_build import pretrained_config
+
+    return pretrained_config(path)
 
 
 @functools.cache
@@ -784,6 +799,7 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
     _NOT_BUILT.clear()  # a dry run builds nothing: a store made with such a model is compared once it is built
     _NOT_BUILT.update(str(path) for path in _tiny_models(p))
     _source.cache_clear()  # read again for this run: a dataset may have been recorded or replaced since
+    _pretrained_config.cache_clear()
     _REPLACED.clear()
     # a store or run the config changed is refused before any step runs: a precompute would extend or replace the
     # store a run trained on, and restoring the config could not undo that (the precompute steps first: they say

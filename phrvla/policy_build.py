@@ -53,6 +53,22 @@ def build_policy(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str,
     return policy
 
 
+def as_built(config: PHRVLAConfig, vlm=None) -> PHRVLAConfig:
+    """A copy of `config` as building the policy completes it, and its checkpoint records it: SmolVLA's placeholder
+    cameras (`empty_cameras`, lerobot's `validate_features`) and the head width resolved from the action expert's
+    (`PHRVLAPolicy`); `vlm`: the VLM's config (None: the head width is left unresolved)."""
+    import copy
+
+    from phrvla.policy.future_head import default_head_width
+
+    config = copy.deepcopy(config)
+    config.validate_features()
+    if config.lambda_align > 0 and config.head_width is None and vlm is not None:
+        expert = int(vlm.text_config.hidden_size * config.expert_width_multiplier)  # SmolVLMWithExpertModel's
+        config.head_width = default_head_width(expert, config.head_num_heads)
+    return config
+
+
 def policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str, ...], base=None) -> PHRVLAConfig:
     """The run's policy config; `base`: the config of the pretrained SmolVLA it starts from (`--policy-path`)."""
     from lerobot.configs.types import FeatureType

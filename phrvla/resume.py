@@ -141,8 +141,9 @@ def check_resumable(cfg: TrainConfig, accelerator, state: Path, store: TargetSto
     theirs = {k: record.get(k) for k in ours}
     if theirs != ours:
         raise PhrvlaError(
-            f"--resume: the checkpoint was trained with {theirs}, this command asks for {ours}; a resumed run "
-            "must repeat them to see the same samples and batches (or start a new --output-dir)"
+            f"--resume: the checkpoint was trained with {_differing(theirs, ours)}; a resumed run must repeat them "
+            "(the global batch is --batch-size x processes) to see the same samples and batches, or start a new "
+            "--output-dir"
         )
     if "store" not in record:  # written before session 11
         log.warning("the checkpoint does not record its store and episodes: they are not checked")
@@ -167,20 +168,36 @@ def check_resumable(cfg: TrainConfig, accelerator, state: Path, store: TargetSto
     return record
 
 
+SETTING_NAMES = {"global_batch": "global batch", "seed": "--seed",
+                 "holdout_episodes": "--holdout-episodes", "shuffle_targets": "--shuffle-targets"}  # fmt: skip
+
+
+def _differing(theirs: dict, ours: dict) -> str:
+    """The settings that differ, as flags: "--lambda 0.02, this command asks for --lambda 0.05"."""
+    show = lambda v: "+".join(v) if isinstance(v, tuple) else json.dumps(v)  # noqa: E731
+    keys = [k for k in ours if theirs.get(k) != ours[k]]
+    name = lambda k: SETTING_NAMES.get(k, f"--{k}")  # noqa: E731
+    return (
+        ", ".join(f"{name(k)} {show(theirs.get(k))}" for k in keys)
+        + ", this command asks for "
+        + ", ".join(f"{name(k)} {show(ours[k])}" for k in keys)
+    )
+
+
 def check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, saved: dict, cameras: tuple[str, ...]) -> None:
     """This command repeats the checkpoint's target settings, and asks for no other policy (`saved`: the policy's
     config.json as the checkpoint holds it)."""
-    ours = (cameras, cfg.granularity, cfg.target_type, cfg.lambda_align, cfg.horizon, cfg.stride)
-    theirs = (
-        tuple(config.target_cameras), config.target_granularity, config.target_type,
-        config.lambda_align, config.target_horizon, config.target_stride,
-    )  # fmt: skip
+    ours = {"camera": cameras, "granularity": cfg.granularity, "target": cfg.target_type,
+            "lambda": cfg.lambda_align, "horizon": cfg.horizon, "stride": cfg.stride}  # fmt: skip
+    theirs = {"camera": tuple(config.target_cameras), "granularity": config.target_granularity,
+              "target": config.target_type, "lambda": config.lambda_align, "horizon": config.target_horizon,
+              "stride": config.target_stride}  # fmt: skip
     if cfg.lambda_align == 0 and config.lambda_align == 0:  # plain SmolVLA: no head, the target settings unused
-        ours, theirs = ours[3], theirs[3]
+        ours, theirs = {"lambda": ours["lambda"]}, {"lambda": theirs["lambda"]}
     if ours != theirs:
         raise PhrvlaError(
-            f"--resume: the checkpoint was trained with cameras/granularity/target/lambda/horizon/stride {theirs}, "
-            f"this command asks for {ours}; use the same settings or a new --output-dir"
+            f"--resume: the checkpoint was trained with {_differing(theirs, ours)}; use the same settings or a new "
+            "--output-dir"
         )
     # the policy comes from the checkpoint: a --policy-set or --policy-cameras it does not have would go unused.
     # Compared as JSON, as the checkpoint saved them (nested configs and enums included); not the device, which

@@ -310,8 +310,9 @@ def prepare(cfg: TrainConfig) -> Run:
             + (f" or lower --holdout-episodes (now {num_held})" if num_held else "")
         )
     heldout = None
-    if cfg.eval_every and not held_eps and accelerator.is_main_process:
-        log.warning("--eval-every %d: this run holds no episode out, so there is no R² to report", cfg.eval_every)
+    if cfg.eval_every and accelerator.is_main_process and (cfg.lambda_align == 0 or not held_eps):
+        why = "--lambda 0 trains no future head" if cfg.lambda_align == 0 else "this run holds no episode out"
+        log.warning("--eval-every %d: %s, so there is no R² to report", cfg.eval_every, why)
     if _has_target_steps(cfg, store, train_eps, held_eps):  # and refuses training samples that have none
         held = LeRobotDataset(src.repo_id, root=src.root, episodes=held_eps, delta_timestamps=delta_timestamps)
         heldout = torch.utils.data.DataLoader(
@@ -372,6 +373,11 @@ def prepare(cfg: TrainConfig) -> Run:
     what = (
         f"targets {'+'.join(cameras)} of {cfg.target_type}, {cfg.granularity}, horizon {cfg.horizon} x stride "
         f"{cfg.stride}: {reader.bytes_per_sample() / 1e3:.1f} kB per sample read from the store"
+        + (
+            " (--shuffle-targets: a control, each sample paired with another sample's targets)"
+            if cfg.shuffle_targets
+            else ""
+        )
         if with_head
         else "lambda = 0: plain SmolVLA training, no future head, no targets read"
     )
@@ -495,8 +501,8 @@ def _episodes_line(
 def _has_target_steps(cfg: TrainConfig, store: TargetStore, train_eps: list[int], held_eps: list[int]) -> bool:
     """Refuses a run whose training samples have no target step inside their episode (the head would learn
     nothing: every step masked); False, with a warning, when the held-out ones have none (no R² to report)."""
-    if cfg.lambda_align == 0:
-        return bool(held_eps)
+    if cfg.lambda_align == 0:  # no head: nothing to score
+        return False
     length = {e.index: e.length for e in store.episodes()}
     longest = max(length[e] for e in train_eps)  # step k of frame t is inside its episode when t + k·S <= last
     if longest <= cfg.stride:

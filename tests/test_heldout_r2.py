@@ -58,8 +58,12 @@ def _final_r2(store, out, vlm_dir, shuffle: bool) -> float:
 
 
 @pytest.mark.slow
-def test_heldout_r2_is_positive_with_real_targets_and_not_with_shuffled_ones(tmp_path, fade_store, vlm_dir):
-    real = _final_r2(fade_store, tmp_path / "real", vlm_dir, shuffle=False)
-    shuffled = _final_r2(fade_store, tmp_path / "shuffled", vlm_dir, shuffle=True)
+def test_heldout_r2_is_positive_with_real_targets_and_not_with_shuffled_ones(tmp_path, fade_store, vlm_dir, caplog):
+    control = "--shuffle-targets: a control, each sample paired with another sample's targets"
+    with caplog.at_level("INFO", logger="phrvla"):
+        real = _final_r2(fade_store, tmp_path / "real", vlm_dir, shuffle=False)
+        assert control not in caplog.text
+        shuffled = _final_r2(fade_store, tmp_path / "shuffled", vlm_dir, shuffle=True)
+        assert control in caplog.text  # the control says it is one (was: its log read like a real run's)
     assert real > REAL_MIN_R2, (real, shuffled)
     assert shuffled <= 0, (real, shuffled)

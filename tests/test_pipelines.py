@@ -284,11 +284,31 @@ def test_outputs_made_with_other_settings_are_refused_not_reused(rerun, capsys, 
 
 
 @pytest.mark.slow
+def test_a_run_is_compared_on_the_config_its_build_completed(tmp_path, dataset_root, siglip_dir, vlm_dir, capsys):
+    # the head width left to the trainer (resolved from the expert's width) and SmolVLA's placeholder cameras
+    # (`empty_cameras`) are added to the config as the policy is built (was: such runs refused on every rerun)
+    kept = [(k, v) for k, v in TINY_POLICY if k != "head_width"]
+    policy_set = "{ " + ", ".join(f"{k} = {json.dumps(list(v) if isinstance(v, tuple) else v)}" for k, v in kept)
+    text = BASE.format(
+        out=tmp_path / "out", repo=REPO_ID, root=dataset_root, siglip=siglip_dir, vlm=vlm_dir,
+        policy_set=policy_set + ", empty_cameras = 1 }",
+    ).replace("\nsteps = 2", "\nsteps = 1")  # fmt: skip
+    config = _write(tmp_path, text)
+    assert _cli(capsys, config)[0] == 0
+    recorded = json.loads((tmp_path / "out" / "runs" / "phr-s0" / "checkpoints" / "last" / "training_state" /
+                           "phrvla_policy" / "config.json").read_text())  # fmt: skip
+    assert recorded["head_width"] is not None and "observation.images.empty_camera_0" in recorded["input_features"]
+    rc, printed, err = _cli(capsys, config)
+    assert rc == 0, err[-2000:]
+    assert "skip (done): train phr-s0" in printed and "skip (done): train baseline-s0" in printed
+
+
+@pytest.mark.slow
 def test_a_baseline_is_not_refused_over_settings_only_the_head_uses(rerun, capsys):
     # lambda = 0 trains plain SmolVLA: no head, no targets read (was: "trained with target_horizon 3, the config
     # asks for 4; delete ... to train it again")
     edits = (RUNS, ""), ("horizon = 3", 'horizon = 2\ngranularity = "mean"'), ("\nsteps = 2", "\nsteps = 3")
-    rc, printed, err = _cli(capsys, rerun(*edits))
+    rc, printed, err = _cli(capsys, rerun(*edits, ("head_num_heads = 2, ", "")))  # no head: its fields unused
     assert rc == 0, err[-2000:]
     assert "pipeline exp: train baseline-s0 (resuming)" in printed  # and the trainer resumes it
     metrics = rerun.out / "runs" / "baseline-s0" / "metrics.jsonl"

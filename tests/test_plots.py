@@ -19,6 +19,7 @@ from conftest import FRONT, LENGTHS, REPO_ID, TINY_POLICY, WRIST, copy_tree, ins
 
 from phrvla import tiny
 from phrvla.dataset import LeRobotSource
+from phrvla.errors import PhrvlaError
 from phrvla.inspect import read_metrics
 from phrvla.plots import episode_norms, grid_extent, heatmap_figure, training_figure
 from phrvla.store import TargetStore
@@ -155,11 +156,40 @@ def test_run_figures_overlay_runs_with_their_curves(runs, tmp_path, capsys):
     assert inspect(phr) == 0 and "training run phr" in capsys.readouterr().out
 
 
+def test_a_run_summary_names_its_r2_baseline_and_a_shuffled_control(runs, tmp_path, capsys):
+    phr, baseline = runs
+    s = _json(capsys, phr, baseline)
+    assert [(r["r2_against"], r["shuffle_targets"]) for r in s["runs"]] == [("zero", False), (None, None)]
+    assert inspect(phr) == 0
+    text = capsys.readouterr().out
+    assert "(against zero dynamics)" in text and "--shuffle-targets" not in text
+    # the same run as an absolute-latent control (was: a control run read like a real one, its R² unlabelled)
+    control = copy_tree(phr, tmp_path / "control")
+    state = control / "checkpoints" / "last" / "training_state"
+    for name, key, value in (("phrvla_policy/config.json", "target_type", "absolute"),
+                             ("phrvla_run.json", "shuffle_targets", True)):  # fmt: skip
+        (state / name).write_text(json.dumps({**json.loads((state / name).read_text()), key: value}))
+    assert inspect(control) == 0
+    text = capsys.readouterr().out
+    assert "(against the mean latent)" in text
+    assert "a control: --shuffle-targets (each sample trained on another sample's targets)" in text
+
+
 def test_a_resumed_run_keeps_the_last_record_of_a_step(tmp_path):
     (tmp_path / "metrics.jsonl").write_text(
         '{"step": 1, "loss_vla": 3}\n{"step": 2, "loss_vla": 2}\n{"step": 2, "loss_vla": 1}\n'
     )
     assert [(m["step"], m["loss_vla"]) for m in read_metrics(tmp_path)] == [(1, 3), (2, 1)]
+
+
+def test_a_last_line_cut_short_by_a_crash_is_left_out_with_a_warning(tmp_path, caplog):
+    (tmp_path / "metrics.jsonl").write_text('{"step": 1, "loss_vla": 3}\n{"step": 2, "loss_vla": 2}\n{"step": 3, "lo')
+    with caplog.at_level("WARNING", logger="phrvla"):  # was: refused whole, "is it a phrvla-train log?"
+        assert [m["step"] for m in read_metrics(tmp_path)] == [1, 2]
+    assert "its last line (3) was cut short (the run crashed writing it); left out" in caplog.text
+    (tmp_path / "metrics.jsonl").write_text('{"step": 1, "lo\n{"step": 2, "loss_vla": 2}')  # cut inside: no crash's
+    with pytest.raises(PhrvlaError, match="line 1 is not a JSON object"):
+        read_metrics(tmp_path)
 
 
 def test_incomplete_episodes_are_not_plotted(grid_store, tmp_path, capsys):

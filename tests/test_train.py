@@ -352,6 +352,8 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "was computed from another dataset" in err
     rc, err = _cli(capsys, *base, "--camera", "observation.images.top")
     assert rc == 2 and "camera 'observation.images.top' is not in target store" in err
+    rc, err = _cli(capsys, *base, "--camera", "")  # an unset shell variable (was: the default camera, silently)
+    assert rc == 2 and "--camera is empty; give a camera key of the store, or multicam" in err
     rc, err = _cli(capsys, *base, "--horizon", 60)
     assert rc == 2 and "longer than the action chunk" in err
     rc, err = _cli(capsys, *base, "--target", "velocity")
@@ -587,14 +589,18 @@ def test_vlm_path_loads_the_vlms_weights_not_random_ones(tmp_path, siglip_store,
 
 def test_resume_with_other_target_settings_is_refused(tmp_path, siglip_store, vlm_dir):
     train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1))
-    with pytest.raises(PhrvlaError, match="--resume: the checkpoint was trained with"):
+    # the settings that differ, by their flags (was: the whole tuple of six, or dict of four, both ways)
+    with pytest.raises(PhrvlaError, match="trained with --lambda 0.02, this command asks for --lambda 0.05; use"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, lambda_align=0.05))
-    with pytest.raises(PhrvlaError, match=r"trained with \{'global_batch': 4, 'seed': 0, 'holdout_episodes': 1, .*"
-                       r"asks for \{'global_batch': 2, .* a resumed run must repeat them"):  # fmt: skip
+    with pytest.raises(PhrvlaError, match="trained with --horizon 3, --stride 1, this command asks for --horizon 2, "
+                       "--stride 2; use"):  # fmt: skip
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, horizon=2, stride=2))
+    with pytest.raises(PhrvlaError, match=r"trained with global batch 4, this command asks for global batch 2; a "
+                       r"resumed run must repeat them \(the global batch is --batch-size x processes\)"):  # fmt: skip
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, batch_size=2))
-    with pytest.raises(PhrvlaError, match="'holdout_episodes': 0"):  # held-out episodes would become training ones
+    with pytest.raises(PhrvlaError, match="asks for --holdout-episodes 0;"):  # held-out episodes would train
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, holdout_episodes=0))
-    with pytest.raises(PhrvlaError, match="'seed': 3"):
+    with pytest.raises(PhrvlaError, match="trained with --seed 0, this command asks for --seed 3;"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, seed=3))
     with pytest.raises(PhrvlaError, match="the checkpoint is at step 1, --steps 1 leaves nothing to run"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, resume=True))
@@ -764,6 +770,10 @@ def test_the_start_names_the_episodes_used_and_those_left_out(tmp_path, siglip_s
     base[base.index("--holdout-episodes") + 1] = 0
     rc, err = _cli(capsys, *base[:-1], tmp_path / "all", "--steps", 1, "--eval-every", 1)
     assert rc == 0 and "--eval-every 1: this run holds no episode out, so there is no R² to report" in err
+    base[base.index("--holdout-episodes") + 1] = 1  # a baseline: no head to score (was: said nothing)
+    rc, err = _cli(capsys, *base[:-1], tmp_path / "l0", "--steps", 1, "--eval-every", 1, "--lambda", 0)
+    assert rc == 0 and "--eval-every 1: --lambda 0 trains no future head, so there is no R² to report" in err
+    assert "heldout" not in (tmp_path / "l0" / "metrics.jsonl").read_text()
 
 
 def test_policy_cameras_keep_a_target_camera_out_of_the_policy(tmp_path, siglip_store, vlm_dir, capsys):

@@ -93,6 +93,8 @@ def config_from_args(args: argparse.Namespace, device: str | None = None):
     from phrvla.train import TrainConfig
 
     cameras = None
+    if args.camera is not None and not args.camera.strip():  # e.g. an unset shell variable (was: the default camera)
+        raise PhrvlaError("--camera is empty; give a camera key of the store, or multicam (left out: the default)")
     if args.camera == "multicam":
         cameras = tuple(TargetStore.open(args.targets).cameras) if is_store(args.targets) else None
     elif args.camera:
