@@ -44,6 +44,7 @@ bench: sysdeps $(STAMP)
 	$(PY) -m phrvla.bench precompute --size tiny
 	$(PY) -m phrvla.bench precompute --size base --rounds 2
 	$(PY) -m phrvla.bench layout
+	$(PY) -m phrvla.bench strided
 	$(PY) -m phrvla.bench train --steps 5 --rounds 3
 	$(PY) -m phrvla.bench train --steps 5 --rounds 3 --target-shape base
 

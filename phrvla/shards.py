@@ -116,6 +116,28 @@ class RowReader:
             dest[...] = self._chunk(c)[lo - c * rows : hi - c * rows]
         return out
 
+    def read_rows(self, rows: np.ndarray) -> np.ndarray:
+        """Rows `rows` (ascending, e.g. t, t+S, t+2S): (len(rows), *row_shape) in the store's dtype, each chunk they
+        touch decoded once. Chunks between them are not read (a strided horizon reads its own rows); where the rows
+        touch every chunk of their window anyway, the window is read whole, straight into its buffer, and sliced."""
+        rows = np.asarray(rows)
+        lo, hi = int(rows[0]), int(rows[-1]) + 1
+        n = self.chunk_shape[0] if self.direct is not None else 1
+        if self.direct is None or len(np.unique(rows // n)) == (hi - 1) // n - lo // n + 1:
+            window = self.read(lo, hi)
+            step = np.diff(rows)
+            return window[:: int(step[0])] if len(step) and (step == step[0]).all() else window[rows - lo]
+        out = np.empty((len(rows), *self.shape[1:]), dtype=self.dtype)
+        chunk = None
+        scratch = np.empty(self.chunk_shape, dtype=self.dtype)  # one decoded chunk at a time
+        for i, r in enumerate(int(r) for r in rows):
+            if r // n != chunk:
+                chunk = r // n
+                whole = (chunk + 1) * n <= self.shape[0]  # (a partial last chunk is stored full size too)
+                data = scratch if whole and self._decode_into(chunk, scratch) else self._chunk(chunk)
+            out[i] = data[r - chunk * n]
+        return out
+
     def _decode_into(self, c: int, dest: np.ndarray) -> bool:
         """Decompresses chunk c straight into `dest` (one whole chunk, contiguous); False if it is unwritten."""
         raw = self._raw(c)

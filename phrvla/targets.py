@@ -2,8 +2,8 @@
 
 `TargetReader` turns a global frame index into (target (H, N, D), mask (H,)); `PHRDataset` wraps a
 `LeRobotDataset` and adds them to every sample under `phr.target` / `phr.target_mask`. A sample
-reads one contiguous row window per camera (H rows for stride-1 dynamics), which is the access the
-store's small chunks are laid out for, straight from the shard files (`phrvla.shards`). Targets
+reads H rows per camera (H + 1 for strided differences), one contiguous window at stride 1, which is
+the access the store's small chunks are laid out for, straight from the shard files (`phrvla.shards`). Targets
 read as stored stay in the store's dtype (float16) until the trainer moves them to the device,
 which halves what DataLoader workers pass to the main process; strided differences are float32.
 """
@@ -88,10 +88,11 @@ class TargetReader:
         return self.spec.horizon, self.num_tokens_per_camera * len(self.spec.cameras), self.dim
 
     def bytes_per_sample(self) -> int:
-        """Bytes read from the store for one sample: H stored delta rows per camera for stride-1 dynamics, else
-        the window of absolute rows t .. t + H*S (`_camera` reads it whole and subsamples it), in the store's dtype."""
+        """Bytes read from the store for one sample: per camera, H rows (the stored deltas for stride-1 dynamics,
+        absolute latents at t + S, ..., t + HS for absolute targets), or H + 1 absolute rows (t too) for strided
+        dynamics, in the store's dtype."""
         h, n, d = self.shape
-        rows = h if self._reads_deltas else h * self.spec.stride + 1
+        rows = h + (self.spec.target_type == "dynamics" and not self._reads_deltas)
         return rows * n * d * self.stored_itemsize
 
     def __call__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -146,10 +147,16 @@ class TargetReader:
             # y_k = s[t+k] - s[t+k-1] = delta[t+k-1]: rows t .. t+n_valid-1 of the stored deltas
             self.arrays[cam].read(t, t + n_valid, out=valid)
             return
-        # s at t, t+S, ..., t+HS (only those inside the episode), read as one window and subsampled
-        stop = t + int(offsets[n_valid - 1]) + 1
-        window = self.arrays[cam].read(t, stop).astype(self.dtype)[:: self.spec.stride]  # (n_valid + 1, ...)
-        valid[...] = window[1:] - window[:-1] if self.spec.target_type == "dynamics" else window[1:]
+        # s at t + k·S for the valid steps k (and at t for differences), those rows only
+        steps = t + offsets[:n_valid]
+        if self.spec.target_type == "absolute" and self.spec.stride == 1:  # rows t+1 .. t+n_valid, one window
+            self.arrays[cam].read(t + 1, t + 1 + n_valid, out=valid)
+            return
+        if self.spec.target_type == "absolute":
+            valid[...] = self.arrays[cam].read_rows(steps)
+            return
+        s = self.arrays[cam].read_rows(np.concatenate([[t], steps])).astype(self.dtype)  # (n_valid + 1, ...)
+        valid[...] = s[1:] - s[:-1]
 
 
 class PHRDataset(torch.utils.data.Dataset):

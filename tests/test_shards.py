@@ -44,11 +44,26 @@ def test_direct_reads_equal_zarr(tmp_path, layout):
         np.testing.assert_array_equal(got, a[lo:hi])  # NaN (unwritten) rows included
 
 
+# strided horizons: rows within one chunk, across chunks and shards, the partial last chunk, unwritten rows
+ROW_SETS = [[0], [3, 5, 7, 9, 11], [14, 17, 20, 23], [1, 2, 3], [12, 22, 32, 36], [35, 36]]
+
+
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+def test_reads_of_given_rows_equal_zarr(tmp_path, layout):
+    a = _array(tmp_path / "a.zarr", **LAYOUTS[layout])
+    reader = RowReader(tmp_path / "a.zarr")
+    for rows in ROW_SETS:
+        got = reader.read_rows(np.array(rows))
+        assert got.dtype == np.float16 and got.shape == (len(rows), P, D)
+        np.testing.assert_array_equal(got, a[:][rows])  # NaN (unwritten) rows included
+
+
 def test_other_codecs_fall_back_to_zarr(tmp_path):
     a = _array(tmp_path / "z.zarr", compressors=ZstdCodec(level=1))  # not a Blosc chain phrvla writes
     reader = RowReader(tmp_path / "z.zarr")
     assert reader.direct is None
     np.testing.assert_array_equal(reader.read(3, 20), a[3:20])
+    np.testing.assert_array_equal(reader.read_rows(np.array([3, 9, 20])), a[:][[3, 9, 20]])
 
 
 def test_a_pickled_reader_reopens_its_maps(tmp_path):

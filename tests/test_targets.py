@@ -42,6 +42,18 @@ def test_dynamics_with_a_stride_differences_horizon_frames(siglip_store):
     assert torch.all(target[2] == 0)
 
 
+def test_absolute_patches_with_a_stride_are_the_horizon_frames_latents(siglip_store):
+    patch = _rows(siglip_store, FRONT, "patch")
+    strided = TargetReader(siglip_store, TargetSpec(cameras=(FRONT,), target_type="absolute", horizon=3, stride=2))
+    target, mask = strided(13)  # offsets 2, 4, 6 -> rows 15, 17, 19; episode 1 ends at 18
+    assert mask.tolist() == [True, True, False]
+    np.testing.assert_array_equal(target[:2].numpy(), patch[[15, 17]])
+    assert torch.all(target[2] == 0)
+    target, mask = TargetReader(siglip_store, TargetSpec(cameras=(FRONT,), target_type="absolute", horizon=3))(15)
+    assert mask.all()
+    np.testing.assert_array_equal(target.numpy(), patch[16:19])  # s[t+1], s[t+2], s[t+3]
+
+
 def test_absolute_mean_multicam_concatenates_cameras(siglip_store):
     reader = TargetReader(
         siglip_store, TargetSpec(cameras=(WRIST, FRONT), granularity="mean", target_type="absolute", horizon=3)
@@ -59,14 +71,16 @@ def test_bytes_per_sample(siglip_store, tmp_path, dataset_root, siglip_dir):
     dyn = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=5))
     assert dyn.bytes_per_sample() == 5 * 16 * 32 * 2  # five stored delta rows of float16
     both = TargetReader(siglip_store, TargetSpec(cameras=(WRIST, FRONT), target_type="absolute", horizon=5))
-    assert both.bytes_per_sample() == 6 * 32 * 32 * 2  # rows t..t+5 of two cameras' patches
+    assert both.bytes_per_sample() == 5 * 32 * 32 * 2  # rows t+1..t+5 of two cameras' patches (was: t too)
     strided = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=3, stride=3))
-    assert strided.bytes_per_sample() == 10 * 16 * 32 * 2  # the window t..t+9, subsampled to t, t+3, t+6, t+9
+    assert strided.bytes_per_sample() == 4 * 16 * 32 * 2  # rows t, t+3, t+6, t+9 (was: the window t..t+9)
     read = []
-    real = strided.arrays[WRIST].read
-    strided.arrays[WRIST].read = lambda a, b, **kw: read.append(b - a) or real(a, b, **kw)
-    strided(7)  # episode 1 (rows 7-18) holds the whole window
-    assert read == [10]  # what the reader really reads
+    real = strided.arrays[WRIST].read_rows
+    strided.arrays[WRIST].read_rows = lambda rows: read.append(list(rows)) or real(rows)
+    strided(7)  # episode 1 (rows 7-18) holds every step
+    assert read == [[7, 10, 13, 16]]  # what the reader really reads
+    absolute = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), target_type="absolute", horizon=3, stride=3))
+    assert absolute.bytes_per_sample() == 3 * 16 * 32 * 2  # rows t+3, t+6, t+9
     wide = tmp_path / "f32.zarr"
     args = ["--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", siglip_dir]
     assert precompute(*args, "--out", wide, "--dtype", "float32", "--episodes", "0") == 0
