@@ -230,7 +230,8 @@ def read_metrics(run_dir: str | Path) -> list[dict]:
         except json.JSONDecodeError:
             record = None
             if n == last and not data.endswith(b"\n"):  # a crash cut the last write short
-                log.warning("%s: its last line (%d) was cut short (the run crashed writing it); left out", path, n)
+                why = "a crash, or the run is writing it now"
+                log.warning("%s: its last line (%d) is cut short (%s); left out", path, n, why)
                 continue
         if not isinstance(record, dict) or not isinstance(record.get("step"), int):
             raise PhrvlaError(f"{path} line {n} is not a JSON object with an integer 'step'; is it a phrvla-train log?")
@@ -275,7 +276,8 @@ def _run_setup(run_dir: Path) -> dict:
         return setup
     try:
         config = json.loads((last / "training_state" / PHR_STATE_DIR / "config.json").read_text())
-        setup["r2_against"] = {"dynamics": "zero", "absolute": "mean"}.get(config.get("target_type"))
+        if config.get("lambda_align"):  # a baseline (lambda = 0) has no head to score
+            setup["r2_against"] = {"dynamics": "zero", "absolute": "mean"}.get(config.get("target_type"))
         settings = json.loads((last / "training_state" / RUN_SETTINGS).read_text())
         setup["shuffle_targets"] = settings.get("shuffle_targets")
     except (OSError, ValueError, AttributeError):  # a checkpoint without them, or cut short: left unsaid

@@ -230,6 +230,8 @@ def _check_camera(opts: dict, held: tuple[list[str] | None, str], where: str) ->
     started, after the steps before it)."""
     camera = opts.get("camera")
     names = camera if isinstance(camera, list) else [camera]  # a list is passed on joined, as phrvla-train reads it
+    if "camera" in opts and not any(isinstance(c, str) and c.strip() for c in names):  # e.g. camera = ""
+        raise PhrvlaError(f"{where}: camera is empty; give a camera key of the store, or multicam (or leave it out)")
     cameras, source = held
     missing = [c for c in names if c and c != "multicam" and cameras is not None and c not in cameras]
     if missing:
@@ -620,9 +622,6 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
             asked["target_cameras"] = store.cameras
         elif not args.camera:  # the trainer's default, as a run started now would take it
             asked["target_cameras"] = [default_target_camera(store.cameras, warn=False)]
-    if args.lambda_align == 0 and recorded.get("lambda_align") == 0:  # no head, no targets read: none of them count
-        for key in (*HEAD_ONLY, "shuffle_targets"):
-            asked.pop(key, None)
     seen = sorted(
         k for k, f in recorded["input_features"].items()
         if f["type"] == "VISUAL" and not k.startswith("observation.images.empty_camera_")  # SmolVLA's placeholders
@@ -648,6 +647,9 @@ def _run_mismatch(args, state: Path, episodes: str | None = None) -> tuple[int, 
             "same files: the checkpoint reads its VLM from the one it was built around)"
         )
     asked |= {k: list(v) if isinstance(v, tuple) else v for k, v in parse_overrides(args.policy_set)}  # as JSON
+    if args.lambda_align == 0 and recorded.get("lambda_align") == 0:  # no head, no targets read: none of them count
+        for key in (*HEAD_ONLY, "shuffle_targets"):
+            asked.pop(key, None)
     for key, value in asked.items():
         if key in recorded and recorded[key] != value:
             if key in FROM_STORE:

@@ -202,8 +202,11 @@ def check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, saved: dict, 
     # the policy comes from the checkpoint: a --policy-set or --policy-cameras it does not have would go unused.
     # Compared as JSON, as the checkpoint saved them (nested configs and enums included); not the device, which
     # is this run's (--device)
+    headless = cfg.lambda_align == 0 and config.lambda_align == 0  # the head's own fields are unused
     for name, value in policy_overrides(cfg).items():
         theirs = saved.get(name)
+        if headless and name in ("head_width", "head_num_heads"):
+            continue
         if name != "device" and theirs != json.loads(json.dumps(value)):
             raise PhrvlaError(
                 f"--resume: the checkpoint's policy has {name}={json.dumps(theirs)}, this command sets "

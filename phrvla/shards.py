@@ -117,9 +117,10 @@ class RowReader:
         return out
 
     def read_rows(self, rows: np.ndarray) -> np.ndarray:
-        """Rows `rows` (ascending, e.g. t, t+S, t+2S): (len(rows), *row_shape) in the store's dtype, each chunk they
-        touch decoded once. Chunks between them are not read (a strided horizon reads its own rows); where the rows
-        touch every chunk of their window anyway, the window is read whole, straight into its buffer, and sliced."""
+        """Rows `rows` (strictly ascending, e.g. t, t+S, t+2S): (len(rows), *row_shape) in the store's dtype, each
+        chunk they touch decoded once. Chunks between them are not read (a strided horizon reads its own rows);
+        where the rows touch every chunk of their window anyway, the window is read whole, straight into its
+        buffer, and sliced."""
         rows = np.asarray(rows)
         lo, hi = int(rows[0]), int(rows[-1]) + 1
         n = self.chunk_shape[0] if self.direct is not None else 1

@@ -88,7 +88,8 @@ class TargetReader:
         return self.spec.horizon, self.num_tokens_per_camera * len(self.spec.cameras), self.dim
 
     def bytes_per_sample(self) -> int:
-        """Bytes read from the store for one sample: per camera, H rows (the stored deltas for stride-1 dynamics,
+        """Bytes of target data one sample takes from the store (the chunks decoded for them may hold more rows):
+        per camera, H rows (the stored deltas for stride-1 dynamics,
         absolute latents at t + S, ..., t + HS for absolute targets), or H + 1 absolute rows (t too) for strided
         dynamics, in the store's dtype."""
         h, n, d = self.shape

@@ -372,7 +372,7 @@ def prepare(cfg: TrainConfig) -> Run:
     )
     what = (
         f"targets {'+'.join(cameras)} of {cfg.target_type}, {cfg.granularity}, horizon {cfg.horizon} x stride "
-        f"{cfg.stride}: {reader.bytes_per_sample() / 1e3:.1f} kB per sample read from the store"
+        f"{cfg.stride}: {reader.bytes_per_sample() / 1e3:.1f} kB of targets per sample from the store"
         + (
             " (--shuffle-targets: a control, each sample paired with another sample's targets)"
             if cfg.shuffle_targets

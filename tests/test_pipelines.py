@@ -187,6 +187,10 @@ def test_a_target_camera_the_dataset_lacks_is_refused_before_any_step(tmp_path, 
     line = _error(rc, err)
     assert f"camera observation.images.top is not among the cameras of the dataset ({WRIST}, {FRONT})" in line
     assert printed == ""  # no plan printed: was refused only when the run started, after precomputing the store
+    for empty in ('""', "[]"):  # e.g. a value left blank (was: the default camera, or a finished run skipped)
+        blank = text.replace('camera = "observation.images.top"', f"camera = {empty}")
+        rc, printed, err = _cli(capsys, _write(tmp_path, blank), "--dry-run")
+        assert "step 'train phr-s0': camera is empty; give a camera key of the store, or multicam" in _error(rc, err)
 
 
 @pytest.fixture(scope="module")
@@ -304,11 +308,13 @@ def test_a_run_is_compared_on_the_config_its_build_completed(tmp_path, dataset_r
 
 
 @pytest.mark.slow
-def test_a_baseline_is_not_refused_over_settings_only_the_head_uses(rerun, capsys):
+@pytest.mark.parametrize("head", [("head_num_heads = 2, ", ""), ("head_num_heads = 2", "head_num_heads = 4")])
+def test_a_baseline_is_not_refused_over_settings_only_the_head_uses(rerun, capsys, head):
     # lambda = 0 trains plain SmolVLA: no head, no targets read (was: "trained with target_horizon 3, the config
-    # asks for 4; delete ... to train it again")
+    # asks for 4; delete ... to train it again"); the head's policy_set fields, removed or changed, are unused too
+    # (was: refused, and the trainer refused the resume over a --policy-set head_num_heads)
     edits = (RUNS, ""), ("horizon = 3", 'horizon = 2\ngranularity = "mean"'), ("\nsteps = 2", "\nsteps = 3")
-    rc, printed, err = _cli(capsys, rerun(*edits, ("head_num_heads = 2, ", "")))  # no head: its fields unused
+    rc, printed, err = _cli(capsys, rerun(*edits, head))
     assert rc == 0, err[-2000:]
     assert "pipeline exp: train baseline-s0 (resuming)" in printed  # and the trainer resumes it
     metrics = rerun.out / "runs" / "baseline-s0" / "metrics.jsonl"

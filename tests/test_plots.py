@@ -186,7 +186,7 @@ def test_a_last_line_cut_short_by_a_crash_is_left_out_with_a_warning(tmp_path, c
     (tmp_path / "metrics.jsonl").write_text('{"step": 1, "loss_vla": 3}\n{"step": 2, "loss_vla": 2}\n{"step": 3, "lo')
     with caplog.at_level("WARNING", logger="phrvla"):  # was: refused whole, "is it a phrvla-train log?"
         assert [m["step"] for m in read_metrics(tmp_path)] == [1, 2]
-    assert "its last line (3) was cut short (the run crashed writing it); left out" in caplog.text
+    assert "its last line (3) is cut short (a crash, or the run is writing it now); left out" in caplog.text
     (tmp_path / "metrics.jsonl").write_text('{"step": 1, "lo\n{"step": 2, "loss_vla": 2}')  # cut inside: no crash's
     with pytest.raises(PhrvlaError, match="line 1 is not a JSON object"):
         read_metrics(tmp_path)
