@@ -15,6 +15,7 @@ from phrvla.errors import PhrvlaError, listed
 from phrvla.store import ARRAYS, FRAMES_DIGEST, DamagedStoreError, TargetStore, being_read, being_written
 
 log = logging.getLogger(__name__)
+AGAINST = {"zero": "against zero dynamics", "mean": "against the mean latent"}  # an R²'s trivial predictor
 
 
 def summarize_dataset(src: LeRobotSource) -> dict:
@@ -295,9 +296,8 @@ def format_summary(summary: dict) -> str:
                 f"({r['first_step']}..{r['last_step']})"
             )
             values = ", ".join(f"{k} {_fmt(r[k])}" for k in ("loss", "loss_vla", "loss_align", "heldout_r2"))
-            against = {"zero": " (against zero dynamics)", "mean": " (against the mean latent)"}
-            scored = r["heldout_r2"] is not None
-            lines.append(f"  last {values}{against.get(r.get('r2_against'), '') if scored else ''}")
+            against = AGAINST.get(r.get("r2_against")) if r["heldout_r2"] is not None else None
+            lines.append(f"  last {values}" + (f" ({against})" if against else ""))
             if r.get("shuffle_targets"):
                 lines.append("  a control: --shuffle-targets (each sample trained on another sample's targets)")
         return "\n".join(lines)

@@ -21,6 +21,7 @@ from matplotlib.ticker import MaxNLocator
 
 from phrvla.dataset import Episode, LeRobotSource, wrist_like
 from phrvla.errors import PhrvlaError
+from phrvla.inspect import AGAINST
 from phrvla.store import TargetStore
 
 log = logging.getLogger(__name__)
@@ -277,13 +278,15 @@ def series(records: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array(steps, dtype=float), np.array(values, dtype=float)
 
 
-def training_figure(runs: dict[str, list[dict]]) -> Figure:
+def training_figure(runs: dict[str, list[dict]], against: dict[str, str | None] | None = None) -> Figure:
     """L_VLA, L_Align and held-out R² over steps, one line per run (label: its directory name).
 
     A run whose L_Align is 0 throughout (λ = 0: no future head), or that logs no R², is left out of
-    that panel and says so in the legend. Loss axes are logarithmic when the values are
-    positive and span more than a decade.
+    that panel and says so in the legend. `against`: label -> the trivial predictor its R² is
+    measured against ("zero" or "mean", `summarize_run`'s `r2_against`), named in the R² legend.
+    Loss axes are logarithmic when the values are positive and span more than a decade.
     """
+    against = against or {}
     fig = new_figure(*TRAINING_SIZE)
     axes = fig.subplots(1, len(TRAINING_PANELS))
     colors = {label: f"C{i}" for i, label in enumerate(runs)}
@@ -294,7 +297,8 @@ def training_figure(runs: dict[str, list[dict]]) -> Figure:
             if key in _MISSING and not np.any(y):
                 ax.plot([], [], color=colors[label], label=f"{label} ({_MISSING[key]})")
                 continue
-            ax.plot(x, y, color=colors[label], marker="o" if len(x) < 30 else None, ms=3, label=label)
+            shown = f"{label} ({AGAINST[against[label]]})" if key == "heldout_r2" and against.get(label) else label
+            ax.plot(x, y, color=colors[label], marker="o" if len(x) < 30 else None, ms=3, label=shown)
             plotted.append(y)
         values = np.concatenate(plotted) if plotted else np.zeros(0)
         if key.startswith("loss") and len(values) and values.min() > 0 and values.max() > 10 * values.min():
@@ -308,6 +312,7 @@ def training_figure(runs: dict[str, list[dict]]) -> Figure:
     return fig
 
 
-def run_figures(runs: dict[str, list[dict]]) -> list[Rendered]:
-    """The training-curves figure of runs (label -> `read_metrics` records)."""
-    return [render(training_figure(runs), name="training_curves", caption=f"training curves: {', '.join(runs)}")]
+def run_figures(runs: dict[str, list[dict]], against: dict[str, str | None] | None = None) -> list[Rendered]:
+    """The training-curves figure of runs (label -> `read_metrics` records; `against`: `training_figure`'s)."""
+    figure = training_figure(runs, against)
+    return [render(figure, name="training_curves", caption=f"training curves: {', '.join(runs)}")]

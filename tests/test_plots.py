@@ -150,6 +150,12 @@ def test_run_figures_overlay_runs_with_their_curves(runs, tmp_path, capsys):
     assert [ln.get_label() for ln in vla.get_lines()] == ["phr", "baseline"]
     assert list(vla.get_lines()[1].get_ydata()) == [2.0, 1.0, 2.0 / 3]
     assert [ln.get_label() for ln in r2.get_lines()[:2]] == ["phr", "baseline (no held-out R²)"]
+    # runs whose R² has other trivial predictors say so (was: one "held-out R²" axis, unlabelled)
+    labelled = training_figure(records, {"phr": "mean", "baseline": None}).axes[2]
+    assert [ln.get_label() for ln in labelled.get_lines()[:2]] == [
+        "phr (against the mean latent)",
+        "baseline (no held-out R²)",
+    ]
     assert align.get_lines()[1].get_label() == "baseline (λ = 0: no future head)"
     assert list(r2.get_lines()[0].get_ydata()) == [m["heldout_r2"] for m in records["phr"]]
     assert list(align.get_lines()[0].get_ydata()) == [m["loss_align"] for m in records["phr"]]

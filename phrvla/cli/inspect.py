@@ -135,7 +135,7 @@ def _runs(args: argparse.Namespace) -> Outputs:
     from phrvla.plots import run_figures
 
     _prepare_outputs(args)
-    return summary, run_figures(records), []
+    return summary, run_figures(records, {r["label"]: r["r2_against"] for r in summary["runs"]}), []
 
 
 def _target(args: argparse.Namespace) -> Outputs:
