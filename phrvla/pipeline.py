@@ -680,7 +680,7 @@ def _new_run_config(args, store, cameras: tuple[str, ...]) -> dict | None:
     import draccus
 
     from phrvla.cli.train import config_from_args
-    from phrvla.policy_build import as_built, check_vlm, policy_config
+    from phrvla.policy_build import as_built, policy_config
 
     cfg = config_from_args(args, device="cpu")
     quiet = logging.getLogger("phrvla.policy_build")  # its notes are the trainer's, for a run it starts
@@ -690,7 +690,7 @@ def _new_run_config(args, store, cameras: tuple[str, ...]) -> dict | None:
         base = _pretrained_config(cfg.policy_path) if cfg.policy_path is not None else None
         config = policy_config(cfg, store, _dataset(args, store).meta, cameras, base)
         try:
-            vlm = check_vlm(config.vlm_model_name, "vlm_path")
+            vlm = _vlm_config(config.vlm_model_name)
         except PhrvlaError:  # not readable here (a hub id not cached): the head width is not compared
             vlm = None
         config = as_built(config, vlm)
@@ -717,6 +717,14 @@ def _pretrained_config(path: str):
     from phrvla.policy_build import pretrained_config
 
     return pretrained_config(path)
+
+
+@functools.cache
+def _vlm_config(name: str):
+    """A VLM's config, read once per pipeline run (a hub id: one look-up; `run` clears it)."""
+    from phrvla.policy_build import check_vlm
+
+    return check_vlm(name, "vlm_path")
 
 
 @functools.cache
@@ -802,6 +810,7 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
     _NOT_BUILT.update(str(path) for path in _tiny_models(p))
     _source.cache_clear()  # read again for this run: a dataset may have been recorded or replaced since
     _pretrained_config.cache_clear()
+    _vlm_config.cache_clear()
     _REPLACED.clear()
     # a store or run the config changed is refused before any step runs: a precompute would extend or replace the
     # store a run trained on, and restoring the config could not undo that (the precompute steps first: they say
