@@ -311,7 +311,7 @@ def format_summary(summary: dict) -> str:
             "  cameras:",
         ]
         for key, c in s["cameras"].items():
-            lines.append(f"    {key}: {c['width']}x{c['height']} {c['stored_as']} {c['codec'] or ''}".rstrip())
+            lines.append(f"    {key}: {c['width']}x{c['height']} (W x H) {c['stored_as']} {c['codec'] or ''}".rstrip())
         lines.append(f"  tasks ({len(s['tasks'])}):")
         lines += [f"    {n:4d} episodes: {t}" for t, n in s["tasks"].items()]
         return "\n".join(lines)

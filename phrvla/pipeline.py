@@ -844,6 +844,8 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
         if s.stamp is not None:
             s.stamp.parent.mkdir(parents=True, exist_ok=True)
             s.stamp.write_text(json.dumps({"command": [s.cli, *s.argv]}) + "\n")
+    if not p.eval:
+        print(f"pipeline {p.name}: no [eval] in the config: no evaluation and no results table", flush=True)
     if dry_run or not p.eval:
         return None
     return write_results(p)

@@ -29,7 +29,9 @@ def test_dataset_summary(dataset_root, capsys):
     assert s["tasks"] == {"move the square (0)": 2, "move the square (1)": 1}
     assert inspect(dataset_root) == 0
     text = capsys.readouterr().out
-    assert "episodes 3, frames 24, fps 10" in text and "64x48 video av1" in text
+    assert (
+        "episodes 3, frames 24, fps 10" in text and "64x48 (W x H) video av1" in text
+    )  # the front camera: 48 high, 64 wide
     rc, s = _json(capsys, REPO_ID, "--root", dataset_root)  # a repo id at --root (was: --root ignored, "not at")
     assert rc == 0 and (s["repo_id"], s["episodes"], s["frames"]) == (REPO_ID, 3, sum(LENGTHS))
 

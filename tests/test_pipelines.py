@@ -249,6 +249,8 @@ def test_the_runner_runs_every_stage_and_a_rerun_skips_what_is_done(trained, rer
     assert rc == 0
     for step in ("precompute targets", "train phr-s0", "train baseline-s0"):
         assert f"skip (done): {step}" in printed
+    assert printed.endswith("pipeline exp: no [eval] in the config: no evaluation and no results table\n")
+    assert not (rerun.out / "results.md").exists()
     # a policy_set field removed whose value is the trainer's own (SmolVLA's default) changes nothing
     rc, printed, _ = _cli(capsys, rerun((', attention_mode = "cross_attn"', "")))
     assert rc == 0 and "skip (done): train phr-s0" in printed
