@@ -227,9 +227,25 @@ def connect(cfg: PrecomputeConfig) -> Iterator:
                     # the client's gathers cut short by Ctrl-C end in AllExit, which asyncio would report as "Task
                     # exception was never retrieved" with a traceback for each while the process exits
                     logging.getLogger("asyncio").disabled = True
+                    _quiet_workers(client)
                     raise
     finally:
         chatter.setLevel(level)
+
+
+def _silence_distributed() -> None:
+    """Run in each worker: its `distributed` logs reach nothing from here on."""
+    logging.getLogger("distributed").setLevel(logging.CRITICAL + 1)
+
+
+def _quiet_workers(client) -> None:
+    """Before an interrupted local cluster closes: its workers log nothing more. A worker whose heartbeat finds the
+    scheduler already gone logs an error with a traceback (seen once in CI, session 15), which is teardown chatter
+    after the one-line "interrupted" message, not news. Best effort: a cluster that cannot be reached stays as is."""
+    try:
+        client.run(_silence_distributed)
+    except BaseException:  # a second Ctrl-C included: the run is stopping either way
+        pass
 
 
 @contextmanager

@@ -268,3 +268,26 @@ def test_ctrl_c_on_a_local_cluster_is_one_line_and_the_run_resumes(tmp_path, spl
     assert "Traceback" not in err and "AllExit" not in err, err[-3000:]  # was: each worker's, and asyncio's
     assert precompute(*args) == 0  # the next run completes the store
     assert_same_store(out, reference)
+
+
+def _distributed_log_level() -> int:
+    import logging
+
+    return logging.getLogger("distributed").getEffectiveLevel()
+
+
+def test_an_interrupted_clusters_workers_are_silenced_before_it_closes():
+    """A worker whose heartbeat finds the scheduler gone logs an error with a traceback (seen once in CI, after the
+    one-line "interrupted"); on Ctrl-C the driver silences every worker first (`_quiet_workers`)."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    from phrvla.distributed import _quiet_workers
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with Client(cluster, set_as_default=False) as client:
+            assert all(v <= logging.ERROR for v in client.run(_distributed_log_level).values())  # errors shown
+            _quiet_workers(client)
+            levels = client.run(_distributed_log_level)
+    assert len(levels) == 1 and all(v > logging.CRITICAL for v in levels.values())
