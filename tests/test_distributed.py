@@ -285,7 +285,7 @@ def test_an_interrupted_clusters_workers_are_silenced_before_it_closes():
 
     from phrvla.distributed import _quiet_workers
 
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
         with Client(cluster, set_as_default=False) as client:
             assert all(v <= logging.ERROR for v in client.run(_distributed_log_level).values())  # errors shown
             _quiet_workers(client)
