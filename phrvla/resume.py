@@ -11,12 +11,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from phrvla.errors import PhrvlaError, first_line
-from phrvla.policy.configuration_phrvla import PHRVLAConfig
-from phrvla.policy.modeling_phrvla import PHRVLAPolicy, without_vlm_weights
-from phrvla.policy_build import check_vlm, local_path, policy_overrides
-from phrvla.store import TargetStore
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # the policy modules load lerobot (seconds): imported where used, so the layout names stay light
+    from phrvla.policy.configuration_phrvla import PHRVLAConfig
+    from phrvla.policy.modeling_phrvla import PHRVLAPolicy
+    from phrvla.store import TargetStore
     from phrvla.train import TrainConfig
 
 log = logging.getLogger(__name__)
@@ -48,6 +47,9 @@ def resumed_policy(checkpoint: Path, vlm: str) -> PHRVLAPolicy:
     checkpoint lacks at their random init, e.g. a future head of another phrvla version); `vlm`: the VLM it was
     built around, as its config names it."""
     from lerobot.configs.policies import PreTrainedConfig
+
+    from phrvla.policy.modeling_phrvla import PHRVLAPolicy, without_vlm_weights
+    from phrvla.policy_build import check_vlm
 
     # its architecture, tokenizer and processor come from the VLM it was built around (every weight from the
     # checkpoint): a VLM moved or deleted since is named here, not read as a damaged checkpoint
@@ -108,6 +110,8 @@ def store_identity(store: TargetStore) -> dict:
 
 def policy_start(cfg: TrainConfig) -> dict:
     """What the run's policy was built from: `--vlm-path` or `--policy-path` (`local_path`)."""
+    from phrvla.policy_build import local_path
+
     return {"vlm_path": local_path(cfg.vlm_path), "policy_path": local_path(cfg.policy_path)}
 
 
@@ -187,6 +191,8 @@ def _differing(theirs: dict, ours: dict) -> str:
 def check_resumed_settings(cfg: TrainConfig, config: PHRVLAConfig, saved: dict, cameras: tuple[str, ...]) -> None:
     """This command repeats the checkpoint's target settings, and asks for no other policy (`saved`: the policy's
     config.json as the checkpoint holds it)."""
+    from phrvla.policy_build import policy_overrides
+
     ours = {"camera": cameras, "granularity": cfg.granularity, "target": cfg.target_type,
             "lambda": cfg.lambda_align, "horizon": cfg.horizon, "stride": cfg.stride}  # fmt: skip
     theirs = {"camera": tuple(config.target_cameras), "granularity": config.target_granularity,
