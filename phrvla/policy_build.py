@@ -59,13 +59,10 @@ def as_built(config: PHRVLAConfig, vlm=None) -> PHRVLAConfig:
     (`PHRVLAPolicy`); `vlm`: the VLM's config (None: the head width is left unresolved)."""
     import copy
 
-    from phrvla.policy.future_head import default_head_width
-
     config = copy.deepcopy(config)
     config.validate_features()
-    if config.lambda_align > 0 and config.head_width is None and vlm is not None:
-        expert = int(vlm.text_config.hidden_size * config.expert_width_multiplier)  # SmolVLMWithExpertModel's
-        config.head_width = default_head_width(expert, config.head_num_heads)
+    if vlm is not None:
+        config.resolve_head_width(int(vlm.text_config.hidden_size * config.expert_width_multiplier))  # the expert's
     return config
 
 

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
+from phrvla.policy.future_head import default_head_width
+
 GRANULARITIES = ("patch", "mean")
 TARGET_TYPES = ("dynamics", "absolute")
 
@@ -59,6 +61,12 @@ class PHRVLAConfig(SmolVLAConfig):
             )
         if self.head_width is not None and self.head_width % self.head_num_heads:
             raise ValueError(f"head_width ({self.head_width}) must be a multiple of head_num_heads")
+
+    def resolve_head_width(self, expert_width: int) -> None:
+        """An unset `head_width` of a run with a head becomes `default_head_width` of the action expert's width (what
+        the policy builds, and its saved config records)."""
+        if self.lambda_align > 0 and self.head_width is None:
+            self.head_width = default_head_width(expert_width, self.head_num_heads)
 
     @property
     def target_tokens(self) -> int:

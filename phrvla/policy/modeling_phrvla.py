@@ -14,7 +14,7 @@ import torch
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
-from phrvla.policy.future_head import FutureHead, default_head_width, masked_mse
+from phrvla.policy.future_head import FutureHead, masked_mse
 
 TARGET = "phr.target"  # (B, H, N, D) float: the targets of the supervised future steps
 TARGET_MASK = "phr.target_mask"  # (B, H) bool: the step lies inside the sample's episode
@@ -32,8 +32,7 @@ class PHRVLAPolicy(SmolVLAPolicy):
         self.future_head = None
         if config.lambda_align > 0:
             expert_width = self.model.vlm_with_expert.expert_hidden_size
-            if config.head_width is None:  # resolved here, so the saved config records it
-                config.head_width = default_head_width(expert_width, config.head_num_heads)
+            config.resolve_head_width(expert_width)  # resolved here, so the saved config records it
             self.future_head = FutureHead(
                 in_dim=expert_width,
                 horizon=config.target_horizon,
