@@ -230,8 +230,6 @@ def _check_camera(opts: dict, held: tuple[list[str] | None, str], where: str) ->
     started, after the steps before it)."""
     camera = opts.get("camera")
     names = camera if isinstance(camera, list) else [camera]  # a list is passed on joined, as phrvla-train reads it
-    if "camera" in opts and not any(isinstance(c, str) and c.strip() for c in names):  # e.g. camera = ""
-        raise PhrvlaError(f"{where}: camera is empty; give a camera key of the store, or multicam (or leave it out)")
     cameras, source = held
     missing = [c for c in names if c and c != "multicam" and cameras is not None and c not in cameras]
     if missing:

@@ -190,7 +190,7 @@ def test_a_target_camera_the_dataset_lacks_is_refused_before_any_step(tmp_path, 
     for empty in ('""', "[]"):  # e.g. a value left blank (was: the default camera, or a finished run skipped)
         blank = text.replace('camera = "observation.images.top"', f"camera = {empty}")
         rc, printed, err = _cli(capsys, _write(tmp_path, blank), "--dry-run")
-        assert "step 'train phr-s0': camera is empty; give a camera key of the store, or multicam" in _error(rc, err)
+        assert "step 'train phr-s0': --camera is empty; give a camera key of the store, or multicam" in _error(rc, err)
 
 
 @pytest.fixture(scope="module")
