@@ -45,6 +45,15 @@ def store_source(recorded: dict, repo_id: str | None = None, root: str | Path | 
     return LeRobotSource(repo_id or recorded["repo_id"], root or recorded["root"])
 
 
+def drop_empty_image_dirs(root: str | Path) -> None:
+    """Removes the empty `images/<camera>/` folders lerobot's writer leaves behind once it has encoded the videos."""
+    images = Path(root) / "images"
+    if images.is_dir() and not any(p.is_file() for p in images.rglob("*")):
+        for path in sorted(images.rglob("*"), reverse=True):  # deepest first
+            path.rmdir()
+        images.rmdir()
+
+
 def wrist_like(camera: str) -> bool:
     """The camera key names a wrist-mounted (gripper, hand, eye-in-hand) camera: the paper's target camera."""
     return any(w in camera.lower() for w in WRIST_LIKE)

@@ -184,6 +184,8 @@ def make_dataset(root: str | Path, *, repo_id: str = "phrvla/synthetic", spec: S
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from phrvla.dataset import drop_empty_image_dirs
+
     spec = spec or SyntheticSpec()
     features = {
         key: {
@@ -208,6 +210,7 @@ def make_dataset(root: str | Path, *, repo_id: str = "phrvla/synthetic", spec: S
             ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()
+    drop_empty_image_dirs(root)
     return ds
 
 

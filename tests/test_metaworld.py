@@ -63,6 +63,7 @@ def test_recording_is_a_lerobot_dataset_with_both_cameras_and_success_bookkeepin
     ds = LeRobotDataset(REPO, root=root)
     assert ds.meta.total_episodes == 2 and ds.meta.total_frames == 46 + 41
     assert ds.meta.camera_keys == [mw.IMAGE_KEY, mw.GRIPPER_KEY]
+    assert not (root / "images").exists()  # lerobot's writer leaves its emptied frame folders; we drop them
     assert ds.meta.features[mw.STATE_KEY]["shape"] == (4,) and ds.meta.features["action"]["shape"] == (4,)
     item = ds[50]  # in episode 1
     assert item[mw.IMAGE_KEY].shape == item[mw.GRIPPER_KEY].shape == (3, SIZE, SIZE)

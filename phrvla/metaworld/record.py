@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from phrvla.dataset import drop_empty_image_dirs
 from phrvla.errors import PhrvlaError
 from phrvla.locks import beside, exclusive
 from phrvla.metaworld import SIDECAR
@@ -213,6 +214,7 @@ def _record(cfg: RecordConfig) -> RecordReport:
         "attempts": [asdict(a) for a in report.attempts],
     }
     (partial / SIDECAR).write_text(json.dumps(sidecar, indent=2) + "\n")
+    drop_empty_image_dirs(partial)
     partial.rename(cfg.out)  # the dataset appears whole or not at all
     return report
 
