@@ -22,7 +22,7 @@ HELD_OUT = 2
 # and a learning rate for a 300-step run
 POLICY = TINY_POLICY + (("head_width", 128), ("head_num_heads", 4), ("optimizer_lr", 3e-3))
 STEPS = 300
-REAL_MIN_R2 = 0.2  # measured 0.414 (shuffled: -0.027); see docs/method.md
+REAL_MIN_R2 = 0.2  # measured 0.414 (shuffled: -0.004, against the mean -0.013); see docs/method.md
 
 
 @pytest.fixture(scope="module")
@@ -47,14 +47,14 @@ def test_the_fixture_holds_out_unseen_backgrounds_and_the_action_moves_the_squar
         assert np.all(np.diff(states[:, 2]) > 0) == (e == 0) and np.all(np.diff(states[:, 2]) < 0) == (e == 1)
 
 
-def _final_r2(store, out, vlm_dir, shuffle: bool) -> float:
+def _final_r2(store, out, vlm_dir, shuffle: bool) -> dict:
     cfg = TrainConfig(
         targets=store, output_dir=out, vlm_path=str(vlm_dir), steps=STEPS, batch_size=8, num_workers=0, horizon=3,
         holdout_episodes=HELD_OUT, shuffle_targets=shuffle, policy_overrides=POLICY, progress=False,
     )  # fmt: skip
     history = train(cfg)
     assert [m["step"] for m in history if "heldout_r2" in m] == [STEPS]  # evaluated once, at the end
-    return history[-1]["heldout_r2"]
+    return history[-1]
 
 
 @pytest.mark.slow
@@ -65,5 +65,6 @@ def test_heldout_r2_is_positive_with_real_targets_and_not_with_shuffled_ones(tmp
         assert control not in caplog.text
         shuffled = _final_r2(fade_store, tmp_path / "shuffled", vlm_dir, shuffle=True)
         assert control in caplog.text  # the control says it is one (was: its log read like a real run's)
-    assert real > REAL_MIN_R2, (real, shuffled)
-    assert shuffled <= 0, (real, shuffled)
+    figures = (real["heldout_r2"], shuffled["heldout_r2"], shuffled["heldout_r2_vs_mean"])
+    assert real["heldout_r2"] > REAL_MIN_R2, figures
+    assert shuffled["heldout_r2"] <= 0 and shuffled["heldout_r2_vs_mean"] <= 0, figures  # against both predictors

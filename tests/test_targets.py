@@ -10,7 +10,7 @@ from conftest import FRONT, REPO_ID, WRIST, precompute
 
 from phrvla.errors import PhrvlaError
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
-from phrvla.targets import PHRDataset, TargetReader, TargetSpec
+from phrvla.targets import PHRDataset, TargetReader, TargetSpec, control_pairing
 
 # fixture episodes: rows 0-6, 7-18, 19-23
 
@@ -102,6 +102,39 @@ def test_dataset_join_adds_the_targets_of_each_sample(siglip_store, dataset_root
         want, want_mask = reader(index)
         assert torch.equal(batch[TARGET][b], want) and torch.equal(batch[TARGET_MASK][b], want_mask)
     assert batch["action"].shape == (4, 3, 4)
+
+
+@pytest.mark.parametrize("lengths", [(7, 12, 5), (10, 10, 10, 10), (1, 1), (3, 9, 2, 6, 4)])
+def test_the_shuffle_control_pairs_every_sample_with_another_episodes_row(lengths):
+    episodes = np.repeat(np.arange(len(lengths)) * 3, lengths)  # episode ids need not be 0..E-1
+    rows = np.arange(len(episodes)) + 50
+    paired = control_pairing(rows, episodes, seed=4).numpy()
+    assert sorted(paired) == sorted(rows)  # a permutation: every row's targets used once
+    assert np.all(episodes[paired - 50] != episodes)  # never a sample of its own episode (was: itself, ~1/n)
+    assert np.array_equal(control_pairing(rows, episodes, seed=4).numpy(), paired)  # fixed by the seed
+    if len(rows) > 4:
+        assert not np.array_equal(control_pairing(rows, episodes, seed=5).numpy(), paired)
+
+
+def test_the_shuffle_control_with_one_dominant_episode_still_never_keeps_a_samples_own_row():
+    episodes = np.repeat([0, 1, 2], (30, 2, 2))  # no pairing can take all 30 samples of episode 0 elsewhere
+    rows = np.arange(34)
+    paired = control_pairing(rows, episodes, seed=0).numpy()
+    assert sorted(paired) == list(rows) and np.all(paired != rows)
+    small = episodes > 0
+    assert np.all(episodes[paired[small]] != episodes[small])  # the small episodes' samples all leave theirs
+    assert np.sum(episodes[paired] == episodes) == 30 - 4  # so only 4 of episode 0's can, and do
+
+
+def test_shuffled_dataset_reads_the_paired_rows_targets(siglip_store, dataset_root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    reader = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=2))
+    ds = PHRDataset(LeRobotDataset(REPO_ID, root=dataset_root), reader, shuffle_seed=1)
+    for i in (0, 8, 20):
+        item, (want, want_mask) = ds[i], reader(int(ds.target_rows[i]))
+        assert int(ds.target_rows[i]) != int(item["index"])
+        assert torch.equal(item[TARGET], want) and torch.equal(item[TARGET_MASK], want_mask)
 
 
 def test_reader_and_dataset_refuse_what_the_store_lacks(tmp_path, siglip_store, dataset_root, siglip_dir):
