@@ -204,6 +204,15 @@ def _check_pretrained_fits(path: str, base, inputs: dict, outputs: dict) -> None
         raise PhrvlaError(f"pretrained policy {path} expects features with camera images; the dataset has none")
     if ours != theirs:
         log.info("pretrained policy %s saw cameras %s; it is fine-tuned on the dataset's %s", path, theirs, ours)
+    try:
+        seen = _state_and_action(base.input_features, base.output_features)
+    except PhrvlaError:  # a checkpoint that records no state or action feature: nothing to compare
+        return
+    if seen != (state, action):
+        log.info(
+            "pretrained policy %s saw states of %d and actions of %d dimensions; it is fine-tuned on the dataset's "
+            "%d and %d (zero-padded to %d and %d)", path, *seen, state, action, base.max_state_dim, base.max_action_dim
+        )  # fmt: skip
 
 
 def check_vlm(name: str, what: str, todo: str = ""):

@@ -495,12 +495,18 @@ def _pretrained(vlm_dir, path, **kw):
     return policy
 
 
-def test_pretrained_policy_is_fine_tuned_on_the_datasets_own_features(tmp_path, siglip_store, vlm_dir):
+def test_pretrained_policy_is_fine_tuned_on_the_datasets_own_features(tmp_path, siglip_store, vlm_dir, caplog):
     from phrvla.train import prepare, train_step
 
     # trained on other data: state 6, one camera at 64 px; the fixture dataset has state 4 and two cameras
     base = _pretrained(vlm_dir, tmp_path / "other")
-    run = prepare(_cfg(siglip_store, tmp_path / "o", None, vlm_path=None, policy_path=str(tmp_path / "other")))
+    with caplog.at_level("INFO", logger="phrvla"):
+        run = prepare(_cfg(siglip_store, tmp_path / "o", None, vlm_path=None, policy_path=str(tmp_path / "other")))
+    action = base.config.output_features["action"].shape[0]
+    assert f"saw cameras ['{WRIST}']; it is fine-tuned on the dataset's" in caplog.text
+    assert (
+        f"saw states of 6 and actions of {action} dimensions; it is fine-tuned on the dataset's 4 and 4" in caplog.text
+    )
     features = run.policy.config.input_features
     assert sorted(features) == sorted([WRIST, "observation.images.front", "observation.state"])
     assert features["observation.state"].shape == (4,)  # zero-padded to max_state_dim, as lerobot does
