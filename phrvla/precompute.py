@@ -35,6 +35,7 @@ from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
 from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory
 from phrvla.faults import crash_point
+from phrvla.paths import enclosing_data
 from phrvla.store import (
     ARRAYS,
     DamagedStoreError,
@@ -187,6 +188,9 @@ def _refuse(out: Path, why: str) -> PhrvlaError:
 
 
 def _check_out_path(out: Path) -> None:
+    inside = enclosing_data(out)
+    if inside:  # replacing or re-recording that would delete this store
+        raise PhrvlaError(f"--out {out} is inside {inside}; choose a path outside it")
     if out.exists() and not is_store(out):
         if out.is_dir() and not any(out.iterdir()):
             out.rmdir()  # an empty directory is as good as none

@@ -35,6 +35,7 @@ from tqdm import tqdm
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
 from phrvla.dataset import store_source, wrist_like
 from phrvla.errors import PhrvlaError, check_device, listed, naming_out_of_memory, spans
+from phrvla.paths import enclosing_data, writable_dir
 from phrvla.policy.export import to_smolvla
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy
 from phrvla.policy_build import build_policy, warn_if_untrained
@@ -423,8 +424,10 @@ def _complete_episodes(store: TargetStore, accelerator) -> list[int]:
 def _check_output_dir(cfg: TrainConfig) -> None:
     """A new run never writes into another run's directory: its checkpoints and metrics would mix."""
     out = cfg.output_dir
-    if out.exists() and not out.is_dir():
-        raise PhrvlaError(f"--output-dir {out} is a file; choose a directory")
+    inside = enclosing_data(out, itself=True)
+    if inside:  # a re-run of phrvla-precompute --overwrite, or a re-recorded dataset, would delete the run
+        raise PhrvlaError(f"--output-dir {out} is inside {inside}; choose a directory outside it")
+    writable_dir(out, "--output-dir")  # before the run is built, not after it
     ckpts = out / "checkpoints"
     steps = sorted(p.name for p in ckpts.iterdir() if p.name.isdigit()) if ckpts.is_dir() else []
     if not cfg.resume and last_checkpoint(out) is not None:

@@ -299,6 +299,14 @@ def test_full_disk_fails_with_one_line_and_keeps_completed_work(tmp_path, datase
     assert f"error: cannot create the store at {out} (No space left on device); free space or choose" in r.stderr
 
 
+def test_out_inside_the_dataset_is_refused(tmp_path, dataset_root, siglip_dir, capsys):
+    out = Path(dataset_root) / "s.zarr"  # was accepted: a re-recorded dataset would take the store with it
+    assert precompute(*_base(dataset_root, siglip_dir, out)) == 2
+    err = _error_line(capsys)
+    assert f"--out {out} is inside dataset {Path(dataset_root).resolve()}; choose a path outside it" in err
+    assert not out.exists()
+
+
 def test_read_only_output_location(tmp_path, dataset_root, siglip_dir):
     out = tmp_path / "mnt" / "s.zarr"
     r = _in_small_filesystem(tmp_path, "ro,size=1m", _base(dataset_root, siglip_dir, out))

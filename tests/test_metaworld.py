@@ -268,6 +268,12 @@ def test_bad_input(tmp_path, checkpoint, vlm_dir, capsys):
     assert _record("--tasks", "reach-v3", *out)[0] == 2
     assert f"--out {tmp_path / 'x'} exists; choose a new directory" in _one_line_error(capsys, "phrvla-make-metaworld")
 
+    (tmp_path / "afile").write_text("x")  # were tracebacks: make-metaworld at once, eval after all its rollouts
+    assert _record("--tasks", "reach-v3", "--out", tmp_path / "afile" / "x", "--repo-id", "a/b")[0] == 2
+    err = _one_line_error(capsys, "phrvla-make-metaworld")
+    assert f"--out's directory {tmp_path / 'afile'} is a file; choose a directory" in err
+    assert _eval("--policy-path", checkpoint, "--tasks", "reach-v3", "--out", tmp_path / "afile") == 2
+    assert f"--out {tmp_path / 'afile'} is a file; choose a directory" in _one_line_error(capsys, "phrvla-eval")
     ev = ["--out", tmp_path / "r", "--episodes", 1]
     assert _eval("--policy-path", tmp_path / "missing", "--tasks", "reach-v3", *ev) == 2
     assert "no config.json there" in _one_line_error(capsys, "phrvla-eval")

@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
@@ -385,6 +386,15 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     (tmp_path / "afile").write_text("x")
     rc, err = _cli(capsys, *base[:4], "--output-dir", tmp_path / "afile")
     assert rc == 2 and f"--output-dir {tmp_path / 'afile'} is a file; choose a directory" in err
+    # were tracebacks (NotADirectoryError, OSError) once the run was built; now refused before
+    rc, err = _cli(capsys, *base[:4], "--output-dir", tmp_path / "afile" / "run")
+    assert rc == 2 and f"--output-dir {tmp_path / 'afile' / 'run'} is under {tmp_path / 'afile'}, a file" in err
+    rc, err = _cli(capsys, *base[:4], "--output-dir", "/proc/phrvla-run")
+    assert rc == 2 and "cannot create --output-dir /proc/phrvla-run (" in err
+    # inside the store (or a dataset): a phrvla-precompute --overwrite would delete the run (was accepted)
+    rc, err = _cli(capsys, *base[:4], "--output-dir", Path(siglip_store) / "run")
+    assert rc == 2 and f"is inside target store {Path(siglip_store).resolve()}; choose a directory outside" in err
+    assert not (Path(siglip_store) / "run").exists()
     rc, err = _cli(capsys, *base, "--policy-set", "compile_model=true")
     assert rc == 2 and "compile_model compiles SmolVLA's training forward" in err
     rc, err = _cli(capsys, *base, "--mixed-precision", "fp8")

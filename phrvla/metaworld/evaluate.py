@@ -32,6 +32,7 @@ from phrvla.metaworld.env import (
     make_env,
     tier_of,
 )
+from phrvla.paths import writable_dir
 
 log = logging.getLogger("phrvla.metaworld")
 ENV_INPUTS = (IMAGE_KEY, STATE_KEY)  # what lerobot's Meta-World env gives a policy
@@ -132,6 +133,7 @@ def evaluate(cfg: EvalConfig) -> dict:
     from tqdm import tqdm
 
     start = time.perf_counter()
+    writable_dir(cfg.out, "--out", create=False)  # before the rollouts, whose results would otherwise be lost
     policy, pre, post = load_policy(cfg.policy_path, cfg.device)
     env_pre, env_post = make_env_pre_post_processors(MetaworldEnvConfig(task=",".join(cfg.tasks)), policy.config)
     per_task = {}

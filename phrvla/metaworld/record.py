@@ -36,6 +36,7 @@ from phrvla.metaworld.env import (
     check_max_steps,
     make_env,
 )
+from phrvla.paths import writable_dir
 
 log = logging.getLogger("phrvla.metaworld")
 FPS = 80  # Meta-World's render_fps, as lerobot's metaworld env config
@@ -157,7 +158,7 @@ def partial_dir(out: Path) -> Path:
 def record(cfg: RecordConfig) -> RecordReport:
     """Records the dataset of `cfg`, one run per `cfg.out` at a time; raises `PhrvlaError` when no attempt
     succeeded."""
-    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+    writable_dir(cfg.out.parent, "--out's directory")
     busy = f"another phrvla-make-metaworld is recording {cfg.out} now; let it finish, or stop it first"
     with exclusive(beside(cfg.out, "recording"), busy):
         return _record(cfg)

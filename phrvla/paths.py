@@ -1,0 +1,43 @@
+"""Output locations checked before any work: writable, and not inside a dataset or a target store."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from phrvla.errors import PhrvlaError
+
+
+def writable_dir(path: str | Path, flag: str, *, create: bool = True) -> Path:
+    """Creates the directory `path` (and its parents) unless it exists; one line when it cannot be written.
+    `create=False` only checks that it could be (its nearest existing ancestor a writable directory).
+
+    Called before the work whose results go there, so a run never finishes only to fail at writing them.
+    """
+    path = Path(path)
+    ancestor = next(p for p in (path, *path.parents) if p.exists() or p == Path(p.anchor or "."))
+    if ancestor.exists() and not ancestor.is_dir():
+        where = "is a file" if ancestor == path else f"is under {ancestor}, a file"
+        raise PhrvlaError(f"{flag} {path} {where}; choose a directory")
+    if create:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise PhrvlaError(f"cannot create {flag} {path} ({e.strerror}); choose a writable directory") from e
+    if not os.access(path if create else ancestor, os.W_OK | os.X_OK):  # e.g. a read-only mount (to root too)
+        raise PhrvlaError(f"cannot write to {flag} {path} (read-only or no permission); choose a writable directory")
+    return path
+
+
+def enclosing_data(path: str | Path, *, itself: bool = False) -> str | None:
+    """'target store S' or 'dataset D' when `path` lies inside one (or is one, with `itself`), where replacing or
+    re-recording it would delete what is written there; else None."""
+    from phrvla.store import is_store
+
+    resolved = Path(path).resolve()
+    for p in (resolved, *resolved.parents) if itself else resolved.parents:
+        if (p / "meta" / "info.json").is_file():
+            return f"dataset {p}"
+        if is_store(p):
+            return f"target store {p}"
+    return None
