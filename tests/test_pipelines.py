@@ -102,6 +102,10 @@ def test_an_unknown_option_is_refused_naming_the_step(tmp_path):
     text = BASE.format(out=tmp_path, repo=REPO_ID, root=tmp_path, siglip="x", vlm="y", policy_set=_policy_set())
     with pytest.raises(PhrvlaError, match=r"step 'train phr-s0': unrecognized arguments: --lamda"):
         load(_write(tmp_path, text.replace("lambda = 0.02", "lamda = 0.02")))
+    for key, short in (("lambda = 0.02", "lam = 0.02"), ("horizon = 3", "hor = 3")):  # were --lambda, --horizon
+        given = "--" + short.replace(" = ", " ")
+        with pytest.raises(PhrvlaError, match=f"unrecognized arguments: {given}"):
+            load(_write(tmp_path, text.replace(key, short)))
     with pytest.raises(PhrvlaError, match="unknown key 'trian'"):
         load(_write(tmp_path, text.replace("[train]", "[trian]")))
 

@@ -13,6 +13,7 @@ from phrvla.metaworld import add_task_arguments
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
+        allow_abbrev=False,  # a misspelt option (or pipeline key) is refused, never taken for a longer one
         prog="phrvla-eval",
         description="Run an exported SmolVLA in lerobot's Meta-World environment and write the success table "
         "(per task, per difficulty tier, average) as results.md and results.json.",

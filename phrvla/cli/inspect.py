@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     from phrvla.plots import DEFAULT_NUM_EPISODES, DEFAULT_NUM_FRAMES
 
     p = argparse.ArgumentParser(
+        allow_abbrev=False,  # a misspelt option (or pipeline key) is refused, never taken for a longer one
         prog="phrvla-inspect",
         description="Summarise a LeRobot dataset (directory or repo id), a phrvla target store, or phrvla-train "
         "output directories (several are overlaid in the figures).",

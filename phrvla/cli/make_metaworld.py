@@ -13,6 +13,7 @@ from phrvla.metaworld import add_task_arguments
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
+        allow_abbrev=False,  # a misspelt option (or pipeline key) is refused, never taken for a longer one
         prog="phrvla-make-metaworld",
         description="Record Meta-World demonstrations (corner2 + gripperPOV cameras, agent_pos, 4-dim actions) "
         "from the scripted expert policies into a LeRobot v3.0 dataset; only successful ones by default.",

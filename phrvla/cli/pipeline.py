@@ -12,6 +12,7 @@ from phrvla.errors import run_cli
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
+        allow_abbrev=False,  # a misspelt option (or pipeline key) is refused, never taken for a longer one
         prog="phrvla-pipeline",
         description="Run one experiment config of pipelines/: steps already done are skipped, so re-running resumes.",
     )

@@ -15,6 +15,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = StoreLayout()
     p = argparse.ArgumentParser(
+        allow_abbrev=False,  # a misspelt option (or pipeline key) is refused, never taken for a longer one
         prog="phrvla-precompute",
         description="Run a frozen vision encoder once over every frame of a LeRobot v3.0 dataset and write "
         "patch latents, mean latents and their Δ-dynamics to a Zarr v3 target store (resumable).",

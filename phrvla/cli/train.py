@@ -13,6 +13,7 @@ from phrvla.errors import PhrvlaError, run_cli
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
+        allow_abbrev=False,  # a misspelt option (or pipeline key) is refused, never taken for a longer one
         prog="phrvla-train",
         description="Train SmolVLA with L = L_VLA + lambda * MSE(future head, store targets); export plain SmolVLA.",
     )
