@@ -152,7 +152,14 @@ def policy_overrides(cfg: TrainConfig) -> dict:
         raise PhrvlaError(f"--policy-set: '{unknown[0]}' is not a SmolVLA/PHR config field; see PHRVLAConfig")
     for name, value in cfg.policy_overrides:
         _check_override(name, value)
-    return dict(cfg.policy_overrides)
+    overrides = dict(cfg.policy_overrides)
+    own = {k: v for k, v in overrides.items() if k.startswith(("optimizer_", "head_"))}
+    if own:  # their ranges, as the config judges them: here, not once the run is built (torch's AdamW)
+        try:
+            PHRVLAConfig(device="cpu", target_horizon=1, **own)
+        except ValueError as e:
+            raise PhrvlaError(f"--policy-set: {first_line(e)}") from e
+    return overrides
 
 
 def _check_override(name: str, value) -> None:

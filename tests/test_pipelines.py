@@ -144,6 +144,8 @@ DATA = '[data]\nrepo_id = "{repo}"\nroot = "{root}"\n'.format(repo=REPO_ID, root
         ("horizon = 3", 'horizon = 3\ngranularity = "avg"', "--granularity must be one of patch, mean, got 'avg'"),
         ("num_workers = 0", 'num_workers = 0\ndevice = "gpu"', "--device must be cpu, cuda or cuda:N, got 'gpu'"),
         ("chunk_size = 10", 'chunk_size = "ten"', "--policy-set chunk_size: expects an integer, got \"ten\""),
+        ("chunk_size = 10", "chunk_size = 10, optimizer_lr = -1.0",  # was: torch's ValueError, once precompute ran
+         "step 'train phr-s0': --policy-set: optimizer_lr must be a finite number > 0, got -1.0"),
         ("horizon = 3", "horizon = 11", "step 'train phr-s0': horizon x stride = 11 frames is longer than the action "
                                         "chunk (10); lower horizon or stride"),  # was: found when the run started
         ('store.zarr"\n[train]\n', f'store.zarr"\ncameras = ["{FRONT}"]\n[train]\ncamera = "{WRIST}"\n',

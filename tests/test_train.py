@@ -395,6 +395,17 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     rc, err = _cli(capsys, *base[:4], "--output-dir", Path(siglip_store) / "run")
     assert rc == 2 and f"is inside target store {Path(siglip_store).resolve()}; choose a directory outside" in err
     assert not (Path(siglip_store) / "run").exists()
+    for field, message in (  # were torch's ValueError and a ZeroDivisionError, once the run was built
+        ("optimizer_lr=-1", "optimizer_lr must be a finite number > 0, got -1"),
+        ("optimizer_betas=[2,3]", "optimizer_betas must be two numbers in [0, 1), got [2, 3]"),
+        ("optimizer_eps=-1e-8", "optimizer_eps must be a finite number >= 0, got -1e-08"),
+        ("optimizer_grad_clip_norm=0", "optimizer_grad_clip_norm must be a finite number > 0, got 0"),
+        ("head_width=0", "head_width and head_num_heads must be positive, got 0, 4"),
+    ):
+        rc, err = _cli(capsys, *base, "--policy-set", field)
+        assert rc == 2 and f"--policy-set: {message}" in err, err
+    rc, err = _cli(capsys, *base, "--policy-set", "n_action_steps=0")
+    assert rc == 2 and "n_action_steps must be positive, got 0" in err
     rc, err = _cli(capsys, *base, "--policy-set", "compile_model=true")
     assert rc == 2 and "compile_model compiles SmolVLA's training forward" in err
     rc, err = _cli(capsys, *base, "--mixed-precision", "fp8")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from lerobot.configs.policies import PreTrainedConfig
@@ -59,8 +60,31 @@ class PHRVLAConfig(SmolVLAConfig):
                 "hook that torch.compile does not reliably keep; set compile_model=false (or --lambda 0 for plain "
                 "SmolVLA)"
             )
+        if self.head_num_heads <= 0 or (self.head_width is not None and self.head_width <= 0):
+            raise ValueError(
+                f"head_width and head_num_heads must be positive, got {self.head_width}, {self.head_num_heads}"
+            )
+        if self.n_action_steps <= 0:
+            raise ValueError(f"n_action_steps must be positive, got {self.n_action_steps}")
+        self._check_optimizer()
         if self.head_width is not None and self.head_width % self.head_num_heads:
             raise ValueError(f"head_width ({self.head_width}) must be a multiple of head_num_heads")
+
+    def _check_optimizer(self) -> None:
+        """What torch's AdamW would refuse only once the whole run is built, refused with the config."""
+        finite = lambda v: isinstance(v, int | float) and math.isfinite(v)  # noqa: E731
+        if not (finite(self.optimizer_lr) and self.optimizer_lr > 0):
+            raise ValueError(f"optimizer_lr must be a finite number > 0, got {self.optimizer_lr}")
+        betas = tuple(self.optimizer_betas)
+        if len(betas) != 2 or not all(finite(b) and 0 <= b < 1 for b in betas):
+            raise ValueError(f"optimizer_betas must be two numbers in [0, 1), got {list(betas)}")
+        for name in ("optimizer_eps", "optimizer_weight_decay"):
+            if not (finite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)}")
+        if not (finite(self.optimizer_grad_clip_norm) and self.optimizer_grad_clip_norm > 0):
+            raise ValueError(
+                f"optimizer_grad_clip_norm must be a finite number > 0, got {self.optimizer_grad_clip_norm}"
+            )
 
     def resolve_head_width(self, expert_width: int) -> None:
         """An unset `head_width` of a run with a head becomes `default_head_width` of the action expert's width (what
