@@ -430,6 +430,14 @@ def _check_output_dir(cfg: TrainConfig) -> None:
     writable_dir(out, "--output-dir")  # before the run is built, not after it
     ckpts = out / "checkpoints"
     steps = sorted(p.name for p in ckpts.iterdir() if p.name.isdigit()) if ckpts.is_dir() else []
+    complete = [s for s in steps if (ckpts / s / "training_state" / RUN_SETTINGS).is_file()]  # written last
+    link = ckpts / "last"
+    if complete and not link.exists():  # removed or dangling by hand: never read as "no checkpoint" (and started over)
+        what = f"points to {os.readlink(link)}, which does not exist" if link.is_symlink() else "is missing"
+        raise PhrvlaError(
+            f"{link} {what}, but {ckpts} holds complete checkpoints {', '.join(complete)}; point it at the one to "
+            f"continue from (ln -sfn {complete[-1]} {link}) and pass --resume, or choose a new --output-dir"
+        )
     if not cfg.resume and last_checkpoint(out) is not None:
         raise PhrvlaError(
             f"--output-dir {out} already holds a run (checkpoints {', '.join(steps)}); pass --resume to continue "

@@ -198,10 +198,23 @@ def test_resume_logs_each_step_once_and_a_new_run_cannot_write_into_an_old_ones_
     assert [m["step"] for m in train(_cfg(siglip_store, linked, vlm_dir, steps=6, resume=True))] == [5, 6]
     assert os.readlink(last) == "000006" and not list(last.parent.glob(".last-*"))  # no temporary link left
 
+    unlinked = tmp_path / "unlinked"  # `last` removed, or pointed elsewhere, by hand: complete checkpoints remain
+    shutil.copytree(out, unlinked, symlinks=True)
+    last = unlinked / "checkpoints" / "last"
+    for change in (last.unlink, lambda: last.symlink_to("000099")):  # missing, then dangling
+        change()
+        logged = (unlinked / "metrics.jsonl").read_text()
+        for resume in (True, False):  # were "no checkpoint; start without --resume", then the log replaced
+            with pytest.raises(PhrvlaError, match=r"holds complete checkpoints 000002, 000004; point it at the one to "
+                               r"continue from \(ln -sfn 000004 .*last\) and pass --resume"):  # fmt: skip
+                train(_cfg(siglip_store, unlinked, vlm_dir, steps=6, resume=resume))
+        assert (unlinked / "metrics.jsonl").read_text() == logged
+
     cut = tmp_path / "first-save-cut"
     shutil.copytree(out, cut, symlinks=True)
     (cut / "checkpoints" / "last").unlink()  # lerobot links `last` when a save is complete: the first one was cut
     shutil.rmtree(cut / "checkpoints" / "000004")
+    (cut / "checkpoints" / "000002" / "training_state" / "phrvla_run.json").unlink()  # (the save's last file)
     assert [m["step"] for m in train(_cfg(siglip_store, cut, vlm_dir, steps=2))] == [1, 2]  # a new run, not refused
 
     for damage in ("training_state/training_step.json", "training_state/phrvla_policy/model.safetensors"):
