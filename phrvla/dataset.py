@@ -106,6 +106,15 @@ def _load_metadata(repo_id: str, root: Path | None):
             )
         if not info.get("total_episodes") or not (local / "meta" / "episodes").is_dir():
             raise PhrvlaError(f"dataset {local} has no episodes; record or convert some first")
+        fps = info.get("fps")
+        if isinstance(fps, bool) or not isinstance(fps, int | float) or not fps > 0:
+            raise PhrvlaError(f"{local / 'meta' / 'info.json'}: fps must be a positive number, got {fps!r}; repair it")
+        missing = [p for p in ("tasks.parquet", "episodes/*/*.parquet") if not any((local / "meta").glob(p))]
+        if missing:  # lerobot would go to the hub for them, and report that instead (offline: "unset HF_HUB_OFFLINE")
+            raise PhrvlaError(
+                f"dataset {local} is incomplete: no meta/{missing[0]}; restore it from the dataset's source, or "
+                "download or record the dataset again"
+            )
         try:
             return LeRobotDatasetMetadata(repo_id, root=local)
         except Exception as e:  # a malformed dataset: name it, do not dump lerobot's traceback
@@ -390,6 +399,19 @@ class LeRobotSource:
         if missing:
             raise PhrvlaError(f"--episodes names episodes {missing[:5]} that the dataset lacks (it has 0..{last})")
         return [e for e in self.episodes if e.index in wanted]
+
+    def missing_files(self, episodes: list[int]) -> list[Path]:
+        """The data and video files of `episodes` that are not on disk (a `LeRobotDataset` would go to the hub
+        for them)."""
+        wanted = set(episodes)
+        cols = self.meta.episodes.select_columns(["episode_index", "data/chunk_index", "data/file_index"]).to_dict()
+        files = {
+            self.root / self.meta.data_path.format(chunk_index=int(c), file_index=int(f))
+            for i, c, f in zip(cols["episode_index"], cols["data/chunk_index"], cols["data/file_index"], strict=True)
+            if int(i) in wanted
+        }
+        files |= {path for (e, _), path in self._video_paths.items() if e in wanted}
+        return sorted(p for p in files if not p.is_file())
 
     def video_path(self, episode: Episode, camera: str) -> Path:
         return self._video_paths[(episode.index, camera)]

@@ -302,6 +302,13 @@ def prepare(cfg: TrainConfig) -> Run:
     train_eps, held_eps = _split_episodes(cfg, store, episodes, resumed)
     num_held = len(held_eps)
     delta_timestamps = resolve_delta_timestamps(policy.config, src.meta)
+    gone = src.missing_files(train_eps + held_eps)
+    if gone:  # was: lerobot's hub download, and its traceback (offline: OfflineModeIsEnabled), naming no file
+        more = f" (and {len(gone) - 1} more)" if len(gone) > 1 else ""
+        raise PhrvlaError(
+            f"dataset {src.root} is incomplete: {gone[0].relative_to(src.root)}{more} is missing; restore it from "
+            "the dataset's source, or download the dataset again"
+        )
     dataset = LeRobotDataset(src.repo_id, root=src.root, episodes=train_eps, delta_timestamps=delta_timestamps)
     global_batch = cfg.batch_size * accelerator.num_processes
     if len(dataset) < global_batch:  # a step's batch could not be filled (the sampler never repeats a frame in one)

@@ -19,10 +19,10 @@ from phrvla import tiny
 from phrvla.store import TargetStore, writer_lock
 
 
-def _error_line(capsys) -> str:
+def _error_line(capsys, cli: str = "phrvla-precompute") -> str:
     err = capsys.readouterr().err
     assert "Traceback" not in err
-    lines = [line for line in err.splitlines() if line.startswith("phrvla-precompute: error:")]
+    lines = [line for line in err.splitlines() if line.startswith(f"{cli}: error:")]
     assert len(lines) == 1, err
     return lines[0]
 
@@ -521,6 +521,26 @@ def test_malformed_dataset_info_json(tmp_path, dataset_root, siglip_dir, capsys)
     assert inspect(bad) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and "phrvla-inspect: error: cannot read" in err
+
+
+def test_missing_metadata_files_and_a_bad_fps_are_named_not_blamed_on_the_hub(tmp_path, dataset_root, capsys):
+    from conftest import inspect
+
+    for part in ("tasks.parquet", "episodes"):  # was: "... Cannot reach https://huggingface.co ... HF_HUB_OFFLINE"
+        bad = copy_tree(dataset_root, tmp_path / part)
+        if part == "episodes":
+            shutil.rmtree(bad / "meta" / "episodes")
+            (bad / "meta" / "episodes").mkdir()  # the folder, without its parquet files
+        else:
+            (bad / "meta" / part).unlink()
+        assert inspect(bad) == 2
+        want = "tasks.parquet" if part == "tasks.parquet" else "episodes/*/*.parquet"
+        assert f"dataset {bad} is incomplete: no meta/{want}; restore it" in _error_line(capsys, "phrvla-inspect")
+    bad = copy_tree(dataset_root, tmp_path / "fps")
+    info = json.loads((bad / "meta" / "info.json").read_text())
+    (bad / "meta" / "info.json").write_text(json.dumps({**info, "fps": "ten"}))  # was: int('ten') traceback
+    assert inspect(bad) == 2
+    assert "meta/info.json: fps must be a positive number, got 'ten'" in _error_line(capsys, "phrvla-inspect")
 
 
 def test_episode_indices_that_are_not_their_positions_are_refused(tmp_path, dataset_root, siglip_dir, capsys):

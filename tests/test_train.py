@@ -1106,6 +1106,11 @@ def test_frames_changed_in_place_are_refused_a_moved_dataset_is_not(
     assert inspect(siglip_store, "--check", "--root", redone) == 1
     assert "episodes 0, 1, 2 were computed from other frames" in capsys.readouterr().out
     moved = copy_tree(dataset_root, tmp_path / "moved")  # the same files elsewhere: the same frames
+    video = next((moved / "videos" / FRONT).rglob("*.mp4"))
+    hidden = video.rename(tmp_path / "hidden.mp4")  # was: lerobot's hub download and its traceback, no file named
+    with pytest.raises(PhrvlaError, match=f"dataset {moved} is incomplete: {video.relative_to(moved)} is missing"):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, root=str(moved)))
+    hidden.rename(video)
     assert precompute(*base, "--root", moved) == 0
     assert TargetStore.open(store).complete().all()
     assert inspect(store, "--check", "--root", moved) == 0
