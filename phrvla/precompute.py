@@ -527,7 +527,7 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
         store = TargetStore.open(cfg.out, mode="r+")
     except DamagedStoreError as e:  # a store that cannot be opened: only --overwrite can replace it
         if not cfg.overwrite:
-            raise
+            raise _overwrite_hint(e) from e
         log.info("--overwrite: replacing %s (%s)", cfg.out, e)
         return _replace(cfg.out, None, create)
     why = _identity_mismatch(store, src, cameras, cfg) or _encoder_mismatch(store, info)
@@ -537,6 +537,19 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
         raise _refuse(cfg.out, why)
     log.info("--overwrite: replacing %s (%s)", cfg.out, why)
     return _replace(cfg.out, store.attrs, create)
+
+
+def _overwrite_hint(e: DamagedStoreError) -> DamagedStoreError:
+    """A store that cannot be opened is what --overwrite replaces (a damaged chunk of an opened one it would not)."""
+    return DamagedStoreError(f"{e}; --overwrite replaces a store that cannot be opened")
+
+
+def _open_existing(out: Path) -> TargetStore:
+    """The store at `out`, to compare with this run before the encoder loads."""
+    try:
+        return TargetStore.open(out)
+    except DamagedStoreError as e:
+        raise _overwrite_hint(e) from e
 
 
 def _recover_killed_replacement(out: Path) -> None:
@@ -607,7 +620,7 @@ def open_source(cfg: PrecomputeConfig) -> tuple[LeRobotSource, list[str], list[E
     try:
         out = Path(cfg.out)
         _check_out_path(out)
-        store = TargetStore.open(out) if is_store(out) and not cfg.overwrite else None
+        store = _open_existing(out) if is_store(out) and not cfg.overwrite else None
         cameras = src.select_cameras(default_cameras(cfg, src, store))
         episodes = src.select_episodes(cfg.episodes)
         if store is not None:  # fail before loading a large encoder

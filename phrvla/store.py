@@ -60,10 +60,9 @@ class StoreLayout:
     dtype: str = "float16"  # storage dtype of the latents ("float16" or "float32")
 
     def __post_init__(self):
-        if (self.chunk_rows is not None and self.chunk_rows <= 0) or self.shard_rows <= 0:
-            raise PhrvlaError(
-                f"--chunk-rows and --shard-rows must be positive, got {self.chunk_rows}, {self.shard_rows}"
-            )
+        for flag, value in (("--chunk-rows", self.chunk_rows), ("--shard-rows", self.shard_rows)):
+            if value is not None and value <= 0:
+                raise PhrvlaError(f"{flag} must be positive, got {value}")
         if self.chunk_rows is not None and self.shard_rows % self.chunk_rows:
             raise PhrvlaError(
                 f"--shard-rows ({self.shard_rows}) must be a multiple of --chunk-rows ({self.chunk_rows})"
@@ -122,8 +121,8 @@ def damaged(path: Path, what: str, error: BaseException | None = None) -> Damage
     """The one-line error for a damaged part `what` of the store at `path`."""
     cause = f" ({type(error).__name__}: {first_line(error)})" if error is not None else ""
     return DamagedStoreError(
-        f"target store {path} is damaged: {what}{cause}; delete it and re-run phrvla-precompute (or restore it "
-        "from a copy)"
+        f"target store {path} is damaged: {what}{cause}; delete the whole store (rm -r {path}) and run "
+        "phrvla-precompute again, or restore it from a copy"
     )
 
 

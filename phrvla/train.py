@@ -92,8 +92,10 @@ class TrainConfig:
     progress: bool = True
 
     def __post_init__(self):
-        if self.steps <= 0 or self.batch_size <= 0 or self.num_workers < 0:
-            raise PhrvlaError("--steps and --batch-size must be positive, --num-workers at least 0")
+        for flag, value, low in (("--steps", self.steps, 1), ("--batch-size", self.batch_size, 1),
+                                 ("--num-workers", self.num_workers, 0)):  # fmt: skip
+            if value < low:
+                raise PhrvlaError(f"{flag} must be {'positive' if low else 'at least 0'}, got {value}")
         if not 0 <= self.lambda_align < float("inf"):  # NaN included
             raise PhrvlaError(f"--lambda must be a finite number >= 0, got {self.lambda_align}")
         for flag, value in (("--save-every", self.save_every), ("--eval-every", self.eval_every),
@@ -509,7 +511,7 @@ def _episodes_line(
     every = [e.index for e in store.episodes()]
     missing = sorted(set(every) - set(complete))  # from the run's own snapshot of the flags
     if missing:
-        line += f"; {spans(missing)} of the dataset's {len(every)} are not complete in {store.path}, unused"
+        line += f"; episodes {spans(missing)} (of the dataset's {len(every)}) are not complete in {store.path}, unused"
     unused = sorted(set(complete) - set(train_eps) - set(held_eps))
     if unused:
         line += f"; {spans(unused)} complete in the store but not in this resumed run (a new --output-dir uses them)"

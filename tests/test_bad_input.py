@@ -171,6 +171,7 @@ def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
         (["--episodes", "0,7"], "names episodes [7] that the dataset lacks"),
         (["--dtype", "int8"], "float16 or float32"),
         (["--shard-rows", "10", "--chunk-rows", "4"], "--shard-rows (10) must be a multiple of --chunk-rows (4)"),
+        (["--shard-rows", "0"], "--shard-rows must be positive, got 0"),  # was: "..., got None, 0"
         (["--episodes", "2-0"], "--episodes '2-0': range '2-0' is reversed; write it as '0-2'"),
         (["--episodes", "0,5-"], "--episodes '0,5-': '5-' starts after the last episode, 2"),
         (["--episodes", "1--2"], "--episodes '1--2' is not a list like"),  # was: "reversed; write it as '-2-1'"
@@ -423,7 +424,7 @@ def _reshape_mean(store: Path) -> None:
     [
         (lambda store: shutil.rmtree(store / WRIST / "delta_mean"), "is incomplete: missing 'delta_mean'; recreate it"),
         (_cut_root_metadata, "is damaged: its root zarr.json cannot be read (JSONDecodeError"),
-        (_reshape_mean, f"is damaged: {WRIST}/mean has shape (23, 32), expected (24, 32); delete it"),
+        (_reshape_mean, f"is damaged: {WRIST}/mean has shape (23, 32), expected (24, 32); delete the whole store"),
     ],
     ids=["array-lost", "root-metadata-cut", "array-shape-changed"],
 )
@@ -437,7 +438,9 @@ def test_overwrite_replaces_a_store_that_cannot_be_opened(
     damage(store)
     args = _base(dataset_root, siglip_dir, store)
     assert precompute(*args) == 2
-    assert f"target store {store} {message}" in _error_line(capsys)
+    line = _error_line(capsys)
+    assert f"target store {store} {message}" in line
+    assert "--overwrite" in line  # what the next line runs
     assert inspect(store, "--check") == 1  # a problem listed (was: exit 2 for the last two)
     assert message in capsys.readouterr().out
     assert precompute(*args, "--overwrite") == 0  # what the message says (was: the same error again, but the first)

@@ -152,7 +152,7 @@ def test_check_reports_a_truncated_shard_as_a_problem(tmp_path, siglip_store, ca
     assert rc == 1
     [problem] = s["check"]["problems"]  # episode 1 alone has rows in shard 1
     assert problem.startswith(f"episode 1, camera {WRIST}: target store {store} is damaged: reading {WRIST}/patch")
-    assert problem.endswith("delete it and re-run phrvla-precompute (or restore it from a copy)")
+    assert problem.endswith("and run phrvla-precompute again, or restore it from a copy")
 
 
 def _broken_json(s):

@@ -140,7 +140,7 @@ DATA = '[data]\nrepo_id = "{repo}"\nroot = "{root}"\n'.format(repo=REPO_ID, root
         ("policy_set = {", "policy_set = 5 #", "`policy_set` must be a table like { chunk_size = 10 }"),
         ("chunk_size = 10", "chunk_sise = 10", "`policy_set` field 'chunk_sise' is not a SmolVLA/PHR config field; "
                                                "did you mean 'chunk_size'?"),
-        ("batch_size = 2", "batch_size = 0", "step 'train phr-s0': --steps and --batch-size must be positive"),
+        ("batch_size = 2", "batch_size = 0", "step 'train phr-s0': --batch-size must be positive, got 0"),
         ("horizon = 3", 'horizon = 3\ngranularity = "avg"', "--granularity must be one of patch, mean, got 'avg'"),
         ("num_workers = 0", 'num_workers = 0\ndevice = "gpu"', "--device must be cpu, cuda or cuda:N, got 'gpu'"),
         ("chunk_size = 10", 'chunk_size = "ten"', "--policy-set chunk_size: expects an integer, got \"ten\""),

@@ -117,8 +117,8 @@ def test_a_missing_or_truncated_shard_of_complete_episodes_is_refused(tmp_path, 
     with pytest.raises(PhrvlaError) as e:  # not NaN targets (or a ValueError from inside numpy)
         TargetReader(store, TargetSpec(cameras=("observation.images.wrist",), target_type="absolute"))
     assert str(e.value) == (
-        f"target store {store} is damaged: observation.images.wrist/patch {what}; delete it and re-run "
-        "phrvla-precompute (or restore it from a copy)"
+        f"target store {store} is damaged: observation.images.wrist/patch {what}; delete the whole store "
+        f"(rm -r {store}) and run phrvla-precompute again, or restore it from a copy"
     )
 
 

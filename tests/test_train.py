@@ -417,6 +417,8 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     ):
         rc, err = _cli(capsys, *base, "--policy-set", field)
         assert rc == 2 and f"--policy-set: {message}" in err, err
+    rc, err = _cli(capsys, *base, "--num-workers", -1)  # was: "--steps and --batch-size must be positive, ..."
+    assert rc == 2 and "--num-workers must be at least 0, got -1" in err
     rc, err = _cli(capsys, *base, "--policy-set", "n_action_steps=0")
     assert rc == 2 and "n_action_steps must be positive, got 0" in err
     rc, err = _cli(capsys, *base, "--policy-set", "compile_model=true")
@@ -803,7 +805,8 @@ def test_the_start_names_the_episodes_used_and_those_left_out(tmp_path, siglip_s
     base += ["--output-dir", tmp_path / "run"]
     rc, err = _cli(capsys, *base, "--steps", 1)
     assert rc == 0
-    assert f"episodes 0 train (7 frames), 1 held out; 2 of the dataset's 3 are not complete in {store}, unused" in err
+    split = "episodes 0 train (7 frames), 1 held out"
+    assert f"{split}; episodes 2 (of the dataset's 3) are not complete in {store}, unused" in err
     zarr.open_array(store / "meta" / "complete", mode="r+")[2] = True  # precomputed since
     rc, err = _cli(capsys, *base, "--steps", 2, "--resume")
     assert rc == 0 and "episodes 0 train (7 frames), 1 held out; 2 complete in the store but not in this resumed" in err
