@@ -301,6 +301,7 @@ def prepare(cfg: TrainConfig) -> Run:
     # as its type, as lerobot_train passes it ("cuda": the GPU accelerate made current for this process)
     policy.config.device = accelerator.device.type
     policy.to(accelerator.device)
+    _check_stats(policy.config, src)
     train_eps, held_eps = _split_episodes(cfg, store, episodes, resumed)
     num_held = len(held_eps)
     delta_timestamps = resolve_delta_timestamps(policy.config, src.meta)
@@ -428,6 +429,25 @@ def _complete_episodes(store: TargetStore, accelerator) -> list[int]:
             f"target store {store.path} has no complete episode yet; run (or finish) phrvla-precompute on it first"
         )
     return episodes
+
+
+def _check_stats(config, src) -> None:
+    """The dataset has the stats SmolVLA normalises with (lerobot's normalizer passes a feature without stats
+    through as it is: a run on unnormalised states and actions, without a word)."""
+    from lerobot.configs.types import NormalizationMode
+
+    features = {**config.input_features, **config.output_features}
+    normalised = [
+        k for k, f in features.items()
+        if config.normalization_mapping.get(f.type.value, NormalizationMode.IDENTITY) != NormalizationMode.IDENTITY
+    ]  # fmt: skip
+    lacking = [k for k in normalised if not (src.meta.stats or {}).get(k)]
+    if lacking:
+        raise PhrvlaError(
+            f"dataset {src.root} has no normalisation stats for {', '.join(lacking)} (meta/stats.json); SmolVLA would "
+            "train on them unnormalised: restore meta/stats.json, or recompute it with lerobot's "
+            "lerobot.datasets.compute_stats"
+        )
 
 
 def _check_output_dir(cfg: TrainConfig) -> None:

@@ -1114,6 +1114,12 @@ def test_frames_changed_in_place_are_refused_a_moved_dataset_is_not(
     with pytest.raises(PhrvlaError, match=f"dataset {moved} is incomplete: {video.relative_to(moved)} is missing"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, root=str(moved)))
     hidden.rename(video)
+    stats = moved / "meta" / "stats.json"
+    saved = stats.read_text()
+    stats.unlink()  # was: trained on unnormalised states and actions (lerobot's normalizer passes them through)
+    with pytest.raises(PhrvlaError, match=r"has no normalisation stats for observation.state, action \(meta/stats"):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, root=str(moved)))
+    stats.write_text(saved)
     assert precompute(*base, "--root", moved) == 0
     assert TargetStore.open(store).complete().all()
     assert inspect(store, "--check", "--root", moved) == 0
