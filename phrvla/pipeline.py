@@ -166,6 +166,15 @@ def _check_argv(cli: str, argv: list[str], where: str) -> None:
         raise PhrvlaError(f"{where}: {msg.split(': error: ')[-1]} (an option of {cli})") from e
     if cli == "phrvla-train":  # its values too, before any step runs (was: found when that run started)
         _check_train_values(args, where)
+    if cli == "phrvla-eval":  # (were found after every training run had finished)
+        from phrvla.metaworld import resolve_tasks
+        from phrvla.metaworld.evaluate import check_settings
+
+        try:
+            tasks = resolve_tasks(args.tasks, args.tier)
+            check_settings(tasks, args.episodes, args.batch_size, args.image_size, args.max_steps)
+        except PhrvlaError as e:
+            raise PhrvlaError(f"{where}: {e}") from e
 
 
 def _check_train_values(args, where: str) -> None:

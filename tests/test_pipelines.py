@@ -155,6 +155,10 @@ DATA = '[data]\nrepo_id = "{repo}"\nroot = "{root}"\n'.format(repo=REPO_ID, root
         ('name = "phr"', 'name = "phr"\nseed = 3', "run 'phr' sets `seed`, which the pipeline sets itself"),
         ('name = "phr"', 'name = "phr"\noutput_dir = "/x"', "run 'phr' sets `output_dir`, which the pipeline sets"),
         (RUNS, RUNS + "[eval]\ncommand = []\n", "`eval.command` must start with one of lerobot-eval"),
+        (RUNS, RUNS + '[eval]\ntasks = ["fly-v3"]\n',  # these two: found once every run had trained
+         "step 'evaluate phr-s0': unknown Meta-World task 'fly-v3'"),
+        (RUNS, RUNS + '[eval]\ntasks = ["reach-v3"]\nepisodes = 0\n',
+         "step 'evaluate phr-s0': --episodes 0 and --batch-size 1 must be >= 1"),
         (RUNS, RUNS + '[eval]\ncommand = "lerobot-eval"\n', "`eval.command` must be an array of strings"),
         (RUNS, RUNS + '[eval]\ncommand = ["lerobot-eval", "--x={policy}"]\n',
          "`eval.command` argument '--x={policy}': unknown placeholder or stray brace ('policy'); the placeholders are "

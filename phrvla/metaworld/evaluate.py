@@ -60,12 +60,17 @@ class EvalConfig:
                 f"--policy-path {self.policy_path}: no config.json there; "
                 "point it at an exported checkpoint, e.g. OUTPUT_DIR/checkpoints/last/pretrained_model"
             )
-        if not self.tasks:
-            raise PhrvlaError("no tasks to evaluate; give --tasks or --tier")
-        if self.num_episodes < 1 or self.batch_size < 1:
-            raise PhrvlaError(f"--episodes {self.num_episodes} and --batch-size {self.batch_size} must be >= 1")
-        check_image_size(self.image_size)
-        check_max_steps(self.max_steps)
+        check_settings(self.tasks, self.num_episodes, self.batch_size, self.image_size, self.max_steps)
+
+
+def check_settings(tasks: list[str], num_episodes: int, batch_size: int, image_size: int, max_steps: int) -> None:
+    """The evaluation's values, without its checkpoint (a pipeline checks them before the checkpoint exists)."""
+    if not tasks:
+        raise PhrvlaError("no tasks to evaluate; give --tasks or --tier")
+    if num_episodes < 1 or batch_size < 1:
+        raise PhrvlaError(f"--episodes {num_episodes} and --batch-size {batch_size} must be >= 1")
+    check_image_size(image_size)
+    check_max_steps(max_steps)
 
 
 def load_policy(path: Path, device: str):
