@@ -143,6 +143,7 @@ DATA = '[data]\nrepo_id = "{repo}"\nroot = "{root}"\n'.format(repo=REPO_ID, root
         ("batch_size = 2", "batch_size = 0", "step 'train phr-s0': --batch-size must be positive, got 0"),
         ("horizon = 3", 'horizon = 3\ngranularity = "avg"', "--granularity must be one of patch, mean, got 'avg'"),
         ("num_workers = 0", 'num_workers = 0\ndevice = "gpu"', "--device must be cpu, cuda or cuda:N, got 'gpu'"),
+        ("num_workers = 0", "num_workers = 0\nthreads = 0", "step 'train phr-s0': --threads must be positive, got 0"),
         ("chunk_size = 10", 'chunk_size = "ten"', "--policy-set chunk_size: expects an integer, got \"ten\""),
         ("chunk_size = 10", "chunk_size = 10, optimizer_lr = -1.0",  # was: torch's ValueError, once precompute ran
          "step 'train phr-s0': --policy-set: optimizer_lr must be a finite number > 0, got -1.0"),

@@ -87,9 +87,15 @@ def parse_overrides(items: Sequence[str]) -> tuple[tuple[str, object], ...]:
     return tuple(out)
 
 
+def _check_threads(args: argparse.Namespace) -> None:
+    if args.threads is not None and args.threads <= 0:
+        raise PhrvlaError(f"--threads must be positive, got {args.threads}")
+
+
 def config_from_args(args: argparse.Namespace, device: str | None = None):
     """The `TrainConfig` of parsed arguments (its values checked); `device` replaces `--device` (the pipeline checks
     a config planned for a GPU on a machine without one)."""
+    _check_threads(args)
     from phrvla.store import TargetStore, is_store
     from phrvla.train import TrainConfig
 
@@ -134,8 +140,7 @@ def config_from_args(args: argparse.Namespace, device: str | None = None):
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.threads is not None and args.threads <= 0:
-        raise PhrvlaError(f"--threads must be positive, got {args.threads}")
+    _check_threads(args)
     from phrvla.launch import relaunch_if_needed
 
     rc = relaunch_if_needed("phrvla.cli.train", None if argv is None else list(argv))
