@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import re
 import threading
@@ -24,6 +25,7 @@ import torch
 from phrvla.errors import PhrvlaError, first_line
 from phrvla.image_frames import DataFile, UnsupportedImages, decode_images
 
+log = logging.getLogger(__name__)
 CODEBASE_VERSION = "v3.0"
 OPEN_DATA_FILES = 4  # data files each thread keeps open (the digests of finished episodes read behind the decode)
 TOLERANCE_S = 1e-4  # LeRobotDataset's default timestamp tolerance
@@ -43,6 +45,13 @@ def store_source(recorded: dict, repo_id: str | None = None, root: str | Path | 
             f"the store's dataset is not at {recorded['root']} any more; pass --root with its new location"
         )
     return LeRobotSource(repo_id or recorded["repo_id"], root or recorded["root"])
+
+
+def hub_offline() -> bool:
+    """HF_HUB_OFFLINE is set: lerobot cannot fetch a missing file of a dataset, only fail at it."""
+    from huggingface_hub import constants
+
+    return bool(constants.HF_HUB_OFFLINE)
 
 
 def drop_empty_image_dirs(root: str | Path) -> None:
@@ -110,14 +119,21 @@ def _load_metadata(repo_id: str, root: Path | None):
         if isinstance(fps, bool) or not isinstance(fps, int | float) or not fps > 0:
             raise PhrvlaError(f"{local / 'meta' / 'info.json'}: fps must be a positive number, got {fps!r}; repair it")
         missing = [p for p in ("tasks.parquet", "episodes/*/*.parquet") if not any((local / "meta").glob(p))]
-        if missing:  # lerobot would go to the hub for them, and report that instead (offline: "unset HF_HUB_OFFLINE")
-            raise PhrvlaError(
-                f"dataset {local} is incomplete: no meta/{missing[0]}; restore it from the dataset's source, or "
-                "download or record the dataset again"
-            )
+        incomplete = (
+            f"dataset {local} is incomplete: no meta/{missing[0]}; restore it from the dataset's source, or download "
+            "or record the dataset again"
+            if missing
+            else ""
+        )
+        if missing and hub_offline():  # lerobot would try the hub, and blame it: "... unset HF_HUB_OFFLINE"
+            raise PhrvlaError(incomplete)
+        if missing:  # a partial download of a hub dataset: lerobot fetches what is missing
+            log.warning("dataset %s has no meta/%s; lerobot fetches it from the hub ('%s')", local, missing[0], repo_id)
         try:
             return LeRobotDatasetMetadata(repo_id, root=local)
         except Exception as e:  # a malformed dataset: name it, do not dump lerobot's traceback
+            if missing:
+                raise PhrvlaError(f"{incomplete} (lerobot could not fetch it from the hub: {type(e).__name__})") from e
             raise PhrvlaError(f"cannot read LeRobot metadata of {local}: {type(e).__name__}: {e}") from e
     try:  # not on disk: let lerobot fetch it from the hub, metadata and videos
         from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -10,7 +10,7 @@ from phrvla.errors import PhrvlaError
 
 def writable_dir(path: str | Path, flag: str, *, create: bool = True) -> Path:
     """Creates the directory `path` (and its parents) unless it exists; one line when it cannot be written.
-    `create=False` only checks that it could be (its nearest existing ancestor a writable directory).
+    `create=False` only checks that it could be: the directories it made to find out are removed again.
 
     Called before the work whose results go there, so a run never finishes only to fail at writing them.
     """
@@ -19,12 +19,16 @@ def writable_dir(path: str | Path, flag: str, *, create: bool = True) -> Path:
     if ancestor.exists() and not ancestor.is_dir():
         where = "is a file" if ancestor == path else f"is under {ancestor}, a file"
         raise PhrvlaError(f"{flag} {path} {where}; choose a directory")
-    if create:
-        try:
-            path.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise PhrvlaError(f"cannot create {flag} {path} ({e.strerror}); choose a writable directory") from e
-    if not os.access(path if create else ancestor, os.W_OK | os.X_OK):  # e.g. a read-only mount (to root too)
+    made = [p for p in (path, *path.parents) if not p.exists()]  # deepest first
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise PhrvlaError(f"cannot create {flag} {path} ({e.strerror}); choose a writable directory") from e
+    writable = os.access(path, os.W_OK | os.X_OK)  # e.g. a read-only mount (access(2) says so to root too)
+    if not create:
+        for p in made:  # the probe's directories: a refused run leaves nothing behind
+            p.rmdir()
+    if not writable:
         raise PhrvlaError(f"cannot write to {flag} {path} (read-only or no permission); choose a writable directory")
     return path
 

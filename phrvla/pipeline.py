@@ -562,8 +562,8 @@ def _train_todo(argv: list[str], where: str, episodes: str | None = None) -> lis
     from phrvla.resume import last_checkpoint
 
     last = last_checkpoint(args.output_dir)
-    if last is None:  # as the trainer judges it: no run yet, or one whose first save was cut (it starts over)
-        return []
+    if last is None:  # no run yet, or one whose first save was cut (the trainer starts over); a removed or dangling
+        return []  # checkpoints/last beside complete checkpoints is refused by the trainer, with the ln -sfn to fix it
     state = last / "training_state"
     try:
         step, why = _run_mismatch(args, state, episodes)

@@ -160,31 +160,19 @@ class TargetReader:
         valid[...] = s[1:] - s[:-1]
 
 
-def control_pairing(rows: np.ndarray, episodes: np.ndarray, seed: int) -> torch.Tensor:
-    """The `--shuffle-targets` pairing: a fixed random permutation of `rows` (the samples' global rows) under which
-    every sample gets the row of a random sample of another episode, so no sample keeps its own scene's targets.
+def control_pairing(rows: np.ndarray, seed: int) -> torch.Tensor:
+    """The `--shuffle-targets` pairing: a uniformly random permutation of `rows` (the samples' global rows), fixed by
+    `seed`; sample i gets the targets of row `pairing[i]`.
 
-    A random permutation, repaired by swapping pairs: a sample paired within its own episode swaps its row with a
-    random other sample's where the swap leaves both in other episodes. Where one episode holds more than half
-    the samples not all of them can leave it; then some keep their episode, but none keeps its own row.
-    The pairing is sample by sample, never episode to episode, so the targets carry no trace of the scene.
+    Uniform on purpose: a sample's targets are then independent of the sample, its episode and its task, which is
+    what the control must show the head cannot exploit. Its own episode's targets (about one sample in E) come at
+    the same rate as any other episode's. Excluding them would not: with few training episodes, the targets of the
+    other episodes lean against the sample's own (a brightening scene would get mostly dimming targets): a
+    dependence the head could learn from the task text. (Two such pairings tried in session 16 gave held-out R²
+    -0.004 and +0.011 on the test fixture, this one -0.027; pairing whole episodes with each other gave +0.045.)
     """
-    rows, ep = np.asarray(rows, np.int64).ravel(), np.asarray(episodes, np.int64).ravel()
-    n = len(rows)
-    rng = np.random.default_rng(seed)
-    perm = rng.permutation(n)  # (n,) sample i gets rows[perm[i]]
-    for _ in range(100):
-        bad = np.flatnonzero(ep[perm] == ep)
-        if not len(bad):
-            break
-        for i, j in zip(bad, rng.integers(0, n, len(bad)), strict=True):
-            if ep[perm[j]] != ep[i] and ep[perm[i]] != ep[j]:  # both leave their episodes
-                perm[i], perm[j] = perm[j], perm[i]
-    for i in np.flatnonzero(perm == np.arange(n)) if n > 1 else ():  # a dominant episode's leftovers
-        if perm[i] == i:  # (an earlier swap may have moved it)
-            j = (i + 1 + rng.integers(0, n - 1)) % n  # any other sample: neither keeps its own row after the swap
-            perm[i], perm[j] = perm[j], perm[i]
-    return torch.from_numpy(rows[perm])
+    perm = torch.randperm(len(rows), generator=torch.Generator().manual_seed(seed))
+    return torch.as_tensor(np.asarray(rows, np.int64).ravel())[perm]
 
 
 class PHRDataset(torch.utils.data.Dataset):
@@ -194,16 +182,16 @@ class PHRDataset(torch.utils.data.Dataset):
         lerobot_dataset: samples (images, state, action chunk, task); its episodes must be complete
             in the store.
         reader: the target reader.
-        shuffle_seed: when given, sample i gets the targets of a sample of another episode (`control_pairing`):
-            the `--shuffle-targets` control, which must not beat a trivial predictor.
+        shuffle_seed: when given, sample i gets the targets of a random sample (`control_pairing`): the
+            `--shuffle-targets` control, which must not beat a trivial predictor.
     """
 
     def __init__(self, lerobot_dataset, reader: TargetReader, shuffle_seed: int | None = None):
         self.dataset, self.reader = lerobot_dataset, reader
         self.target_rows = None  # (len,) global row whose targets sample i gets, when shuffled
         if shuffle_seed is not None:
-            hf = lerobot_dataset.hf_dataset
-            self.target_rows = control_pairing(np.asarray(hf["index"]), np.asarray(hf["episode_index"]), shuffle_seed)
+            hf = lerobot_dataset.hf_dataset.with_format("arrow")  # the column as it is (lerobot's transform: per row)
+            self.target_rows = control_pairing(hf["index"].to_numpy(), shuffle_seed)
         episodes = lerobot_dataset.episodes or list(reader.complete)
         missing = [e for e in episodes if not reader.complete.get(e, False)]
         if missing:

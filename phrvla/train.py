@@ -33,7 +33,7 @@ import torch
 from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
-from phrvla.dataset import store_source, wrist_like
+from phrvla.dataset import hub_offline, store_source, wrist_like
 from phrvla.errors import PhrvlaError, check_device, listed, naming_out_of_memory, spans
 from phrvla.paths import enclosing_data, writable_dir
 from phrvla.policy.export import to_smolvla
@@ -306,13 +306,23 @@ def prepare(cfg: TrainConfig) -> Run:
     num_held = len(held_eps)
     delta_timestamps = resolve_delta_timestamps(policy.config, src.meta)
     gone = src.missing_files(train_eps + held_eps)
-    if gone:  # was: lerobot's hub download, and its traceback (offline: OfflineModeIsEnabled), naming no file
-        more = f" (and {len(gone) - 1} more)" if len(gone) > 1 else ""
-        raise PhrvlaError(
-            f"dataset {src.root} is incomplete: {gone[0].relative_to(src.root)}{more} is missing; restore it from "
-            "the dataset's source, or download the dataset again"
-        )
-    dataset = LeRobotDataset(src.repo_id, root=src.root, episodes=train_eps, delta_timestamps=delta_timestamps)
+    more = f" (and {len(gone) - 1} more)" if len(gone) > 1 else ""
+    incomplete = (
+        f"dataset {src.root} is incomplete: {gone[0].relative_to(src.root)}{more} is missing; restore it from the "
+        "dataset's source, or download the dataset again"
+        if gone
+        else ""
+    )
+    if gone and hub_offline():  # was: lerobot's hub download, and its traceback (OfflineModeIsEnabled), no file named
+        raise PhrvlaError(incomplete)
+    if gone:  # a partial download of a hub dataset: lerobot fetches what is missing
+        log.warning("%s; lerobot fetches the missing files from the hub as '%s'", incomplete, src.repo_id)
+    try:
+        dataset = LeRobotDataset(src.repo_id, root=src.root, episodes=train_eps, delta_timestamps=delta_timestamps)
+    except Exception as e:
+        if not gone:
+            raise
+        raise PhrvlaError(f"{incomplete} (lerobot could not fetch them from the hub: {type(e).__name__})") from e
     global_batch = cfg.batch_size * accelerator.num_processes
     if len(dataset) < global_batch:  # a step's batch could not be filled (the sampler never repeats a frame in one)
         raise PhrvlaError(
@@ -432,8 +442,8 @@ def _complete_episodes(store: TargetStore, accelerator) -> list[int]:
 
 
 def _check_stats(config, src) -> None:
-    """The dataset has the stats SmolVLA normalises with (lerobot's normalizer passes a feature without stats
-    through as it is: a run on unnormalised states and actions, without a word)."""
+    """Says when the dataset lacks stats SmolVLA normalises with (lerobot's normalizer passes a feature without
+    stats through as it is: a run on unnormalised states and actions, without a word)."""
     from lerobot.configs.types import NormalizationMode
 
     features = {**config.input_features, **config.output_features}
@@ -442,12 +452,12 @@ def _check_stats(config, src) -> None:
         if config.normalization_mapping.get(f.type.value, NormalizationMode.IDENTITY) != NormalizationMode.IDENTITY
     ]  # fmt: skip
     lacking = [k for k in normalised if not (src.meta.stats or {}).get(k)]
-    if lacking:
-        raise PhrvlaError(
-            f"dataset {src.root} has no normalisation stats for {', '.join(lacking)} (meta/stats.json); SmolVLA would "
-            "train on them unnormalised: restore meta/stats.json, or recompute it with lerobot's "
-            "lerobot.datasets.compute_stats"
-        )
+    if lacking:  # as lerobot-train would run it; said, not refused
+        log.warning(
+            "dataset %s has no normalisation stats for %s (meta/stats.json): SmolVLA trains on them unnormalised, "
+            "as lerobot-train would; restore meta/stats.json, or recompute it (lerobot.datasets.compute_stats), "
+            "for the normalised run", src.root, ", ".join(lacking)
+        )  # fmt: skip
 
 
 def _check_output_dir(cfg: TrainConfig) -> None:
@@ -456,9 +466,9 @@ def _check_output_dir(cfg: TrainConfig) -> None:
     inside = enclosing_data(out, itself=True)
     if inside:  # a re-run of phrvla-precompute --overwrite, or a re-recorded dataset, would delete the run
         raise PhrvlaError(f"--output-dir {out} is inside {inside}; choose a directory outside it")
-    writable_dir(out, "--output-dir")  # before the run is built, not after it
+    writable_dir(out, "--output-dir", create=False)  # before the run is built, not after it
     ckpts = out / "checkpoints"
-    steps = sorted(p.name for p in ckpts.iterdir() if p.name.isdigit()) if ckpts.is_dir() else []
+    steps = sorted((p.name for p in ckpts.iterdir() if p.name.isdigit()), key=int) if ckpts.is_dir() else []
     complete = [s for s in steps if (ckpts / s / "training_state" / RUN_SETTINGS).is_file()]  # written last
     link = ckpts / "last"
     if complete and not link.exists():  # removed or dangling by hand: never read as "no checkpoint" (and started over)

@@ -22,7 +22,7 @@ HELD_OUT = 2
 # and a learning rate for a 300-step run
 POLICY = TINY_POLICY + (("head_width", 128), ("head_num_heads", 4), ("optimizer_lr", 3e-3))
 STEPS = 300
-REAL_MIN_R2 = 0.2  # measured 0.414 (shuffled: -0.004, against the mean -0.013); see docs/method.md
+REAL_MIN_R2 = 0.2  # measured 0.414 (shuffled: -0.027, against the mean -0.037); see docs/method.md
 
 
 @pytest.fixture(scope="module")

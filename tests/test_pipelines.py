@@ -415,6 +415,7 @@ def test_a_run_whose_first_save_was_cut_is_trained_again_as_the_trainer_would(re
     ckpts = rerun.out / "runs" / "phr-s0" / "checkpoints"
     (ckpts / "last").unlink()  # lerobot links checkpoints/last once a save is complete
     shutil.rmtree(ckpts / "000002")
+    (ckpts / "000001" / "training_state" / "phrvla_run.json").unlink()  # the save's last file: 000001 was cut too
     rc, printed, _ = _cli(capsys, rerun(), "--dry-run")  # was: refused, "the last checkpoint ... is damaged"
     assert rc == 0 and "pipeline exp: train phr-s0\n" in printed and "skip (done): train baseline-s0" in printed
     rc, printed, _ = _cli(capsys, rerun())

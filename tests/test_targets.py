@@ -104,26 +104,13 @@ def test_dataset_join_adds_the_targets_of_each_sample(siglip_store, dataset_root
     assert batch["action"].shape == (4, 3, 4)
 
 
-@pytest.mark.parametrize("lengths", [(7, 12, 5), (10, 10, 10, 10), (1, 1), (3, 9, 2, 6, 4)])
-def test_the_shuffle_control_pairs_every_sample_with_another_episodes_row(lengths):
-    episodes = np.repeat(np.arange(len(lengths)) * 3, lengths)  # episode ids need not be 0..E-1
-    rows = np.arange(len(episodes)) + 50
-    paired = control_pairing(rows, episodes, seed=4).numpy()
-    assert sorted(paired) == sorted(rows)  # a permutation: every row's targets used once
-    assert np.all(episodes[paired - 50] != episodes)  # never a sample of its own episode (was: itself, ~1/n)
-    assert np.array_equal(control_pairing(rows, episodes, seed=4).numpy(), paired)  # fixed by the seed
-    if len(rows) > 4:
-        assert not np.array_equal(control_pairing(rows, episodes, seed=5).numpy(), paired)
-
-
-def test_the_shuffle_control_with_one_dominant_episode_still_never_keeps_a_samples_own_row():
-    episodes = np.repeat([0, 1, 2], (30, 2, 2))  # no pairing can take all 30 samples of episode 0 elsewhere
-    rows = np.arange(34)
-    paired = control_pairing(rows, episodes, seed=0).numpy()
-    assert sorted(paired) == list(rows) and np.all(paired != rows)
-    small = episodes > 0
-    assert np.all(episodes[paired[small]] != episodes[small])  # the small episodes' samples all leave theirs
-    assert np.sum(episodes[paired] == episodes) == 30 - 4  # so only 4 of episode 0's can, and do
+def test_the_shuffle_control_is_a_permutation_fixed_by_its_seed():
+    rows = np.arange(200) + 50
+    paired = control_pairing(rows, seed=4).numpy()
+    assert sorted(paired) == list(rows)  # every row's targets used once
+    assert np.array_equal(control_pairing(rows, seed=4).numpy(), paired)  # the same pairing on every process
+    assert not np.array_equal(control_pairing(rows, seed=5).numpy(), paired)
+    assert np.mean(paired == rows) < 0.05  # shuffled (a uniform permutation keeps about 1 in place)
 
 
 def test_shuffled_dataset_reads_the_paired_rows_targets(siglip_store, dataset_root):
@@ -131,9 +118,9 @@ def test_shuffled_dataset_reads_the_paired_rows_targets(siglip_store, dataset_ro
 
     reader = TargetReader(siglip_store, TargetSpec(cameras=(WRIST,), horizon=2))
     ds = PHRDataset(LeRobotDataset(REPO_ID, root=dataset_root), reader, shuffle_seed=1)
+    assert sorted(ds.target_rows.tolist()) == list(range(24))  # the fixture's rows, each once
     for i in (0, 8, 20):
         item, (want, want_mask) = ds[i], reader(int(ds.target_rows[i]))
-        assert int(ds.target_rows[i]) != int(item["index"])
         assert torch.equal(item[TARGET], want) and torch.equal(item[TARGET_MASK], want_mask)
 
 

@@ -412,7 +412,10 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
         ("optimizer_lr=-1", "optimizer_lr must be a finite number > 0, got -1"),
         ("optimizer_betas=[2,3]", "optimizer_betas must be two numbers in [0, 1), got [2, 3]"),
         ("optimizer_eps=-1e-8", "optimizer_eps must be a finite number >= 0, got -1e-08"),
-        ("optimizer_grad_clip_norm=0", "optimizer_grad_clip_norm must be a finite number > 0, got 0"),
+        (
+            "optimizer_grad_clip_norm=-1",
+            "optimizer_grad_clip_norm must be a finite number >= 0 (0: no clipping), got -1",
+        ),
         ("head_width=0", "head_width and head_num_heads must be positive, got 0, 4"),
     ):
         rc, err = _cli(capsys, *base, "--policy-set", field)
@@ -1114,12 +1117,6 @@ def test_frames_changed_in_place_are_refused_a_moved_dataset_is_not(
     with pytest.raises(PhrvlaError, match=f"dataset {moved} is incomplete: {video.relative_to(moved)} is missing"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, root=str(moved)))
     hidden.rename(video)
-    stats = moved / "meta" / "stats.json"
-    saved = stats.read_text()
-    stats.unlink()  # was: trained on unnormalised states and actions (lerobot's normalizer passes them through)
-    with pytest.raises(PhrvlaError, match=r"has no normalisation stats for observation.state, action \(meta/stats"):
-        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, root=str(moved)))
-    stats.write_text(saved)
     assert precompute(*base, "--root", moved) == 0
     assert TargetStore.open(store).complete().all()
     assert inspect(store, "--check", "--root", moved) == 0
@@ -1245,9 +1242,20 @@ def test_another_dataset_named_without_a_root_is_read_from_lerobots_cache(
     assert inspect(siglip_store, "--check", "--dataset", REPO_ID) == 0
 
 
-def test_a_dataset_without_stats_trains(tmp_path, siglip_store, dataset_root, vlm_dir):
+def test_a_dataset_without_stats_trains_and_says_so(tmp_path, siglip_store, dataset_root, vlm_dir, caplog):
     # lerobot reads a missing meta/stats.json as no stats, and its normaliser then leaves the values as they are
     data = shutil.copytree(dataset_root, tmp_path / "data")
     (data / "meta" / "stats.json").unlink()
     history = train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, dataset=REPO_ID, root=data))
     assert [m["step"] for m in history] == [1] and math.isfinite(history[0]["loss"])
+    # was: without a word
+    assert "has no normalisation stats for observation.state, action (meta/stats.json): SmolVLA trains on them" in (
+        caplog.text
+    )
+    stats = json.loads((Path(dataset_root) / "meta" / "stats.json").read_text())
+    kept = {k: v for k, v in stats.items() if not k.startswith("observation.images.")}  # SmolVLA leaves images be
+    assert len(kept) < len(stats)
+    (data / "meta" / "stats.json").write_text(json.dumps(kept))
+    caplog.clear()
+    train(_cfg(siglip_store, tmp_path / "run2", vlm_dir, steps=1, dataset=REPO_ID, root=data))
+    assert "normalisation stats" not in caplog.text

@@ -81,9 +81,10 @@ class PHRVLAConfig(SmolVLAConfig):
         for name in ("optimizer_eps", "optimizer_weight_decay"):
             if not (finite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)}")
-        if not (finite(self.optimizer_grad_clip_norm) and self.optimizer_grad_clip_norm > 0):
+        if not (finite(self.optimizer_grad_clip_norm) and self.optimizer_grad_clip_norm >= 0):  # 0: no clipping
             raise ValueError(
-                f"optimizer_grad_clip_norm must be a finite number > 0, got {self.optimizer_grad_clip_norm}"
+                f"optimizer_grad_clip_norm must be a finite number >= 0 (0: no clipping), got "
+                f"{self.optimizer_grad_clip_norm}"
             )
 
     def resolve_head_width(self, expert_width: int) -> None:
