@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 from phrvla.errors import PhrvlaError
@@ -10,7 +11,8 @@ from phrvla.errors import PhrvlaError
 
 def writable_dir(path: str | Path, flag: str, *, create: bool = True) -> Path:
     """Creates the directory `path` (and its parents) unless it exists; one line when it cannot be written.
-    `create=False` only checks that it could be: the directories it made to find out are removed again.
+    `create=False` only checks that it could be (a directory can be made in its nearest existing ancestor), and
+    leaves nothing behind.
 
     Called before the work whose results go there, so a run never finishes only to fail at writing them.
     """
@@ -19,17 +21,14 @@ def writable_dir(path: str | Path, flag: str, *, create: bool = True) -> Path:
     if ancestor.exists() and not ancestor.is_dir():
         where = "is a file" if ancestor == path else f"is under {ancestor}, a file"
         raise PhrvlaError(f"{flag} {path} {where}; choose a directory")
-    made = [p for p in (path, *path.parents) if not p.exists()]  # deepest first
     try:
-        path.mkdir(parents=True, exist_ok=True)
+        if create:
+            path.mkdir(parents=True, exist_ok=True)
+            os.rmdir(tempfile.mkdtemp(prefix=".phrvla-probe-", dir=path))  # writable (a read-only mount: not)
+        else:  # a uniquely named probe where `path` would be made: processes checking one path never collide
+            os.rmdir(tempfile.mkdtemp(prefix=".phrvla-probe-", dir=ancestor))
     except OSError as e:
         raise PhrvlaError(f"cannot create {flag} {path} ({e.strerror}); choose a writable directory") from e
-    writable = os.access(path, os.W_OK | os.X_OK)  # e.g. a read-only mount (access(2) says so to root too)
-    if not create:
-        for p in made:  # the probe's directories: a refused run leaves nothing behind
-            p.rmdir()
-    if not writable:
-        raise PhrvlaError(f"cannot write to {flag} {path} (read-only or no permission); choose a writable directory")
     return path
 
 
