@@ -152,7 +152,9 @@ def test_eval_runs_an_exported_checkpoint_end_to_end(tmp_path, checkpoint, capsy
         "--policy-path", checkpoint, "--tasks", "reach-v3", "--episodes", 1, "--max-steps", 8, "--image-size", SIZE,
         "--seed", 3, "--out", out,
     )  # fmt: skip
-    assert rc == 0 and "average success" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert rc == 0 and "average success" in printed.out
+    assert "Running rollout" not in printed.err and "Stepping through eval batches" not in printed.err  # lerobot's
     results = json.loads((out / "results.json").read_text())
     assert results == read_results(out)
     task = results["tasks"]["reach-v3"]

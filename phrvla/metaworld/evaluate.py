@@ -129,7 +129,11 @@ def load_policy(path: Path, device: str):
 
 def evaluate(cfg: EvalConfig) -> dict:
     """Evaluates the checkpoint on every task; writes `results.json` and `results.md`; returns the results."""
+    import contextlib
+    from unittest import mock
+
     import gymnasium as gym
+    import lerobot.scripts.lerobot_eval as lerobot_eval
     import torch
     from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
     from lerobot.envs.factory import make_env_pre_post_processors
@@ -142,12 +146,14 @@ def evaluate(cfg: EvalConfig) -> dict:
     policy, pre, post = load_policy(cfg.policy_path, cfg.device)
     env_pre, env_post = make_env_pre_post_processors(MetaworldEnvConfig(task=",".join(cfg.tasks)), policy.config)
     per_task = {}
+    # lerobot's rollout bars switch off only inside SLURM: --no-progress tells eval_policy it is there
+    bars = contextlib.nullcontext() if cfg.progress else mock.patch.object(lerobot_eval, "inside_slurm", lambda: True)
     for task in tqdm(cfg.tasks, desc="tasks", disable=not cfg.progress or len(cfg.tasks) == 1):
         factory = partial(make_env, task, image_size=cfg.image_size, max_steps=cfg.max_steps)
         envs = gym.vector.SyncVectorEnv([factory] * cfg.batch_size)
         set_seed(cfg.seed)
         try:
-            with torch.no_grad():
+            with torch.no_grad(), bars:
                 info = eval_policy(
                     envs, policy, env_pre, env_post, pre, post, n_episodes=cfg.num_episodes, start_seed=cfg.seed
                 )
