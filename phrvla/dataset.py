@@ -13,6 +13,8 @@ import logging
 import os
 import re
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,6 +54,23 @@ def hub_offline() -> bool:
     from huggingface_hub import constants
 
     return bool(constants.HF_HUB_OFFLINE)
+
+
+@contextmanager
+def fetching_missing(incomplete: str, repo_id: str) -> Iterator[None]:
+    """Around a lerobot call that fetches a dataset's missing files from the hub (`incomplete`: the one line naming
+    them, "" when none is missing). Offline that line is the error (lerobot would blame the hub: "... unset
+    HF_HUB_OFFLINE"); online lerobot fetches them (a partial download repaired), and a failed fetch is that line."""
+    if not incomplete:
+        yield
+        return
+    if hub_offline():
+        raise PhrvlaError(incomplete)
+    log.warning("%s; lerobot fetches the missing files from the hub as '%s'", incomplete, repo_id)
+    try:
+        yield
+    except Exception as e:
+        raise PhrvlaError(f"{incomplete} (lerobot could not fetch them from the hub: {type(e).__name__})") from e
 
 
 def drop_empty_image_dirs(root: str | Path) -> None:
@@ -125,15 +144,12 @@ def _load_metadata(repo_id: str, root: Path | None):
             if missing
             else ""
         )
-        if missing and hub_offline():  # lerobot would try the hub, and blame it: "... unset HF_HUB_OFFLINE"
-            raise PhrvlaError(incomplete)
-        if missing:  # a partial download of a hub dataset: lerobot fetches what is missing
-            log.warning("dataset %s has no meta/%s; lerobot fetches it from the hub ('%s')", local, missing[0], repo_id)
         try:
-            return LeRobotDatasetMetadata(repo_id, root=local)
+            with fetching_missing(incomplete, repo_id):
+                return LeRobotDatasetMetadata(repo_id, root=local)
+        except PhrvlaError:
+            raise
         except Exception as e:  # a malformed dataset: name it, do not dump lerobot's traceback
-            if missing:
-                raise PhrvlaError(f"{incomplete} (lerobot could not fetch it from the hub: {type(e).__name__})") from e
             raise PhrvlaError(f"cannot read LeRobot metadata of {local}: {type(e).__name__}: {e}") from e
     try:  # not on disk: let lerobot fetch it from the hub, metadata and videos
         from lerobot.datasets.lerobot_dataset import LeRobotDataset

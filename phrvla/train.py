@@ -33,7 +33,7 @@ import torch
 from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
-from phrvla.dataset import hub_offline, store_source, wrist_like
+from phrvla.dataset import fetching_missing, store_source, wrist_like
 from phrvla.errors import PhrvlaError, check_device, listed, naming_out_of_memory, spans
 from phrvla.paths import enclosing_data, writable_dir
 from phrvla.policy.export import to_smolvla
@@ -313,16 +313,8 @@ def prepare(cfg: TrainConfig) -> Run:
         if gone
         else ""
     )
-    if gone and hub_offline():  # was: lerobot's hub download, and its traceback (OfflineModeIsEnabled), no file named
-        raise PhrvlaError(incomplete)
-    if gone:  # a partial download of a hub dataset: lerobot fetches what is missing
-        log.warning("%s; lerobot fetches the missing files from the hub as '%s'", incomplete, src.repo_id)
-    try:
+    with fetching_missing(incomplete, src.repo_id):  # was: lerobot's hub download and its traceback, no file named
         dataset = LeRobotDataset(src.repo_id, root=src.root, episodes=train_eps, delta_timestamps=delta_timestamps)
-    except Exception as e:
-        if not gone:
-            raise
-        raise PhrvlaError(f"{incomplete} (lerobot could not fetch them from the hub: {type(e).__name__})") from e
     global_batch = cfg.batch_size * accelerator.num_processes
     if len(dataset) < global_batch:  # a step's batch could not be filled (the sampler never repeats a frame in one)
         raise PhrvlaError(
