@@ -819,6 +819,12 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
     _pretrained_config.cache_clear()
     _vlm_config.cache_clear()
     _REPLACED.clear()
+    for vlm in _vlm_paths(p):  # a VLM no run could load (was: found by the first run, after recording and precompute)
+        if vlm is not None and vlm != TINY:
+            try:
+                _vlm_config(str(vlm))
+            except PhrvlaError as e:
+                raise PhrvlaError(f"pipeline {p.name}: {e}") from e
     # a store or run the config changed is refused before any step runs: a precompute would extend or replace the
     # store a run trained on, and restoring the config could not undo that (the precompute steps first: they say
     # which stores they replace). The main loop asks each step again: a recording may have changed its answer

@@ -175,11 +175,13 @@ def test_a_config_of_the_wrong_shape_is_one_line_naming_the_key(tmp_path, capsys
     assert printed == ""  # refused before any step
 
 
-def test_a_target_camera_the_store_will_not_hold_is_refused_before_any_step(tmp_path, capsys, dataset_root, siglip_dir):
+def test_a_target_camera_the_store_will_not_hold_is_refused_before_any_step(
+    tmp_path, capsys, dataset_root, siglip_dir, vlm_dir
+):
     from conftest import precompute
 
     text = BASE.format(
-        out=tmp_path, repo=REPO_ID, root=dataset_root, siglip=siglip_dir, vlm="y", policy_set=_policy_set()
+        out=tmp_path, repo=REPO_ID, root=dataset_root, siglip=siglip_dir, vlm=vlm_dir, policy_set=_policy_set()
     )
     listed = text.replace("horizon = 3", f'horizon = 3\ncamera = ["{WRIST}"]')  # a list of one: as phrvla-train
     assert _cli(capsys, _write(tmp_path, listed), "--dry-run")[0] == 0  # was: refused, the list not in the cameras
@@ -202,6 +204,19 @@ def test_a_target_camera_the_dataset_lacks_is_refused_before_any_step(tmp_path, 
         blank = text.replace('camera = "observation.images.top"', f"camera = {empty}")
         rc, printed, err = _cli(capsys, _write(tmp_path, blank), "--dry-run")
         assert "step 'train phr-s0': --camera is empty; give a camera key of the store, or multicam" in _error(rc, err)
+
+
+def test_a_vlm_no_run_could_load_is_refused_before_any_step(tmp_path, capsys, dataset_root):
+    empty = tmp_path / "empty-vlm"
+    empty.mkdir()
+    for vlm, why in ((tmp_path / "no-such-vlm", "model type none (OSError)"), (empty, "the directory has no config")):
+        text = BASE.format(out=tmp_path, repo=REPO_ID, root=dataset_root, siglip="x", vlm=vlm, policy_set="{}")
+        for args in (("--dry-run",), ()):
+            rc, printed, err = _cli(capsys, _write(tmp_path, text), *args)
+            line = _error(rc, err)
+            assert line.startswith(f"phrvla-pipeline: error: pipeline exp: vlm_path {vlm}: cannot load") and why in line
+            assert "skip" not in printed and "$ phrvla-" not in printed  # no step listed or run (was: the runs failed
+            assert not (tmp_path / "store.zarr").exists()  # one by one, after the recording and the precompute)
 
 
 @pytest.fixture(scope="module")
@@ -455,11 +470,11 @@ def test_runs_trained_on_a_store_made_again_are_refused(rerun, capsys):
     assert tree_digest(out / "store.zarr") == before
 
 
-def test_results_put_runs_side_by_side_with_the_spread_over_seeds(tmp_path, dataset_root):
+def test_results_put_runs_side_by_side_with_the_spread_over_seeds(tmp_path, dataset_root, vlm_dir):
     from phrvla.metaworld.evaluate import summarize, write_results
     from phrvla.pipeline import write_results as pipeline_results
 
-    text = BASE.format(out=tmp_path, repo=REPO_ID, root=tmp_path, siglip="x", vlm="y", policy_set=_policy_set())
+    text = BASE.format(out=tmp_path, repo=REPO_ID, root=tmp_path, siglip="x", vlm=vlm_dir, policy_set=_policy_set())
     text = text.replace("seeds = [0]", "seeds = [0, 1]") + '[eval]\ntasks = ["reach-v3"]\nepisodes = 2\n'
     p = load(_write(tmp_path, text))
     rates = {"phr-s0": 1.0, "phr-s1": 0.5, "baseline-s0": 0.0, "baseline-s1": 0.5}
@@ -494,14 +509,14 @@ def test_results_put_runs_side_by_side_with_the_spread_over_seeds(tmp_path, data
 
 
 def test_a_runs_own_tiny_vlm_is_built_commands_are_shell_quoted_and_an_interrupt_stops_the_pipeline(
-    tmp_path, monkeypatch, capsys
+    tmp_path, monkeypatch, capsys, vlm_dir
 ):
     import shlex
 
     from phrvla import pipeline as pl
     from phrvla import tiny
 
-    text = BASE.format(out=tmp_path, repo=REPO_ID, root=tmp_path, siglip="x", vlm="y", policy_set=_policy_set())
+    text = BASE.format(out=tmp_path, repo=REPO_ID, root=tmp_path, siglip="x", vlm=vlm_dir, policy_set=_policy_set())
     text = text.replace('[[runs]]\nname = "phr"\n', '[[runs]]\nname = "phr"\nvlm_path = "tiny"\n')
     p = load(_write(tmp_path, text))
     built = []
@@ -619,7 +634,7 @@ def test_a_base_configs_nested_tables_are_extended_too(tmp_path):
     }
 
 
-def test_a_dry_run_does_not_refuse_a_store_over_tiny_models_it_has_not_built(tmp_path, dataset_root, capsys):
+def test_a_dry_run_does_not_refuse_a_store_over_tiny_models_it_has_not_built(tmp_path, dataset_root, capsys, vlm_dir):
     from conftest import precompute
 
     from phrvla import tiny
@@ -629,7 +644,7 @@ def test_a_dry_run_does_not_refuse_a_store_over_tiny_models_it_has_not_built(tmp
     store = tmp_path / "store.zarr"
     args = ["--dataset", REPO_ID, "--root", dataset_root, "--encoder", "siglip", "--encoder-path", encoder]
     assert precompute(*args, "--out", store) == 0
-    text = BASE.format(out=tmp_path / "b", repo=REPO_ID, root=dataset_root, siglip="tiny", vlm="y", policy_set="{}")
+    text = BASE.format(out=tmp_path / "b", repo=REPO_ID, root=dataset_root, siglip="tiny", vlm=vlm_dir, policy_set="{}")
     text = text.replace(f'out = "{tmp_path / "b"}/store.zarr"', f'out = "{store}"')
     rc, printed, err = _cli(capsys, _write(tmp_path, text), "--dry-run")
     # was: "made with encoder weights from .../a/models/siglip-tiny, the config asks for .../b/models/siglip-tiny";
