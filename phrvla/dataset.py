@@ -24,7 +24,7 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 import torch
 
-from phrvla.errors import PhrvlaError, first_line
+from phrvla.errors import PhrvlaError, first_line, listed
 from phrvla.image_frames import DataFile, UnsupportedImages, decode_images
 
 log = logging.getLogger(__name__)
@@ -47,6 +47,24 @@ def store_source(recorded: dict, repo_id: str | None = None, root: str | Path | 
             f"the store's dataset is not at {recorded['root']} any more; pass --root with its new location"
         )
     return LeRobotSource(repo_id or recorded["repo_id"], root or recorded["root"])
+
+
+def recorded_elsewhere(recorded: dict, root: Path) -> str:
+    """For a store whose frames differ from the dataset at `root`: "" where `root` is the dataset the store records
+    (`recorded`, its `dataset` attribute); else a clause naming that one. Two recordings of one layout (fixed-length
+    demonstrations) share a fingerprint, so their frames alone tell them apart: the message must not only say
+    "re-encoded", whose remedy (--overwrite) would replace a good store."""
+    was = Path(recorded["root"])
+    try:
+        if root.resolve() == was.resolve():
+            return ""
+    except OSError:
+        pass
+    there = ", still there" if (was / "meta" / "info.json").is_file() else ""
+    return (
+        f", or {root} is another recording than the store's dataset ({recorded['repo_id']} at {was}{there}): then "
+        "give its --root"
+    )
 
 
 def hub_offline() -> bool:
@@ -409,6 +427,7 @@ class LeRobotSource:
             raise PhrvlaError("--episodes is empty; give a list like '0-9,15,20-', or leave it out for all episodes")
         by_index = {e.index: e for e in self.episodes}
         wanted: set[int] = set()
+        beyond: list[str] = []  # what names episodes past the last one (never expanded: '0-999999999' is one item)
         last = max(by_index)
         for part in spec.split(","):
             part = part.strip()
@@ -422,14 +441,19 @@ class LeRobotSource:
                         raise PhrvlaError(f"--episodes '{spec}': range '{part}' is reversed; write it as '{hi}-{lo}'")
                     if lo > hi:
                         raise PhrvlaError(f"--episodes '{spec}': '{part}' starts after the last episode, {last}")
-                    wanted.update(range(lo, hi + 1))
+                    if hi > last:
+                        first = max(lo, last + 1)
+                        beyond.append(f"{first}-{hi}" if hi > first else str(hi))
+                    wanted.update(range(lo, min(hi, last) + 1))
+                elif int(part) > last:
+                    beyond.append(part)
                 else:
                     wanted.add(int(part))
             except ValueError:
                 raise PhrvlaError(f"--episodes '{spec}' is not a list like '0-9,15,20-'") from None
-        missing = sorted(wanted - by_index.keys())
+        missing = [*sorted(wanted - by_index.keys()), *beyond]  # gaps in the numbering, then past the last one
         if missing:
-            raise PhrvlaError(f"--episodes names episodes {missing[:5]} that the dataset lacks (it has 0..{last})")
+            raise PhrvlaError(f"--episodes names episodes {listed(missing)} that the dataset lacks (it has 0..{last})")
         return [e for e in self.episodes if e.index in wanted]
 
     def missing_files(self, episodes: list[int]) -> list[Path]:

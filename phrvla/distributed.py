@@ -32,6 +32,7 @@ from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
 from phrvla.encoders.base import config_sha256, weights_sha256
 from phrvla.errors import PhrvlaError, first_line
+from phrvla.leases import LeaseWatch, held_lease
 from phrvla.precompute import (
     PrecomputeConfig,
     PrecomputeReport,
@@ -153,31 +154,42 @@ def _collector(durable: list[int], positions: dict[int, int]):
     return mark
 
 
-def _run_task(cfg: PrecomputeConfig, indices: list[int]) -> dict:
+def _run_task(cfg: PrecomputeConfig, indices: list[int], lease: str | None = None) -> dict:
     """One Dask task: encodes the episodes `indices` into `cfg.out`; returns what it made durable.
 
-    Never writes `meta/`: the driver marks the returned positions complete.
+    Never writes `meta/`: the driver marks the returned positions complete. With a `lease` (a file the driver
+    keeps, `phrvla.leases`) it stops between pieces once the lease is gone or stale (`stopped` says why). An error
+    is returned with the positions made durable before it (`error`), not raised: those are marked all the same.
     """
-    if (cfg.num_decode_workers or 0) > 0 and multiprocessing.current_process().daemon:
-        raise PhrvlaError(
-            "--decode-workers needs Dask workers that may start processes: start them with "
-            "DASK_DISTRIBUTED__WORKER__DAEMON=False, or pass --decode-workers 0"
-        )
-    encoder = _worker_encoder(cfg)
-    src = LeRobotSource(cfg.dataset, cfg.root)
+    durable: list[int] = []
+    watch = LeaseWatch(lease) if lease is not None else None
+    result = {"durable": durable, "frames": 0, "failures": [], "error": None, "stopped": None}
     try:
-        store = TargetStore.open(cfg.out, mode="r+")
-        why = _encoder_mismatch(store, encoder.info.to_json())
-        if why is not None:
-            raise PhrvlaError(f"a Dask worker loads another encoder than the store's: the store has {why}")
-        by_index = {e.index: e for e in src.episodes}
-        positions = {e.index: i for i, e in enumerate(store.episodes())}
-        durable: list[int] = []
-        mark = _collector(durable, positions)
-        encoded, failures, _ = encode_episodes(src, encoder, store, cfg, [by_index[i] for i in indices], mark=mark)
-    finally:
-        src.close()
-    return {"durable": durable, "frames": encoded, "failures": failures}
+        if (cfg.num_decode_workers or 0) > 0 and multiprocessing.current_process().daemon:
+            raise PhrvlaError(
+                "--decode-workers needs Dask workers that may start processes: start them with "
+                "DASK_DISTRIBUTED__WORKER__DAEMON=False, or pass --decode-workers 0"
+            )
+        encoder = _worker_encoder(cfg)
+        src = LeRobotSource(cfg.dataset, cfg.root)
+        try:
+            store = TargetStore.open(cfg.out, mode="r+")
+            why = _encoder_mismatch(store, encoder.info.to_json())
+            if why is not None:
+                raise PhrvlaError(f"a Dask worker loads another encoder than the store's: the store has {why}")
+            by_index = {e.index: e for e in src.episodes}
+            positions = {e.index: i for i, e in enumerate(store.episodes())}
+            mark = _collector(durable, positions)
+            episodes = [by_index[i] for i in indices]
+            result["frames"], result["failures"], _ = encode_episodes(
+                src, encoder, store, cfg, episodes, mark=mark, stop=watch
+            )
+        finally:
+            src.close()
+    except Exception as e:  # e.g. a full disk, an encoder out of memory: the episodes made durable before it count
+        result["error"] = first_line(e) if isinstance(e, PhrvlaError) else f"{type(e).__name__}: {first_line(e)}"
+    result["stopped"] = watch.why if watch is not None else None
+    return result
 
 
 # -- driver side ----------------------------------------------------------------------------------------------------
@@ -187,27 +199,24 @@ def connect(cfg: PrecomputeConfig) -> Iterator:
     import dask
     from distributed import Client, LocalCluster
 
-    if cfg.scheduler is not None:
-        _check_address(cfg.scheduler)
-        try:
-            client = Client(cfg.scheduler, timeout=cfg.connect_timeout, set_as_default=False)
-        except (OSError, TimeoutError, ValueError) as e:
-            msg = first_line(e) or type(e).__name__
-            raise PhrvlaError(
-                f"cannot reach the Dask scheduler at {cfg.scheduler} within {cfg.connect_timeout:g} s ({msg}); "
-                "check the address, or use --workers N for a local cluster"
-            ) from e
-        with client:
-            yield client
-        return
-    settings = {"distributed.worker.daemon": False} if (cfg.num_decode_workers or 0) > 0 else {}
-    # `silence_logs` quiets the handlers of distributed's logger; where another library set up the root logger
-    # first (lerobot does at import), that logger has none of its own and the scheduler's INFO lines reached the
-    # root's: the logger itself is set to errors while the cluster lives
-    chatter = logging.getLogger("distributed")
-    level = chatter.level
-    chatter.setLevel(logging.ERROR)
+    # distributed's own log lines (a lost worker or scheduler, its reconnection attempts, with tracebacks) stay out
+    # of the output: the run reports each failure itself, in one line. `silence_logs` quiets the handlers of
+    # distributed's logger only; where another library set up the root logger first (lerobot does at import), that
+    # logger has none of its own and the scheduler's INFO lines reached the root's
+    chatter = [logging.getLogger(n) for n in list(logging.root.manager.loggerDict) if n.split(".")[0] == "distributed"]
+    levels = [c.level for c in chatter]  # distributed sets its own for some (distributed.client: warnings)
+    for c in chatter:
+        c.setLevel(logging.CRITICAL + 1)
     try:
+        if cfg.scheduler is not None:
+            with _client_of(cfg) as client:
+                try:
+                    yield client
+                except KeyboardInterrupt:
+                    logging.getLogger("asyncio").disabled = True  # as below: gathers cut short end in AllExit
+                    raise
+            return
+        settings = {"distributed.worker.daemon": False} if (cfg.num_decode_workers or 0) > 0 else {}
         with dask.config.set(settings):  # held while the cluster lives: a restarted worker reads it again
             with _ignoring_sigint():
                 cluster = LocalCluster(
@@ -230,7 +239,23 @@ def connect(cfg: PrecomputeConfig) -> Iterator:
                     _quiet_workers(client)
                     raise
     finally:
-        chatter.setLevel(level)
+        for c, level in zip(chatter, levels, strict=True):
+            c.setLevel(level)
+
+
+def _client_of(cfg: PrecomputeConfig):
+    """A `distributed.Client` on `cfg.scheduler`, or one line saying why there is none."""
+    from distributed import Client
+
+    _check_address(cfg.scheduler)
+    try:
+        return Client(cfg.scheduler, timeout=cfg.connect_timeout, set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as e:
+        msg = first_line(e) or type(e).__name__
+        raise PhrvlaError(
+            f"cannot reach the Dask scheduler at {cfg.scheduler} within {cfg.connect_timeout:g} s ({msg}); "
+            "check the address, or use --workers N for a local cluster"
+        ) from e
 
 
 def _silence_distributed() -> None:
@@ -283,17 +308,21 @@ def _check_address(address: str) -> None:
 
 
 def _num_threads(client) -> int:
-    return sum(w["nthreads"] for w in client.scheduler_info()["workers"].values())
+    return sum(w["nthreads"] for w in client.scheduler_info().get("workers", {}).values())  # {}: a closed client
 
 
-def _failure_message(task: Task, error: BaseException) -> str:
+def _failure_message(task: Task, error: BaseException | str, durable: set[int] = frozenset()) -> str:
+    """`task`'s episodes not made durable (positions `durable`, by episode order), and why."""
     from distributed.scheduler import KilledWorker
 
     if isinstance(error, KilledWorker):
         why = "the Dask worker running them died (killed, out of memory or crashed)"
+    elif isinstance(error, str):
+        why = error
     else:
         why = f"{type(error).__name__}: {first_line(error)}"
-    return f"{task.describe()} ({task.num_frames} frames): {why}"
+    left = Task(task.number, tuple(e for e in task.episodes if e.index not in durable), task.shards)
+    return f"{left.describe()} ({left.num_frames} frames): {why}"
 
 
 def _worker_infos(client, cfg: PrecomputeConfig) -> dict:
@@ -324,6 +353,27 @@ def _worker_infos(client, cfg: PrecomputeConfig) -> dict:
                     f"({infos[0][key][:19]} vs {info[key][:19]}); give every worker the same checkpoint"
                 )
     return infos[0]
+
+
+def _stop_tasks(lease_file: Path, running: dict, finished, collect) -> None:
+    """After Ctrl-C on a cluster that outlives this run: gives back the lease, so that each running task stops after
+    the batch it encodes and its writes in flight, and waits for them (their finished episodes are marked), so that
+    no task writes the store once its lock is released. A second Ctrl-C leaves them to stop on their own."""
+    lease_file.unlink(missing_ok=True)
+    log.warning(
+        "stopping %d running Dask tasks: each finishes the batch it encodes and its writes (Ctrl-C again to leave "
+        "them to stop on their own)",
+        len(running),
+    )
+    try:
+        for fut in finished:
+            collect(fut, stopping=True)
+    except KeyboardInterrupt:
+        log.warning(
+            "left %d Dask tasks to stop on their own (they do within seconds); wait until those workers are idle "
+            "before re-running",
+            len(running),
+        )
 
 
 def _absolute_if_local(path: str | None) -> str | None:
@@ -375,12 +425,16 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
             encoded = num_done = 0
             token = uuid.uuid4().hex[:8]
             finished = as_completed(loop=client.loop)
+            order = [e.index for e in store.episodes()]  # store position -> episode index
             bar = tqdm(
                 total=frames * len(cameras), unit="frame", disable=not cfg.progress, dynamic_ncols=True,
                 desc=f"precompute ({threads} workers)",
             )  # fmt: skip
+            # the workers of a cluster of its own stop with this process; those of another cluster outlive it, so
+            # their tasks hold a lease on the store that this run keeps and gives back (`phrvla.leases`)
+            lease = held_lease(cfg.out, token) if cfg.scheduler is not None else nullcontext(None)
 
-            def start_ready() -> None:
+            def start_ready(lease_file: Path | None) -> None:
                 slots = max(1, _num_threads(client)) - len(running)
                 for task in list(pending):
                     if slots <= 0:
@@ -388,31 +442,53 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                     if any(task.shares_shard(r) for r in running.values()):
                         continue  # never two writers on one shard
                     indices = [e.index for e in task.episodes]
-                    fut = client.submit(_run_task, task_cfg, indices, key=f"phrvla-task-{task.number}-{token}")
+                    where = str(lease_file) if lease_file is not None else None
+                    fut = client.submit(_run_task, task_cfg, indices, where, key=f"phrvla-task-{task.number}-{token}")
                     running[fut] = task
                     finished.add(fut)
                     pending.remove(task)
                     slots -= 1
 
+            def collect(fut, stopping: bool = False) -> None:
+                nonlocal encoded, num_done
+                task = running.pop(fut)
+                if fut.status == "finished":
+                    result = fut.result()
+                    if result["durable"]:
+                        mark_with_frames(store, src, sorted(result["durable"]))
+                    num_done += len(result["durable"])
+                    encoded += result["frames"]
+                    failures.extend(result["failures"])
+                    why = result["error"] or (None if stopping else result["stopped"])
+                    if why is not None:  # a stop this run asked for is no failure
+                        failures.append(_failure_message(task, why, {order[p] for p in result["durable"]}))
+                        log.warning("%s; going on with the other tasks", failures[-1])
+                elif fut.status == "error":
+                    failures.append(_failure_message(task, fut.exception()))
+                    log.warning("%s; going on with the other tasks", failures[-1])
+                else:  # cancelled: the client lost its scheduler (the lease goes with this run: the tasks stop)
+                    raise PhrvlaError(
+                        f"lost the Dask scheduler{' at ' + cfg.scheduler if cfg.scheduler else ''} (the task of "
+                        f"{task.describe()} was {fut.status}); completed episodes are kept: start it and its workers "
+                        "again, then re-run the same command to resume"
+                    )
+                bar.update(task.num_frames * len(cameras))
+                bar.set_postfix(episodes=f"{num_done}/{len(todo)}", refresh=False)
+                fut.release()
+
             t1 = time.perf_counter()
             try:
-                start_ready()
-                for fut in finished:
-                    task = running.pop(fut)
-                    if fut.status == "finished":
-                        result = fut.result()
-                        if result["durable"]:
-                            mark_with_frames(store, src, sorted(result["durable"]))
-                        num_done += len(result["durable"])
-                        encoded += result["frames"]
-                        failures += result["failures"]
-                    else:
-                        failures.append(_failure_message(task, fut.exception()))
-                        log.warning("%s; going on with the other tasks", failures[-1])
-                    bar.update(task.num_frames * len(cameras))
-                    bar.set_postfix(episodes=f"{num_done}/{len(todo)}", refresh=False)
-                    start_ready()
-                    fut.release()
+                with lease as lease_file:
+                    try:
+                        start_ready(lease_file)
+                        for fut in finished:
+                            collect(fut)
+                            start_ready(lease_file)
+                    except KeyboardInterrupt:
+                        if lease_file is None or not running:
+                            raise
+                        _stop_tasks(lease_file, running, finished, collect)
+                        raise
             finally:
                 bar.close()
             pipeline_seconds = time.perf_counter() - t1

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from phrvla.dataset import LeRobotSource
+from phrvla.dataset import LeRobotSource, recorded_elsewhere
 from phrvla.errors import PhrvlaError, listed
 from phrvla.store import ARRAYS, FRAMES_DIGEST, DamagedStoreError, TargetStore, being_read, being_written
 
@@ -136,7 +136,8 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
     if changed:
         problems.append(
             f"episodes {listed(changed, 10)} were computed from other frames: their video or image files have "
-            "changed since (re-encoded or re-recorded); make the store again with phrvla-precompute --overwrite"
+            "changed since (re-encoded or re-recorded; then make the store again with phrvla-precompute --overwrite)"
+            + recorded_elsewhere(a["dataset"], src.root)
         )
     expected_mask = np.ones(store.num_frames, dtype=bool)
     expected_mask[[e.last for e in src.episodes]] = False

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import logging
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -227,20 +229,39 @@ def check_vlm(name: str, what: str, todo: str = ""):
     traceback."""
     from transformers import AutoConfig
 
+    advice = todo or "give a SmolVLM directory, or a hub id that is cached or reachable from here"
+    if not Path(name).expanduser().exists() and looks_local(name):  # no hub id: never tried on the hub
+        raise PhrvlaError(f"{what} {name}: no such directory; {advice}")
     vlm = None
     try:
-        vlm = AutoConfig.from_pretrained(name)
+        with _quiet_hub_retries():
+            vlm = AutoConfig.from_pretrained(name)
         kind = vlm.model_type
     except (OSError, ValueError) as e:  # no such directory, no such hub id, no network (huggingface_hub errors)
         kind = f"none ({type(e).__name__})"
     if Path(name).is_dir() and not (Path(name) / "config.json").is_file():
         kind = "none: the directory has no config.json"  # not the type AutoConfig guessed from its name
     if kind not in ("smolvlm", "idefics3"):  # AutoConfig also guesses a type from the name of an empty directory
-        raise PhrvlaError(
-            f"{what} {name}: cannot load a SmolVLM config (model type {kind}); "
-            + (todo or "give a SmolVLM directory, or a hub id that is cached or reachable from here")
-        )
+        raise PhrvlaError(f"{what} {name}: cannot load a SmolVLM config (model type {kind}); {advice}")
     return vlm
+
+
+def looks_local(name: str) -> bool:
+    """A name that is no hub id (`org/name`), so a directory: absolute, relative (./, ../), under ~, or deeper."""
+    return name.count("/") != 1 or name.startswith((".", "/", "~"))
+
+
+@contextmanager
+def _quiet_hub_retries() -> Iterator[None]:
+    """huggingface_hub's "Retrying in 1s [Retry 1/5]" warnings stay out of the output while a hub id is looked up
+    (where the hub is unreachable they came as some 20 lines before the one-line error)."""
+    hub = logging.getLogger("huggingface_hub")
+    level = hub.level
+    hub.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        hub.setLevel(level)
 
 
 def check_image_size(config: PHRVLAConfig, vlm) -> None:
@@ -273,8 +294,14 @@ def check_image_size(config: PHRVLAConfig, vlm) -> None:
 def pretrained_config(path: str):
     from lerobot.configs.policies import PreTrainedConfig
 
+    if not Path(path).expanduser().exists() and looks_local(path):  # no hub id: never tried on the hub
+        raise PhrvlaError(
+            f"--policy-path {path}: no such directory; give a SmolVLA checkpoint directory, e.g. "
+            "OUTPUT_DIR/checkpoints/last/pretrained_model, or a hub id like lerobot/smolvla_base"
+        )
     try:
-        config = PreTrainedConfig.from_pretrained(path)
+        with _quiet_hub_retries():
+            config = PreTrainedConfig.from_pretrained(path)
     except Exception as e:
         raise PhrvlaError(
             f"cannot load a pretrained policy config from {path} ({type(e).__name__}); --policy-path takes a SmolVLA "

@@ -31,7 +31,7 @@ import torch
 from tqdm import tqdm
 
 from phrvla import __version__
-from phrvla.dataset import Episode, LeRobotSource
+from phrvla.dataset import Episode, LeRobotSource, recorded_elsewhere
 from phrvla.encoders import FrameEncoder, load_encoder
 from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory
 from phrvla.faults import crash_point
@@ -160,7 +160,7 @@ def _frames_mismatch(store: TargetStore, src: LeRobotSource) -> str | None:
         return None
     return (
         f"other frames of episodes {listed(changed)}: their video or image files have changed since "
-        "(re-encoded or re-recorded)"
+        f"(re-encoded or re-recorded){recorded_elsewhere(store.attrs['dataset'], src.root)}"
     )
 
 
@@ -318,8 +318,10 @@ class _Pipeline:
         store: TargetStore,
         cfg: PrecomputeConfig,
         mark: Callable[[list[int]], None] | None = None,
+        stop: Callable[[], bool] | None = None,
     ):
         self.src, self.encoder, self.store, self.cfg = src, encoder, store, cfg
+        self.stop = stop  # asked between pieces: True ends the run after the writes in flight (a Dask task's lease)
         self.mark = mark or functools.partial(mark_with_frames, store, src)  # positions whose rows are durable
         self.cameras = store.cameras
         self.position = {e.index: i for i, e in enumerate(store.episodes())}
@@ -449,6 +451,8 @@ class _Pipeline:
         stream = _guarded(iter(loader))
         try:
             for item in stream:
+                if self.stop is not None and self.stop():
+                    break  # the rows handed to the writer are made durable and marked below; buffered ones dropped
                 crash_point("decode")
                 ep, cam, _, _ = pieces.jobs[item["job"]]
                 if item["error"] is not None:
@@ -463,11 +467,13 @@ class _Pipeline:
                     self._run_batch(pending, self.cfg.batch_size, bar)
                     num_pending -= self.cfg.batch_size
                     encoded += self.cfg.batch_size
-            if num_pending:
+            stopped = self.stop is not None and self.stop()
+            if num_pending and not stopped:
                 self._run_batch(pending, num_pending, bar)
                 encoded += num_pending
-            for b in self.buffers.values():
-                b.flush()
+            if not stopped:
+                for b in self.buffers.values():
+                    b.flush()
             self._promote_finished()
             while self.jobs:
                 self._retire(block=True)
@@ -694,6 +700,7 @@ def encode_episodes(
     episodes: list[Episode],
     *,
     mark: Callable[[list[int]], None] | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> tuple[int, list[str], int]:
     """Encodes `episodes` into `store` with the in-process pipeline (decode workers, encoder, write thread).
 
@@ -705,11 +712,13 @@ def encode_episodes(
         episodes: the episodes to encode.
         mark: called with store positions of episodes whose rows are all durable; None marks them
             complete in `store` (a Dask task collects them for the driver instead).
+        stop: asked between pieces of frames; once True, the writes in flight finish, the episodes they complete
+            are marked, and the rest is left (a Dask task whose driver stopped).
 
     Returns:
         (frames x cameras encoded, failure messages, episodes made durable).
     """
-    pipeline = _Pipeline(src, encoder, store, cfg, mark)
+    pipeline = _Pipeline(src, encoder, store, cfg, mark, stop)
     threads = torch.get_num_threads()
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)

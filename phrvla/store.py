@@ -23,7 +23,8 @@ import errno
 import os
 import shutil
 import uuid
-from contextlib import nullcontext
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -35,6 +36,7 @@ from zarr.storage import LocalStore
 from phrvla.dataset import Episode
 from phrvla.errors import PhrvlaError, first_line
 from phrvla.faults import crash_point
+from phrvla.leases import check_no_live_tasks
 from phrvla.locks import beside, exclusive, held, held_shared, shared
 
 FORMAT = "phrvla-targets"
@@ -133,19 +135,24 @@ def writer_lock(path: str | Path) -> Path:
     return beside(path)
 
 
-def writing(path: str | Path):
+@contextmanager
+def writing(path: str | Path) -> Iterator[None]:
     """Holds the writer lock of the store at `path` (existing or not; its parent directory is made): no second
-    phrvla-precompute writes into it meanwhile (two writers of one shard lose each other's rows). Where the lock
-    file cannot be created, the store's own directory is locked (`phrvla.locks.exclusive`)."""
+    phrvla-precompute writes into it meanwhile (two writers of one shard lose each other's rows), nor while the
+    Dask tasks of an earlier run may still write it (`phrvla.leases`). Where the lock file cannot be created, the
+    store's own directory is locked (`phrvla.locks.exclusive`)."""
     try:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
     except OSError:  # nothing can be written there: the run stops on its own, with its own message
-        return nullcontext()
+        yield
+        return
     busy = (
         f"another phrvla-precompute is writing to {path} now; let it finish (then re-run to resume), or stop it "
         "first: two runs writing one store lose each other's rows"
     )
-    return exclusive(writer_lock(path), busy, fallback=Path(path))
+    with exclusive(writer_lock(path), busy, fallback=Path(path)):
+        check_no_live_tasks(path)
+        yield
 
 
 def being_written(path: str | Path) -> bool:

@@ -33,7 +33,7 @@ import torch
 from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
-from phrvla.dataset import fetching_missing, store_source, wrist_like
+from phrvla.dataset import fetching_missing, recorded_elsewhere, store_source, wrist_like
 from phrvla.errors import PhrvlaError, check_device, listed, naming_out_of_memory, spans
 from phrvla.paths import enclosing_data, writable_dir
 from phrvla.policy.export import to_smolvla
@@ -197,8 +197,8 @@ def _check_store_matches_dataset(store: TargetStore, src) -> None:
     if changed:
         raise PhrvlaError(
             f"target store {store.path} holds the latents of other frames of episodes {listed(changed)}: their "
-            f"video or image files in {src.root} have changed since (re-encoded or re-recorded); make the store again "
-            "with phrvla-precompute --overwrite"
+            f"video or image files in {src.root} have changed since (re-encoded or re-recorded; then make the store "
+            f"again with phrvla-precompute --overwrite){recorded_elsewhere(d, src.root)}"
         )
 
 

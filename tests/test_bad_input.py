@@ -112,7 +112,7 @@ def test_truncated_video_fails_only_its_episode(tmp_path, split_dataset_root, si
     err = capsys.readouterr().err
     assert "Traceback" not in err
     assert f"failed: episode 2, camera {WRIST}, file {video}" in err
-    assert "1 episodes failed" in err
+    assert "error: 1 of the 6 episodes to encode failed and were left incomplete" in err
     assert zarr.open_group(out, mode="r")["meta"]["complete"][:].tolist() == [True, True, False, True, True, True]
     video.write_bytes(good)  # repaired: the re-run computes episode 2 only
     assert precompute(*args, "--out", out) == 0
@@ -168,7 +168,9 @@ def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
     [
         (["--batch-size", "0"], "--batch-size must be positive"),
         (["--episodes", "1-x"], "is not a list like"),
-        (["--episodes", "0,7"], "names episodes [7] that the dataset lacks"),
+        (["--episodes", "0,7"], "names episodes 7 that the dataset lacks"),
+        (["--episodes", "1-999999999"], "names episodes 3-999999999 that the dataset lacks (it has 0..2)"),  # was: GBs
+        (["--episodes", "3,4,5,6,7,8,9"], "names episodes 3, 4, 5, 6, 7 and 2 more that"),  # was: [3, 4, 5, 6, 7]
         (["--dtype", "int8"], "float16 or float32"),
         (["--shard-rows", "10", "--chunk-rows", "4"], "--shard-rows (10) must be a multiple of --chunk-rows (4)"),
         (["--shard-rows", "0"], "--shard-rows must be positive, got 0"),  # was: "..., got None, 0"

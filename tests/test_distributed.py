@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -151,7 +152,7 @@ def test_a_killed_worker_loses_only_its_task(
     captured = capsys.readouterr()
     assert "Traceback" not in captured.err
     assert "failed: episodes 2, 3 (17 frames): the Dask worker running them died" in captured.err
-    assert "1 episodes failed" in captured.err
+    assert "error: 2 of the 6 episodes to encode failed" in captured.err  # was "1 episodes": one task of two
     assert _counts(captured.out)[:2] == (4, 0)
     assert TargetStore.open(out).complete().tolist() == [True, True, False, False, True, True]
     monkeypatch.delenv(CRASH_ENV)
@@ -291,3 +292,188 @@ def test_an_interrupted_clusters_workers_are_silenced_before_it_closes():
             _quiet_workers(client)
             levels = client.run(_distributed_log_level)
     assert len(levels) == 1 and all(v > logging.CRITICAL for v in levels.values())
+
+
+# -- tasks that outlive their driver (a cluster of another's: --scheduler) ------------------------------------------
+def test_a_tasks_lease_is_renewed_while_held_and_a_gone_or_stale_one_stops_it(tmp_path, monkeypatch):
+    from phrvla import leases
+
+    monkeypatch.setattr(leases, "CHECK_S", 0.0)
+    monkeypatch.setattr(leases, "REFRESH_S", 0.05)
+    with leases.held_lease(tmp_path / "s.zarr", "abc") as path:
+        assert path == tmp_path / ".s.zarr.lock.tasks-abc" and path.is_file()
+        watch = leases.LeaseWatch(path, timeout=0.4)
+        for _ in range(8):  # 0.8 s in all, twice the timeout: renewed meanwhile, so never stale
+            assert not watch()
+            time.sleep(0.1)
+    assert not path.exists()  # given back
+    assert watch() and watch.why == "the run that started it stopped"
+    dead = tmp_path / "dead"  # the lease of a driver killed -9: there, and never renewed
+    dead.touch()
+    stale = leases.LeaseWatch(dead, timeout=0.3)
+    assert not stale()
+    time.sleep(0.5)
+    assert stale() and f"has not renewed its lease {dead} for 0.3 s" in stale.why
+
+
+def test_no_run_writes_a_store_while_an_earlier_runs_tasks_may(tmp_path, split_dataset_root, siglip_dir, capsys):
+    from phrvla import leases
+
+    out = tmp_path / "s.zarr"
+    lease = leases.lease_path(out, "0dead000")  # left by a driver killed a moment ago: its tasks may still write
+    lease.touch()
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT) == 2
+    err = capsys.readouterr().err
+    assert f"error: the Dask tasks of an earlier run on {out} may still be writing it (their lease {lease}" in err
+    assert not out.exists()
+    old = time.time() - leases.TIMEOUT_S - 5  # older than any task waits for it: they have stopped
+    os.utime(lease, (old, old))
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--episodes", "0") == 0
+    assert not lease.exists()  # removed
+
+
+def _task_config(root, model, out):
+    from dataclasses import replace
+
+    from phrvla.cli.precompute import build_parser, config_from_args
+
+    cfg = config_from_args(build_parser().parse_args(list(map(str, [*_args(root, model, out), *LAYOUT]))))
+    return replace(cfg, progress=False, num_decode_workers=0)
+
+
+def test_a_task_that_stops_or_fails_returns_the_episodes_it_made_durable(
+    tmp_path, split_dataset_root, siglip_dir, reference, monkeypatch
+):
+    from phrvla import distributed, leases
+    from phrvla.precompute import mark_with_frames
+    from phrvla.store import TargetStore as Store
+
+    monkeypatch.setattr(leases, "CHECK_S", 0.0)
+    out = tmp_path / "s.zarr"
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--episodes", "0") == 0
+    cfg, src = _task_config(split_dataset_root, siglip_dir, out), LeRobotSource("phrvla/split", split_dataset_root)
+    lease = leases.lease_path(out, "t")
+    lease.touch()
+    hits = []
+
+    def give_back_after_four(point: str) -> None:  # the driver stops after the task's 4th piece (of 5 x 2 cameras)
+        hits.append(point)
+        if point == "decode" and hits.count("decode") == 4:
+            lease.unlink()
+
+    monkeypatch.setattr("phrvla.precompute.crash_point", give_back_after_four)
+    result = distributed._run_task(cfg, [1, 2, 3, 4, 5], str(lease))
+    assert result["stopped"] == "the run that started it stopped" and result["error"] is None
+    assert hits.count("decode") == 4  # not one piece more
+    assert result["durable"] and 5 not in result["durable"]  # its finished episodes made durable, not the last
+    assert result["frames"] < sum(LENGTHS[1:]) * len(Store.open(out).cameras)  # not all of them encoded
+    store = Store.open(out, mode="r+")
+    mark_with_frames(store, src, sorted(result["durable"]))  # what the driver does with them
+    assert check_store(Store.open(out), src) == []  # the episodes left are incomplete, not damaged
+    # a task whose write fails (a full disk) returns the episodes made durable before it, and the error
+    writes = Store.write_rows
+
+    def full_disk(self, camera, start, rows):
+        if start >= 40:  # the rows of episodes 4 and 5
+            raise OSError(28, "No space left on device")
+        return writes(self, camera, start, rows)
+
+    monkeypatch.setattr(Store, "write_rows", full_disk)
+    left = [i for i in range(1, 6) if i not in result["durable"]]
+    failed = distributed._run_task(cfg, left, None)
+    why = f"writing {out} failed (OSError: [Errno 28] No space left on device); completed episodes are kept"
+    assert failed["error"].startswith(why) and failed["stopped"] is None
+    assert sorted(failed["durable"]) == [i for i in left if i < 4]  # was: lost with the exception, encoded again
+    task = distributed.Task(0, tuple(src.episodes[i] for i in left), (0, 7))
+    message = distributed._failure_message(task, failed["error"], set(failed["durable"]))
+    assert message.startswith(f"episodes 4, 5 (21 frames): {why}")
+    monkeypatch.setattr(Store, "write_rows", writes)
+    mark_with_frames(Store.open(out, mode="r+"), src, sorted(failed["durable"]))
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT) == 0
+    assert_same_store(out, reference)
+
+
+@pytest.fixture
+def slow_cluster(tmp_path):
+    """A `dask scheduler` and one `dask worker` whose encoder forward takes two seconds (`PHRVLA_SLOW_AT`)."""
+    file, log = tmp_path / "scheduler.json", open(tmp_path / "cluster.log", "w")
+    env = {**os.environ, "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "0"}
+    dask = [sys.executable, "-m", "dask"]
+    scheduler = [*dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", file]
+    procs = [subprocess.Popen(scheduler, env=env, stdout=log, stderr=log)]
+    try:
+        deadline = time.monotonic() + 60
+        while not file.exists():
+            assert time.monotonic() < deadline and procs[0].poll() is None, (tmp_path / "cluster.log").read_text()
+            time.sleep(0.2)
+        worker = [*dask, "worker", "--scheduler-file", file, "--host", "127.0.0.1", "--nthreads", "1", "--no-dashboard"]
+        worker_env = {**env, "PHRVLA_SLOW_AT": "encode:2.0"}
+        procs.append(subprocess.Popen([*worker, "--local-directory", tmp_path], env=worker_env, stdout=log, stderr=log))
+        yield json.loads(file.read_text())["address"], procs[0]
+    finally:
+        for p in reversed(procs):
+            p.kill()
+            p.wait(timeout=20)
+        log.close()
+
+
+def _start_driver(args, log):
+    return subprocess.Popen(
+        [sys.executable, "-m", "phrvla.cli.precompute", *map(str, args)],
+        stdout=log, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )  # fmt: skip
+
+
+def _rows_written(out) -> str | None:
+    from conftest import tree_digest
+
+    rows = out / "observation.images.wrist"
+    return tree_digest(rows) if rows.is_dir() else None
+
+
+def _when_encoding(out, p, timeout=240) -> None:
+    """Returns a second after a task of the driver's has written rows: a task is then in the middle of a forward
+    (a write comes after every second forward of 4 frames, a task is 16 frames; one finished starts the next)."""
+    before, deadline = _rows_written(out), time.monotonic() + timeout
+    while _rows_written(out) == before:
+        assert p.poll() is None and time.monotonic() < deadline
+        time.sleep(0.1)
+    time.sleep(1.0)
+
+
+@pytest.mark.slow
+def test_ctrl_c_or_a_lost_scheduler_leaves_no_task_writing_the_store(
+    tmp_path, split_dataset_root, siglip_dir, reference, slow_cluster
+):
+    from conftest import tree_digest
+
+    address, scheduler = slow_cluster
+    out = tmp_path / "s.zarr"
+    args = [*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--no-progress", "--scheduler", address]
+    for cut in ("ctrl-c", "scheduler killed"):
+        with open(tmp_path / f"{cut}.log", "w+") as log:
+            p = _start_driver(args, log)
+            _when_encoding(out, p)
+            if cut == "ctrl-c":
+                os.killpg(p.pid, signal.SIGINT)  # the driver's group: the cluster's workers are not in it
+            else:
+                scheduler.kill()
+            p.wait(timeout=120)
+            log.seek(0)
+            printed = log.read()
+        if cut != "ctrl-c":  # no scheduler to wait on: the task stops after the batch it encodes and its writes
+            time.sleep(3)
+        after = tree_digest(out)
+        time.sleep(5)  # two more forwards and a write of the slow worker, had its task gone on
+        assert tree_digest(out) == after, printed[-3000:]  # was: the tasks went on writing after the driver left
+        assert "Traceback" not in printed and "AllExit" not in printed, printed[-3000:]
+        if cut == "ctrl-c":
+            assert p.returncode == 130, printed[-3000:]
+            assert "stopping 1 running Dask tasks: each finishes the batch it encodes" in printed
+            assert "phrvla-precompute: interrupted; completed work is kept" in printed
+        else:
+            assert p.returncode == 2, printed[-3000:]
+            assert f"phrvla-precompute: error: lost the Dask scheduler at {address}" in printed, printed[-3000:]
+        assert check_store(TargetStore.open(out), LeRobotSource("phrvla/split", split_dataset_root)) == []
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT) == 0  # resumed here, in-process
+    assert_same_store(out, reference)

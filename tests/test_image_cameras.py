@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import shutil
 
 import numpy as np
 import pyarrow as pa
@@ -46,7 +47,14 @@ def test_images_changed_in_place_are_refused_a_copied_dataset_is_not(tmp_path, s
     tiny.make_dataset(redone, repo_id=REPO_ID, spec=tiny.SyntheticSpec(**{**spec.__dict__, "seed": 1}))
     assert store.changed_frames(LeRobotSource(REPO_ID, redone)) == [0, 1, 2]
     assert inspect(out, "--check", "--root", redone) == 1
-    assert "episodes 0, 1, 2 were computed from other frames: their video or image files" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "episodes 0, 1, 2 were computed from other frames: their video or image files" in printed
+    assert f"or {redone} is another recording than the store's dataset ({REPO_ID} at {root}, still there)" in printed
+    shutil.rmtree(root)
+    shutil.copytree(redone, root)  # re-recorded in place: the store's own dataset, whose frames changed
+    assert inspect(out, "--check") == 1
+    printed = capsys.readouterr().out
+    assert "episodes 0, 1, 2 were computed from other frames" in printed and "another recording" not in printed
 
 
 def _rewrite_images(path, rewrite) -> None:

@@ -242,3 +242,23 @@ def test_lambda_zero_from_a_pretrained_policy_trains_bit_identically_to_lerobots
     state = theirs.state_dict()
     assert all(torch.equal(v, state[k]) for k, v in ours.state_dict().items())
     assert len({m["loss"] for m in history}) == STEPS and all(m["grad_norm"] > CLIP for m in history)
+
+
+def test_step_noise_draws_from_smolvlas_own_distributions_and_differs_by_step_and_seed():
+    """The parity test patches SmolVLA's draws with `step_noise`'s, so it cannot see them differ in distribution:
+    compared here with SmolVLA's own `sample_time` and `sample_noise` (100k draws each)."""
+    from lerobot.policies.smolvla.modeling_smolvla import VLAFlowMatching
+
+    n = 100_000
+    noise, time = step_noise(0, 1, n, 1, 1)
+    torch.manual_seed(0)
+    theirs_time = VLAFlowMatching.sample_time(None, n, "cpu")
+    theirs_noise = VLAFlowMatching.sample_noise(None, (n,), "cpu")
+    q = torch.linspace(0.05, 0.95, 19)
+    # quantiles of n draws scatter by about 0.003 at these sizes; a Beta(1, 1.5) time would be 0.1-0.2 off
+    assert torch.allclose(time.quantile(q), theirs_time.quantile(q), atol=0.01)
+    assert torch.allclose(noise.flatten().quantile(q), theirs_noise.quantile(q), atol=0.03)
+    assert 0.001 <= time.min() and time.max() <= 1.0
+    a, b, c = (step_noise(seed, step, 4, 10, 8) for seed, step in ((0, 1), (0, 2), (1, 1)))
+    assert all(not torch.equal(a[k], other[k]) for other in (b, c) for k in (0, 1))  # fresh draws every step
+    assert all(torch.equal(x, y) for x, y in zip(a, step_noise(0, 1, 4, 10, 8), strict=True))  # from (seed, step)

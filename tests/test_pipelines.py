@@ -209,12 +209,12 @@ def test_a_target_camera_the_dataset_lacks_is_refused_before_any_step(tmp_path, 
 def test_a_vlm_no_run_could_load_is_refused_before_any_step(tmp_path, capsys, dataset_root):
     empty = tmp_path / "empty-vlm"
     empty.mkdir()
-    for vlm, why in ((tmp_path / "no-such-vlm", "model type none (OSError)"), (empty, "the directory has no config")):
+    for vlm, why in ((tmp_path / "no-such-vlm", "no such directory"), (empty, "the directory has no config")):
         text = BASE.format(out=tmp_path, repo=REPO_ID, root=dataset_root, siglip="x", vlm=vlm, policy_set="{}")
         for args in (("--dry-run",), ()):
             rc, printed, err = _cli(capsys, _write(tmp_path, text), *args)
             line = _error(rc, err)
-            assert line.startswith(f"phrvla-pipeline: error: pipeline exp: vlm_path {vlm}: cannot load") and why in line
+            assert line.startswith(f"phrvla-pipeline: error: pipeline exp: vlm_path {vlm}: ") and why in line
             assert "skip" not in printed and "$ phrvla-" not in printed  # no step listed or run (was: the runs failed
             assert not (tmp_path / "store.zarr").exists()  # one by one, after the recording and the precompute)
 

@@ -114,7 +114,9 @@ def test_export_is_a_plain_smolvla_with_identical_actions(vlm_dir, tmp_path):
     torch.manual_seed(0)
     phr = PHRVLAPolicy(_phr(vlm_dir))
     _train(phr, 2)
+    rng = torch.get_rng_state()
     out = export_smolvla(phr, tmp_path / "pretrained_model")
+    assert torch.equal(torch.get_rng_state(), rng)  # the shell's random init leaves the training run's RNG as it was
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["type"] == "smolvla" and not any(k.startswith(("target_", "lambda_", "head_")) for k in cfg)
     with safe_open(out / "model.safetensors", "pt") as f:

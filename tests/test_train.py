@@ -98,9 +98,11 @@ def test_resume_reproduces_the_uninterrupted_losses(tmp_path, siglip_store, vlm_
     resumed = train(_cfg(siglip_store, tmp_path / "cut", vlm_dir, resume=True))
     assert [m["step"] for m in resumed] == [3, 4]
     for a, b in zip(full[2:], resumed, strict=True):
-        assert (a["loss"], a["loss_vla"], a["loss_align"]) == pytest.approx(
-            (b["loss"], b["loss_vla"], b["loss_align"]), rel=1e-6
+        assert (a["loss"], a["loss_vla"], a["loss_align"], a["grad_norm"]) == pytest.approx(
+            (b["loss"], b["loss_vla"], b["loss_align"], b["grad_norm"]), rel=1e-6
         )
+        assert a["lr"] == b["lr"]  # the scheduler resumed too (its rate changes every step of this short schedule)
+    assert len({m["lr"] for m in full}) == 4
 
 
 def test_a_resume_with_more_steps_keeps_the_learning_rate_schedule_it_started_with(
@@ -434,7 +436,12 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     rc, err = _cli(capsys, *base, "--shuffle-targets", "--lambda", 0)
     assert rc == 2 and "--shuffle-targets is a control of the future head; it needs --lambda > 0" in err
     rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", tmp_path / "nope", "--output-dir", tmp_path / "o")
-    assert rc == 2 and f"--vlm-path {tmp_path / 'nope'}: cannot load a SmolVLM config (model type none" in err
+    assert rc == 2 and f"--vlm-path {tmp_path / 'nope'}: no such directory; give a SmolVLM directory, or a hub" in err
+    for missing in ("models/x/smolvlm", "./smolvlm"):  # no hub id: never looked up (was: 47 s of hub retries)
+        rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", missing, "--output-dir", tmp_path / "o")
+        assert rc == 2 and f"--vlm-path {missing}: no such directory" in err and "Retry" not in err
+    rc, err = _cli(capsys, "--targets", siglip_store, "--policy-path", "out/x/pretrained_model", *base[4:])
+    assert rc == 2 and "--policy-path out/x/pretrained_model: no such directory; give a SmolVLA checkpoint" in err
     (tmp_path / "opt-350m").mkdir()  # empty: AutoConfig would guess a model type from the name
     opt = tmp_path / "opt-350m"
     rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", opt, "--output-dir", tmp_path / "o")
@@ -647,6 +654,12 @@ def test_resume_with_other_target_settings_is_refused(tmp_path, siglip_store, vl
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, holdout_episodes=0))
     with pytest.raises(PhrvlaError, match="trained with --seed 0, this command asks for --seed 3;"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, seed=3))
+    with pytest.raises(PhrvlaError, match='trained with --target "dynamics", this command asks for --target "absolu'):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, target_type="absolute"))
+    with pytest.raises(PhrvlaError, match='trained with --granularity "patch", this command asks for --granularity'):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, granularity="mean"))
+    with pytest.raises(PhrvlaError, match="trained with --shuffle-targets false, this command asks for --shuffle-t"):
+        train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=2, resume=True, shuffle_targets=True))
     with pytest.raises(PhrvlaError, match="the checkpoint is at step 1, --steps 1 leaves nothing to run"):
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, resume=True))
     # the policy is the checkpoint's: options that would build another one are refused, not silently unused
@@ -694,7 +707,7 @@ def test_a_resume_from_another_start_is_refused_and_a_moved_vlm_is_named(tmp_pat
     assert train(_cfg(siglip_store, tmp_path / "run", vlm, steps=3, resume=True))[-1]["step"] == 3
     monkeypatch.chdir(tmp_path)
     vlm.rename(tmp_path / "moved")  # the checkpoint reads the VLM's config and tokenizer from where it was
-    with pytest.raises(PhrvlaError, match=re.escape(f"built around the VLM {vlm}: cannot load a SmolVLM config")):
+    with pytest.raises(PhrvlaError, match=re.escape(f"built around the VLM {vlm}: no such directory; put it back")):
         train(_cfg(siglip_store, tmp_path / "run", "vlm", steps=4, resume=True))  # was: "checkpoint is damaged"
 
 
@@ -997,6 +1010,11 @@ def test_loader_workers_and_their_recycled_buffers_train_exactly_as_in_process_r
         ]
         losses = [[(m["loss_vla"], m["loss_align"]) for m in history] for history in runs]
         assert losses[0] == losses[1] and len(set(losses[0])) == 10
+    saved = tmp_path / "s2w0" / "checkpoints" / "last" / "training_state" / "phrvla_policy" / "config.json"
+    assert json.loads(saved.read_text())["target_stride"] == 2  # the run's policy records the stride it trained at
+    assert train(_cfg(siglip_store, tmp_path / "s2w0", vlm_dir, steps=11, stride=2, resume=True))[-1]["step"] == 11
+    with pytest.raises(PhrvlaError, match=r"horizon x stride .*12.* frames is longer than the action chunk \(10\)"):
+        train(_cfg(siglip_store, tmp_path / "long", vlm_dir, steps=1, horizon=4, stride=3))  # 4 x 3 > chunk of 10
 
 
 def test_default_target_camera_is_the_wrist_like_one(caplog):
@@ -1107,10 +1125,15 @@ def test_frames_changed_in_place_are_refused_a_moved_dataset_is_not(
     assert precompute(*base, "--root", redone) == 2  # was: resumed, episode 2's latents from the other frames
     err = capsys.readouterr().err
     assert "was made with other frames of episodes 0, 1: their video or image files have changed since" in err
-    with pytest.raises(PhrvlaError, match="holds the latents of other frames of episodes 0, 1, 2: their video or"):
+    # another recording of the same layout, not only re-encoded videos: --overwrite would replace a good store
+    elsewhere = f"or {redone} is another recording than the store's dataset ({REPO_ID} at {dataset_root}, still there)"
+    assert elsewhere in err
+    with pytest.raises(PhrvlaError, match="holds the latents of other frames of episodes 0, 1, 2: their video or") as e:
         train(_cfg(siglip_store, tmp_path / "run", vlm_dir, steps=1, root=str(redone)))  # was: trained on them
+    assert elsewhere + ": then give its --root" in str(e.value)
     assert inspect(siglip_store, "--check", "--root", redone) == 1
-    assert "episodes 0, 1, 2 were computed from other frames" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "episodes 0, 1, 2 were computed from other frames" in out and elsewhere in out
     moved = copy_tree(dataset_root, tmp_path / "moved")  # the same files elsewhere: the same frames
     video = next((moved / "videos" / FRONT).rglob("*.mp4"))
     hidden = video.rename(tmp_path / "hidden.mp4")  # was: lerobot's hub download and its traceback, no file named

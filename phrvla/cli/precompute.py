@@ -127,9 +127,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if report.failures:
         for f in report.failures:
             print(f"phrvla-precompute: failed: {f}", file=sys.stderr)
+        left = report.episodes_total - report.episodes_skipped - report.episodes_done  # a Dask line names several
         print(
-            f"phrvla-precompute: error: {len(report.failures)} episodes failed and were left incomplete; "
-            "fix them and re-run the same command to complete only those",
+            f"phrvla-precompute: error: {left} of the {left + report.episodes_done} episodes to encode failed and "
+            "were left incomplete; fix them and re-run the same command to complete only those",
             file=sys.stderr,
         )
         return 1
