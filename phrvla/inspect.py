@@ -12,6 +12,7 @@ import numpy as np
 
 from phrvla.dataset import LeRobotSource, recorded_elsewhere
 from phrvla.errors import PhrvlaError, listed
+from phrvla.paths import looks_local
 from phrvla.store import ARRAYS, FRAMES_DIGEST, DamagedStoreError, TargetStore, being_read, being_written
 
 log = logging.getLogger(__name__)
@@ -197,7 +198,7 @@ def open_any(path: str, root: str | Path | None = None) -> TargetStore | LeRobot
             f"{path} is neither a phrvla target store, a LeRobot dataset directory nor a training run directory "
             "(with metrics.jsonl)"
         )
-    if path.count("/") == 1:
+    if not looks_local(path) and not path.endswith(".zarr"):  # a store that is not there is no repo id either
         try:
             return LeRobotSource(path, root)
         except PhrvlaError as e:  # e.g. a mistyped runs/NAME: say that no such path exists first

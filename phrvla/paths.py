@@ -1,4 +1,5 @@
-"""Output locations checked before any work: writable, and not inside a dataset or a target store."""
+"""Output locations checked before any work: writable, and not inside a dataset or a target store; local paths
+told from hub ids."""
 
 from __future__ import annotations
 
@@ -44,3 +45,8 @@ def enclosing_data(path: str | Path, *, itself: bool = False) -> str | None:
         if is_store(p):
             return f"target store {p}"
     return None
+
+
+def looks_local(name: str) -> bool:
+    """A name that is no hub id (`org/name`), so a path: absolute, relative (./, ../), under ~, or deeper."""
+    return name.count("/") != 1 or name.startswith((".", "/", "~"))

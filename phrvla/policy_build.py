@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from phrvla.errors import PhrvlaError, first_line
+from phrvla.paths import looks_local
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.modeling_phrvla import PHRVLAPolicy, without_vlm_weights
 from phrvla.store import TargetStore
@@ -122,8 +123,10 @@ def policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str
     except ValueError as e:
         hint = ""
         if "n_action_steps" in str(e) and "chunk_size" in str(e):  # lerobot's own check, in its own words
-            hint = "; set --policy-set n_action_steps=N too, with N at most chunk_size"
-        raise PhrvlaError(f"{e}{hint}") from e
+            given = "n_action_steps" in policy_overrides(cfg)
+            todo = "lower --policy-set n_action_steps" if given else "set --policy-set n_action_steps=N too"
+            hint = f"; {todo}, with N at most chunk_size" if not given else f"; {todo} to at most chunk_size"
+        raise PhrvlaError(f"{str(e).rstrip('.')}{hint}") from e
     if base is None:
         _check_dataset_fits(config, inputs, outputs)
     return config
@@ -244,11 +247,6 @@ def check_vlm(name: str, what: str, todo: str = ""):
     if kind not in ("smolvlm", "idefics3"):  # AutoConfig also guesses a type from the name of an empty directory
         raise PhrvlaError(f"{what} {name}: cannot load a SmolVLM config (model type {kind}); {advice}")
     return vlm
-
-
-def looks_local(name: str) -> bool:
-    """A name that is no hub id (`org/name`), so a directory: absolute, relative (./, ../), under ~, or deeper."""
-    return name.count("/") != 1 or name.startswith((".", "/", "~"))
 
 
 @contextmanager

@@ -352,14 +352,20 @@ class TargetStore:
                 f"{where} is incomplete: missing 'meta/{FRAMES_DIGEST}'; recreate it with --overwrite"
             )
         n, p, d = a["num_frames"], a["num_patches"], a["dim"]
-        try:
-            meta = self.root["meta"]
-            lengths = {name: meta[name].shape for name in (*META_EPISODE_ARRAYS, "delta_valid")}
-            shapes = {(cam, name): self.root[cam][name].shape for cam in a["cameras"] for name in ARRAYS}
-        except KeyError as e:
-            raise DamagedStoreError(f"{where} is incomplete: missing {e}; recreate it with --overwrite") from e
-        except Exception as e:  # a broken zarr.json, an unreadable file
-            raise damaged(self.path, "its array metadata cannot be read", e) from e
+
+        def shape(group: str, name: str) -> tuple[int, ...]:
+            try:
+                return self.root[group][name].shape
+            except KeyError as e:  # named in full: every camera has arrays of these names
+                missing = f"'{group}/{name}'" if group in self.root else f"'{group}'"
+                raise DamagedStoreError(
+                    f"{where} is incomplete: missing {missing}; recreate it with --overwrite"
+                ) from e
+            except Exception as e:  # a broken zarr.json, an unreadable file
+                raise damaged(self.path, "its array metadata cannot be read", e) from e
+
+        lengths = {name: shape("meta", name) for name in (*META_EPISODE_ARRAYS, "delta_valid")}
+        shapes = {(cam, name): shape(cam, name) for cam in a["cameras"] for name in ARRAYS}
         num_eps = lengths["episode_index"][0]
         if any(lengths[k] != (num_eps,) for k in META_EPISODE_ARRAYS) or lengths["delta_valid"] != (n,):
             raise damaged(self.path, f"its meta arrays have inconsistent lengths {lengths}")

@@ -400,6 +400,8 @@ def prepare(cfg: TrainConfig) -> Run:
         accelerator.mixed_precision,
     )  # fmt: skip
     log.info("%s", _episodes_line(store, episodes, train_eps, held_eps, len(dataset)))
+    if checkpoint is not None:  # (was: nothing said so, unless the schedule's warning came)
+        log.info("resuming from %s at step %d of %d", checkpoint, start, cfg.steps)
     target_mean = torch.zeros(reader.shape[1:])
     if heldout is not None and with_head:
         target_mean = _mean_target(dataset, reader)

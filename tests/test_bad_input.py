@@ -189,6 +189,17 @@ def test_bad_options(tmp_path, dataset_root, siglip_dir, extra, message, capsys)
     assert not (tmp_path / "s.zarr").exists()
 
 
+@pytest.mark.parametrize("flag", ["--root", "--out", "--encoder-path", "--dataset"])
+def test_an_empty_path_or_name_is_refused(tmp_path, dataset_root, siglip_dir, flag, capsys):
+    with pytest.raises(SystemExit) as exit_:  # argparse's usage line and one error line (was: the working directory)
+        precompute(*_base(dataset_root, siglip_dir, tmp_path / "s.zarr"), flag, "")
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.splitlines()[-1].endswith(
+        f"argument {flag}: is empty (an unset shell variable?)"
+    )
+    assert not (tmp_path / "s.zarr").exists()
+
+
 def test_episode_lists_take_ranges_open_ends_and_spaces(dataset_root):
     from phrvla.dataset import LeRobotSource
 
@@ -424,7 +435,10 @@ def _reshape_mean(store: Path) -> None:
 @pytest.mark.parametrize(
     "damage, message",
     [
-        (lambda store: shutil.rmtree(store / WRIST / "delta_mean"), "is incomplete: missing 'delta_mean'; recreate it"),
+        (
+            lambda store: shutil.rmtree(store / WRIST / "delta_mean"),
+            f"is incomplete: missing '{WRIST}/delta_mean'; recreate",
+        ),
         (_cut_root_metadata, "is damaged: its root zarr.json cannot be read (JSONDecodeError"),
         (_reshape_mean, f"is damaged: {WRIST}/mean has shape (23, 32), expected (24, 32); delete the whole store"),
     ],

@@ -215,6 +215,9 @@ def test_a_mistyped_path_that_reads_like_a_repo_id_says_it_is_no_path(tmp_path, 
     assert "runs/nonexist is no path here, and as a dataset repo id: dataset 'runs/nonexist' is not at" in (
         capsys.readouterr().err
     )  # was: only the hub's refusal, as if a dataset had been meant
+    for missing in ("stores/nothere.zarr", "./runs/nonexist"):  # no repo id: never looked up on the hub
+        assert inspect(missing) == 2
+        assert f"error: {missing} does not exist; pass a target store" in capsys.readouterr().err
 
 
 def test_a_store_whose_dataset_moved_says_so_in_its_summary(tmp_path, siglip_store, capsys):

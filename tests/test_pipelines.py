@@ -215,6 +215,7 @@ def test_a_vlm_no_run_could_load_is_refused_before_any_step(tmp_path, capsys, da
             rc, printed, err = _cli(capsys, _write(tmp_path, text), *args)
             line = _error(rc, err)
             assert line.startswith(f"phrvla-pipeline: error: pipeline exp: vlm_path {vlm}: ") and why in line
+            assert printed.startswith("pipeline exp: (sized for: test)\n")  # no description (was: two spaces)
             assert "skip" not in printed and "$ phrvla-" not in printed  # no step listed or run (was: the runs failed
             assert not (tmp_path / "store.zarr").exists()  # one by one, after the recording and the precompute)
 

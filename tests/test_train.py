@@ -92,10 +92,12 @@ def _interrupted_after(steps: int, cfg: TrainConfig, monkeypatch) -> None:
         train(cfg)
 
 
-def test_resume_reproduces_the_uninterrupted_losses(tmp_path, siglip_store, vlm_dir, monkeypatch):
+def test_resume_reproduces_the_uninterrupted_losses(tmp_path, siglip_store, vlm_dir, monkeypatch, caplog):
     full = train(_cfg(siglip_store, tmp_path / "full", vlm_dir))
     _interrupted_after(2, _cfg(siglip_store, tmp_path / "cut", vlm_dir, save_every=2), monkeypatch)  # after step 2's
-    resumed = train(_cfg(siglip_store, tmp_path / "cut", vlm_dir, resume=True))
+    with caplog.at_level(logging.INFO, logger="phrvla"):
+        resumed = train(_cfg(siglip_store, tmp_path / "cut", vlm_dir, resume=True))
+    assert f"resuming from {tmp_path / 'cut' / 'checkpoints' / '000002'} at step 2 of 4" in caplog.text
     assert [m["step"] for m in resumed] == [3, 4]
     for a, b in zip(full[2:], resumed, strict=True):
         assert (a["loss"], a["loss_vla"], a["loss_align"], a["grad_norm"]) == pytest.approx(
@@ -384,6 +386,8 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     assert rc == 2 and "--policy-set chunk_size: expects an integer, got 10.5" in err
     rc, err = _cli(capsys, *base, "--policy-set", "chunk_size=4")  # below SmolVLA's n_action_steps, 50
     assert rc == 2 and "set --policy-set n_action_steps=N too, with N at most chunk_size" in err
+    rc, err = _cli(capsys, *base, "--policy-set", "chunk_size=4", "--policy-set", "n_action_steps=5")  # given
+    assert rc == 2 and "; lower --policy-set n_action_steps to at most chunk_size" in err and ".;" not in err
     # frames SmolVLM's pixel shuffle cannot take (were: reshape and TypeError tracebacks at the first step)
     rc, err = _cli(capsys, *base, "--policy-set", "resize_imgs_with_padding=[48,64]")
     assert rc == 2 and "resize_imgs_with_padding=[48, 64]: frames of height 64 and width 48 make 4 x 3 patches" in err
@@ -422,6 +426,12 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     ):
         rc, err = _cli(capsys, *base, "--policy-set", field)
         assert rc == 2 and f"--policy-set: {message}" in err, err
+    for flag in ("--root", "--targets", "--vlm-path", "--output-dir"):  # an unset shell variable (was: ".")
+        with pytest.raises(SystemExit) as exit_:  # argparse's usage line and one error line
+            _cli(capsys, *base, flag, "")
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and err.splitlines()[-1].endswith(f"argument {flag}: is empty (an unset shell var"
+                                                                        "iable?)")  # fmt: skip
     rc, err = _cli(capsys, *base, "--num-workers", -1)  # was: "--steps and --batch-size must be positive, ..."
     assert rc == 2 and "--num-workers must be at least 0, got -1" in err
     rc, err = _cli(capsys, *base, "--policy-set", "n_action_steps=0")
@@ -1044,7 +1054,7 @@ def test_a_target_array_the_store_lacks_is_refused(tmp_path, siglip_store, vlm_d
     shutil.rmtree(store / WRIST / "delta_mean")  # e.g. a store written without mean latents
     base = ["--targets", store, "--vlm-path", vlm_dir, "--output-dir", tmp_path / "o", "--steps", 1]
     rc, err = _cli(capsys, *base, "--camera", WRIST, "--granularity", "mean")
-    assert rc == 2 and f"target store {store} is incomplete: missing 'delta_mean'; recreate it with --overwrite" in err
+    assert rc == 2 and f"target store {store} is incomplete: missing '{WRIST}/delta_mean'; recreate it with" in err
     assert (store / WRIST / "patch").is_dir()  # nothing else was touched
 
 

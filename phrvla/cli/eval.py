@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
+from phrvla.cli import path
 from phrvla.errors import run_cli
 from phrvla.metaworld import add_task_arguments
 
@@ -18,7 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run an exported SmolVLA in lerobot's Meta-World environment and write the success table "
         "(per task, per difficulty tier, average) as results.md and results.json.",
     )
-    p.add_argument("--policy-path", type=Path, required=True, help="OUTPUT_DIR/checkpoints/last/pretrained_model")
+    p.add_argument("--policy-path", type=path, required=True, help="OUTPUT_DIR/checkpoints/last/pretrained_model")
     add_task_arguments(p)
     p.add_argument("--episodes", type=int, default=10, help="episodes per task (default 10)")
     p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i (default 1000)")
@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=500, help="steps per episode (default 500, Meta-World's limit)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--batch-size", type=int, default=1, help="environments stepped together (default 1)")
-    p.add_argument("--out", type=Path, required=True, help="results directory")
+    p.add_argument("--out", type=path, required=True, help="results directory")
     p.add_argument("--no-progress", action="store_true")
     return p
 

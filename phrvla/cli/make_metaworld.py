@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
+from phrvla.cli import path
 from phrvla.errors import run_cli
 from phrvla.metaworld import add_task_arguments
 
@@ -23,7 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="attempt k of a task is reset with seed + k (default 0)")
     p.add_argument("--image-size", type=int, default=128, help="render size of both cameras (default 128)")
     p.add_argument("--max-steps", type=int, default=500, help="steps per attempt before it fails (default 500)")
-    p.add_argument("--out", type=Path, required=True, help="dataset directory to create")
+    p.add_argument("--out", type=path, required=True, help="dataset directory to create")
     p.add_argument("--repo-id", required=True, help="the dataset's repo id, e.g. local/metaworld-easy")
     p.add_argument("--keep-failed", action="store_true", help="keep unsuccessful attempts too")
     p.add_argument("--no-progress", action="store_true")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
+from phrvla.cli import path
 from phrvla.errors import run_cli
 
 
@@ -16,7 +16,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="phrvla-pipeline",
         description="Run one experiment config of pipelines/: steps already done are skipped, so re-running resumes.",
     )
-    p.add_argument("config", type=Path, help="a pipeline config, e.g. pipelines/demo.toml")
+    p.add_argument("config", type=path, help="a pipeline config, e.g. pipelines/demo.toml")
     p.add_argument("--dry-run", action="store_true", help="check the config and print the commands only")
     return p
 
@@ -26,7 +26,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from phrvla.pipeline import load, run
 
     pipeline = load(args.config)
-    print(f"pipeline {pipeline.name}: {pipeline.description} (sized for: {pipeline.hardware})")
+    about = f"{pipeline.description} " if pipeline.description else ""  # (was: two spaces without one)
+    print(f"pipeline {pipeline.name}: {about}(sized for: {pipeline.hardware})")
     results = run(pipeline, dry_run=args.dry_run)
     if results is not None:
         print(results.read_text())

@@ -7,6 +7,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from phrvla.cli import given, path
 from phrvla.errors import run_cli
 
 
@@ -21,16 +22,20 @@ def build_parser() -> argparse.ArgumentParser:
         "patch latents, mean latents and their Δ-dynamics to a Zarr v3 target store (resumable).",
     )
     p.add_argument(
-        "--dataset", help="LeRobot repo id (with --root: the local dataset's id; default: the --root directory's name)"
+        "--dataset",
+        type=given,
+        help="LeRobot repo id (with --root: the local dataset's id; default: the --root directory's name)",
     )
-    p.add_argument("--root", type=Path, help="local dataset directory (default: lerobot's cache, else the hub)")
+    p.add_argument("--root", type=path, help="local dataset directory (default: lerobot's cache, else the hub)")
     p.add_argument("--encoder", required=True, help="registered encoder: siglip or vjepa2")
-    p.add_argument("--encoder-path", help="hub id or local checkpoint directory (default: the encoder's default)")
+    p.add_argument(
+        "--encoder-path", type=given, help="hub id or local checkpoint directory (default: the encoder's default)"
+    )
     p.add_argument(
         "--cameras", help="comma-separated camera keys (default: a resumed store's cameras, else every camera)"
     )
     p.add_argument("--episodes", help="episodes to compute, e.g. '0-9,15,20-' (default: all)")
-    p.add_argument("--out", type=Path, required=True, help="target store directory, e.g. stores/NAME.zarr")
+    p.add_argument("--out", type=path, required=True, help="target store directory, e.g. stores/NAME.zarr")
     p.add_argument("--batch-size", type=int, default=32, help="frames per encoder forward (default: 32)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (bf16 autocast on cuda)")
     p.add_argument(

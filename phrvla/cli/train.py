@@ -8,6 +8,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from phrvla.cli import given, path
 from phrvla.errors import PhrvlaError, run_cli
 
 
@@ -17,16 +18,16 @@ def build_parser() -> argparse.ArgumentParser:
         prog="phrvla-train",
         description="Train SmolVLA with L = L_VLA + lambda * MSE(future head, store targets); export plain SmolVLA.",
     )
-    p.add_argument("--targets", type=Path, required=True, help="target store written by phrvla-precompute")
+    p.add_argument("--targets", type=path, required=True, help="target store written by phrvla-precompute")
     p.add_argument(
         "--dataset",
         help="dataset repo id (default: recorded in the store; another one without --root: where lerobot finds it, "
         "its cache)",
     )
-    p.add_argument("--root", type=Path, help="dataset directory (default: recorded in the store)")
+    p.add_argument("--root", type=path, help="dataset directory (default: recorded in the store)")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--policy-path", help="pretrained SmolVLA to start from (hub id or directory)")
-    src.add_argument("--vlm-path", help="SmolVLM to build SmolVLA around (hub id or directory)")
+    src.add_argument("--policy-path", type=given, help="pretrained SmolVLA to start from (hub id or directory)")
+    src.add_argument("--vlm-path", type=given, help="SmolVLM to build SmolVLA around (hub id or directory)")
     p.add_argument("--camera", default=None, help="target camera key, or 'multicam' (all store cameras)")
     p.add_argument(
         "--policy-cameras",
@@ -46,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--mixed-precision",
         help="bf16 (autocast) or no (default: bf16 on cuda, no on cpu; 'no' for GPUs without bf16)",
     )
-    p.add_argument("--output-dir", type=Path, default=Path("outputs/train"), help="default: outputs/train")
+    p.add_argument("--output-dir", type=path, default=Path("outputs/train"), help="default: outputs/train")
     p.add_argument("--save-every", type=int, default=0, help="checkpoint every N steps (default: at the end)")
     p.add_argument("--resume", action="store_true", help="continue from OUTPUT_DIR/checkpoints/last")
     p.add_argument("--seed", type=int, default=0, help="decides batches, noise and init (default 0)")

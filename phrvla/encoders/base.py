@@ -13,6 +13,7 @@ import torch
 
 from phrvla import RANDOM_INIT_FLAG
 from phrvla.errors import PhrvlaError
+from phrvla.paths import looks_local
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +94,7 @@ def resolve_checkpoint(path: str) -> tuple[Path, str, str | None]:
                 f"encoder path {path} is a file; pass the checkpoint directory (the one with config.json)"
             )
         return p.resolve(), "local", None
-    if path.count("/") != 1 or path.startswith((".", "/", "~")):
+    if looks_local(path):
         raise PhrvlaError(f"encoder path {path} does not exist; pass a checkpoint directory or a hub id like org/name")
     from huggingface_hub import snapshot_download
 
