@@ -9,6 +9,7 @@ writer lock while another run's lease is fresh is refused (`check_no_live_tasks`
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 import time
@@ -19,6 +20,7 @@ from pathlib import Path
 from phrvla.errors import PhrvlaError
 from phrvla.locks import beside
 
+log = logging.getLogger(__name__)
 REFRESH_S = 5.0  # how often the driver touches its lease
 TIMEOUT_S = 120.0  # a lease not touched for this long is the lease of a driver that is gone
 CHECK_S = 0.5  # how often a task looks at the lease (an open and a stat: cheap next to a batch of frames)
@@ -31,10 +33,21 @@ def lease_path(store: str | Path, token: str) -> Path:
 
 
 @contextmanager
-def held_lease(store: str | Path, token: str) -> Iterator[Path]:
-    """Creates the run's lease, touches it every `REFRESH_S` s from a thread, removes it on the way out."""
+def held_lease(store: str | Path, token: str) -> Iterator[Path | None]:
+    """Creates the run's lease, touches it every `REFRESH_S` s from a thread, removes it on the way out. Where it
+    cannot be created (a read-only directory above the store, whose own directory the writer lock then guards),
+    yields None after a warning: the tasks run without one, as before session 17."""
     path = lease_path(store, token)
-    path.touch()
+    try:
+        path.touch()
+    except OSError as e:
+        log.warning(
+            "cannot create the tasks' lease %s (%s): after a Ctrl-C or a crash of this run, its Dask tasks go on "
+            "writing %s until they end; wait for those workers to be idle before re-running",
+            path, type(e).__name__, store,
+        )  # fmt: skip
+        yield None
+        return
     done = threading.Event()
 
     def refresh() -> None:

@@ -4,6 +4,7 @@ a killed worker loses only its task's episodes; an unreachable scheduler fails f
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import signal
@@ -295,7 +296,7 @@ def test_an_interrupted_clusters_workers_are_silenced_before_it_closes():
 
 
 # -- tasks that outlive their driver (a cluster of another's: --scheduler) ------------------------------------------
-def test_a_tasks_lease_is_renewed_while_held_and_a_gone_or_stale_one_stops_it(tmp_path, monkeypatch):
+def test_a_tasks_lease_is_renewed_while_held_and_a_gone_or_stale_one_stops_it(tmp_path, monkeypatch, caplog):
     from phrvla import leases
 
     monkeypatch.setattr(leases, "CHECK_S", 0.0)
@@ -308,6 +309,12 @@ def test_a_tasks_lease_is_renewed_while_held_and_a_gone_or_stale_one_stops_it(tm
             time.sleep(0.1)
     assert not path.exists()  # given back
     assert watch() and watch.why == "the run that started it stopped"
+    # where no lease can be made beside the store (its parent read-only; the writer lock then guards the store's own
+    # directory): none, and a warning, not a traceback
+    monkeypatch.setattr(leases, "lease_path", lambda store, token: tmp_path / "read-only" / "lease")
+    with caplog.at_level(logging.WARNING, logger="phrvla"), leases.held_lease(tmp_path / "s.zarr", "abc") as none:
+        assert none is None
+    assert "cannot create the tasks' lease" in caplog.text and "go on writing" in caplog.text
     dead = tmp_path / "dead"  # the lease of a driver killed -9: there, and never renewed
     dead.touch()
     stale = leases.LeaseWatch(dead, timeout=0.3)
