@@ -451,6 +451,7 @@ class LeRobotSource:
                     wanted.add(int(part))
             except ValueError:
                 raise PhrvlaError(f"--episodes '{spec}' is not a list like '0-9,15,20-'") from None
+        beyond = sorted(set(beyond), key=lambda x: int(x.split("-")[0]))  # "7,5,5" names 5 and 7
         missing = [*sorted(wanted - by_index.keys()), *beyond]  # gaps in the numbering, then past the last one
         if missing:
             raise PhrvlaError(f"--episodes names episodes {listed(missing)} that the dataset lacks (it has 0..{last})")

@@ -32,7 +32,7 @@ from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
 from phrvla.encoders.base import config_sha256, weights_sha256
 from phrvla.errors import PhrvlaError, first_line
-from phrvla.leases import LeaseWatch, held_lease
+from phrvla.leases import Lease, LeaseWatch, held_lease
 from phrvla.precompute import (
     PrecomputeConfig,
     PrecomputeReport,
@@ -164,6 +164,9 @@ def _run_task(cfg: PrecomputeConfig, indices: list[int], lease: str | None = Non
     durable: list[int] = []
     watch = LeaseWatch(lease) if lease is not None else None
     result = {"durable": durable, "frames": 0, "failures": [], "error": None, "stopped": None}
+    if watch is not None and watch():  # started after its driver stopped: not even the encoder is loaded
+        result["stopped"] = watch.why
+        return result
     try:
         if (cfg.num_decode_workers or 0) > 0 and multiprocessing.current_process().daemon:
             raise PhrvlaError(
@@ -355,19 +358,30 @@ def _worker_infos(client, cfg: PrecomputeConfig) -> dict:
     return infos[0]
 
 
-def _stop_tasks(lease_file: Path, running: dict, finished, collect) -> None:
-    """After Ctrl-C on a cluster that outlives this run: gives back the lease, so that each running task stops after
-    the batch it encodes and its writes in flight, and waits for them (their finished episodes are marked), so that
-    no task writes the store once its lock is released. A second Ctrl-C leaves them to stop on their own."""
-    lease_file.unlink(missing_ok=True)
+class _LostScheduler(PhrvlaError):
+    """The client lost its scheduler: no task's end can be waited for."""
+
+
+def _stop_tasks(lease: Lease, running: dict, finished, collect, interrupted: bool) -> None:
+    """On a cluster that outlives this run, when it stops early (Ctrl-C, an error): gives back the lease, so that
+    each running task stops after the batch it encodes and its writes in flight, and waits for them (their finished
+    episodes are marked), so that no task writes the store once its lock is released; then the lease is `settled`.
+    A second Ctrl-C, or the scheduler lost meanwhile, leaves them to stop on their own (the lease is left)."""
+    lease.give_back()
+    again = " (Ctrl-C again to leave them to stop on their own)" if interrupted else ""
     log.warning(
-        "stopping %d running Dask tasks: each finishes the batch it encodes and its writes (Ctrl-C again to leave "
-        "them to stop on their own)",
-        len(running),
+        "stopping %d running Dask tasks: each finishes the batch it encodes and its writes%s", len(running), again
     )
     try:
         for fut in finished:
-            collect(fut, stopping=True)
+            try:
+                collect(fut, stopping=True)
+            except _LostScheduler as e:
+                log.warning("%s", e)
+                return
+            except PhrvlaError as e:  # e.g. marking its episodes failed: the others are still waited for
+                log.warning("%s", e)
+        lease.settled = True
     except KeyboardInterrupt:
         log.warning(
             "left %d Dask tasks to stop on their own (they do within seconds); wait until those workers are idle "
@@ -432,9 +446,9 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
             )  # fmt: skip
             # the workers of a cluster of its own stop with this process; those of another cluster outlive it, so
             # their tasks hold a lease on the store that this run keeps and gives back (`phrvla.leases`)
-            lease = held_lease(cfg.out, token) if cfg.scheduler is not None else nullcontext(None)
+            held = held_lease(cfg.out, token) if cfg.scheduler is not None else nullcontext(None)
 
-            def start_ready(lease_file: Path | None) -> None:
+            def start_ready(lease: Lease | None) -> None:
                 slots = max(1, _num_threads(client)) - len(running)
                 for task in list(pending):
                     if slots <= 0:
@@ -442,7 +456,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                     if any(task.shares_shard(r) for r in running.values()):
                         continue  # never two writers on one shard
                     indices = [e.index for e in task.episodes]
-                    where = str(lease_file) if lease_file is not None else None
+                    where = str(lease.path) if lease is not None else None
                     fut = client.submit(_run_task, task_cfg, indices, where, key=f"phrvla-task-{task.number}-{token}")
                     running[fut] = task
                     finished.add(fut)
@@ -460,14 +474,15 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                     encoded += result["frames"]
                     failures.extend(result["failures"])
                     why = result["error"] or (None if stopping else result["stopped"])
-                    if why is not None:  # a stop this run asked for is no failure
-                        failures.append(_failure_message(task, why, {order[p] for p in result["durable"]}))
-                        log.warning("%s; going on with the other tasks", failures[-1])
+                    made = {order[p] for p in result["durable"]}
+                    if why is not None and any(e.index not in made for e in task.episodes):  # a stop asked for: none
+                        failures.append(_failure_message(task, why, made))
+                        log.warning("%s%s", failures[-1], "" if stopping else "; going on with the other tasks")
                 elif fut.status == "error":
                     failures.append(_failure_message(task, fut.exception()))
-                    log.warning("%s; going on with the other tasks", failures[-1])
-                else:  # cancelled: the client lost its scheduler (the lease goes with this run: the tasks stop)
-                    raise PhrvlaError(
+                    log.warning("%s%s", failures[-1], "" if stopping else "; going on with the other tasks")
+                else:  # cancelled: the client lost its scheduler (its tasks stop once the lease is left, below)
+                    raise _LostScheduler(
                         f"lost the Dask scheduler{' at ' + cfg.scheduler if cfg.scheduler else ''} (the task of "
                         f"{task.describe()} was {fut.status}); completed episodes are kept: start it and its workers "
                         "again, then re-run the same command to resume"
@@ -478,17 +493,22 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
 
             t1 = time.perf_counter()
             try:
-                with lease as lease_file:
+                with held as lease:
                     try:
-                        start_ready(lease_file)
+                        start_ready(lease)
                         for fut in finished:
                             collect(fut)
-                            start_ready(lease_file)
-                    except KeyboardInterrupt:
-                        if lease_file is None or not running:
-                            raise
-                        _stop_tasks(lease_file, running, finished, collect)
+                            start_ready(lease)
+                    except BaseException as e:  # Ctrl-C, a lost scheduler, an error marking episodes
+                        # (a lost scheduler's tasks, the one it cancelled included, may still run: the lease is left)
+                        if lease is not None and not isinstance(e, _LostScheduler):
+                            if not running:
+                                lease.settled = True
+                            elif isinstance(e, KeyboardInterrupt) or client.status == "running":
+                                _stop_tasks(lease, running, finished, collect, isinstance(e, KeyboardInterrupt))
                         raise
+                    if lease is not None:
+                        lease.settled = True  # every task returned
             finally:
                 bar.close()
             pipeline_seconds = time.perf_counter() - t1

@@ -1,14 +1,17 @@
 """The lease of a distributed run's tasks on its store: Dask workers outlive a driver that stops.
 
 The driver of a run on an existing cluster (`--scheduler`) keeps a lease file beside the store, touched every
-`REFRESH_S` seconds while it runs, and removes it when it stops. Each task checks the file between pieces of
-frames and stops writing when it is gone, or when its modification time has not changed for `TIMEOUT_S`
-seconds of the worker's own clock (the driver was killed, or its machine lost). A run that takes the store's
-writer lock while another run's lease is fresh is refused (`check_no_live_tasks`): their tasks may still write.
+`REFRESH_S` seconds while it runs. Each task checks the file before it starts and between batches of frames, and
+stops writing when it is gone, or when its modification time has not changed for `TIMEOUT_S` seconds of the
+worker's own clock (the driver was killed, or its machine lost). The driver removes the lease once its tasks have
+ended (it waits for them after Ctrl-C). A driver that cannot wait for them (its scheduler lost) renames the lease
+to `...-left`, which its tasks see as gone. A run that takes the store's writer lock while another run's lease, or
+a left one, is younger than `2 x TIMEOUT_S` by this machine's clock is refused (`check_no_live_tasks`).
 """
 
 from __future__ import annotations
 
+import glob
 import logging
 import os
 import threading
@@ -22,9 +25,10 @@ from phrvla.locks import beside
 
 log = logging.getLogger(__name__)
 REFRESH_S = 5.0  # how often the driver touches its lease
-TIMEOUT_S = 120.0  # a lease not touched for this long is the lease of a driver that is gone
+TIMEOUT_S = 120.0  # a task stops once its lease has not changed for this long (its own clock)
 CHECK_S = 0.5  # how often a task looks at the lease (an open and a stat: cheap next to a batch of frames)
 _KIND = "tasks-"
+LEFT = "-left"  # the suffix of a lease given back while its tasks may still run
 
 
 def lease_path(store: str | Path, token: str) -> Path:
@@ -32,11 +36,23 @@ def lease_path(store: str | Path, token: str) -> Path:
     return beside(store, _KIND + token)
 
 
+class Lease:
+    """A driver's lease (`held_lease`): set `settled` once no task of the run can still be running."""
+
+    def __init__(self, path: Path):
+        self.path, self.settled = path, False
+
+    def give_back(self) -> None:
+        """The tasks stop at their next check (the driver then waits for them)."""
+        self.path.unlink(missing_ok=True)
+
+
 @contextmanager
-def held_lease(store: str | Path, token: str) -> Iterator[Path | None]:
-    """Creates the run's lease, touches it every `REFRESH_S` s from a thread, removes it on the way out. Where it
-    cannot be created (a read-only directory above the store, whose own directory the writer lock then guards),
-    yields None after a warning: the tasks run without one, as before session 17."""
+def held_lease(store: str | Path, token: str) -> Iterator[Lease | None]:
+    """Creates the run's lease and touches it every `REFRESH_S` s from a thread; on the way out removes it (`settled`)
+    or leaves it renamed to `...-left` with a fresh time, for other runs to wait on. Where it cannot be created (a
+    read-only directory above the store, whose own directory the writer lock then guards), yields None after a
+    warning: the tasks run without one, as before session 17."""
     path = lease_path(store, token)
     try:
         path.touch()
@@ -48,32 +64,52 @@ def held_lease(store: str | Path, token: str) -> Iterator[Path | None]:
         )  # fmt: skip
         yield None
         return
-    done = threading.Event()
+    lease, done = Lease(path), threading.Event()
 
     def refresh() -> None:
         while not done.wait(REFRESH_S):
             try:
                 os.utime(path)
-            except OSError:  # removed from outside: the tasks stop, and say why
-                return
+            except FileNotFoundError:  # given back, or deleted from outside (then made again for the tasks to come)
+                if done.is_set() or lease.settled:
+                    return
+                log.warning("the tasks' lease %s was deleted from outside; made again", path)
+                _quietly(path.touch)
+            except OSError:  # e.g. a network filesystem's passing ESTALE: the next refresh tries again
+                pass
 
     thread = threading.Thread(target=refresh, name="phrvla-lease", daemon=True)
     thread.start()
     try:
-        yield path
+        yield lease
     finally:
         done.set()
-        path.unlink(missing_ok=True)
+        if lease.settled or not path.exists():
+            _quietly(path.unlink, missing_ok=True)
+        else:  # its tasks may still run: they see the lease gone, other runs wait for the left one to age
+            left = path.with_name(path.name + LEFT)
+            if _quietly(os.replace, path, left):
+                _quietly(os.utime, left)
+
+
+def _quietly(fn, *args, **kwargs) -> bool:
+    try:
+        fn(*args, **kwargs)
+        return True
+    except OSError:
+        return False
 
 
 class LeaseWatch:
-    """A task's view of its driver's lease: call it between pieces; True means stop writing now (`why` says why)."""
+    """A task's view of its driver's lease: call it before starting and between batches; True means stop writing now
+    (`why` says why)."""
 
     def __init__(self, path: str | Path, timeout: float = TIMEOUT_S):
         self.path, self.timeout = str(path), timeout
         self.why: str | None = None
         self._seen: int | None = None
-        self._since = self._checked = time.monotonic()
+        self._since = time.monotonic()
+        self._checked = float("-inf")  # the first call looks
 
     def __call__(self) -> bool:
         now = time.monotonic()
@@ -97,20 +133,23 @@ class LeaseWatch:
 
 
 def check_no_live_tasks(store: str | Path) -> None:
-    """Refuses to write the store while another run's tasks may still write it (a lease renewed less than
-    `TIMEOUT_S` s ago); removes leases older than that (their tasks have stopped)."""
+    """Refuses to write the store while another run's tasks may still write it: a lease (or a left one) touched less
+    than `2 x TIMEOUT_S` ago by this machine's clock, twice the tasks' own timeout for the piece a task finishes
+    after it and for clocks that differ; removes older ones (their tasks have stopped)."""
     store = Path(store)
     probe = lease_path(store, "")
-    for path in sorted(probe.parent.glob(probe.name + "*")):
+    for path in sorted(probe.parent.glob(glob.escape(probe.name) + "*")):
         try:
             age = time.time() - path.stat().st_mtime
         except OSError:
             continue  # removed meanwhile
-        if age > TIMEOUT_S:
-            path.unlink(missing_ok=True)
+        if age > 2 * TIMEOUT_S:
+            if not _quietly(path.unlink, missing_ok=True):
+                log.warning("cannot remove the stale lease %s of an earlier run; its tasks have stopped", path)
             continue
+        when = f"touched {age:.0f} s ago" if age >= 0 else f"dated {-age:.0f} s ahead of this machine's clock"
         raise PhrvlaError(
-            f"the Dask tasks of an earlier run on {store} may still be writing it (their lease {path} was renewed "
-            f"{age:.0f} s ago; they stop once it is {TIMEOUT_S:g} s old); wait, or delete it once those workers "
-            "are idle"
+            f"the Dask tasks of an earlier run on {store} may still be writing it (their lease {path} was {when}; "
+            f"they stop within {TIMEOUT_S:g} s of its last renewal); wait {2 * TIMEOUT_S:g} s, or delete it once "
+            "those workers are idle"
         )

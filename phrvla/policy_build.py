@@ -42,7 +42,7 @@ def build_policy(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str,
     # its own architecture on the CPU, without loading its VLM's weights: the checkpoint holds all of them
     shell = replace(base, load_vlm_weights=False, device="cpu")
     try:
-        pretrained = load_smolvla(cfg.policy_path, shell)
+        pretrained = load_smolvla(local_path(cfg.policy_path), shell)
     except (OSError, ValueError) as e:  # e.g. a directory without model.safetensors
         first = first_line(e) or type(e).__name__
         raise PhrvlaError(f"cannot load the weights of pretrained policy {cfg.policy_path} ({first})") from e
@@ -238,11 +238,11 @@ def check_vlm(name: str, what: str, todo: str = ""):
     vlm = None
     try:
         with _quiet_hub_retries():
-            vlm = AutoConfig.from_pretrained(name)
+            vlm = AutoConfig.from_pretrained(local_path(name))
         kind = vlm.model_type
     except (OSError, ValueError) as e:  # no such directory, no such hub id, no network (huggingface_hub errors)
         kind = f"none ({type(e).__name__})"
-    if Path(name).is_dir() and not (Path(name) / "config.json").is_file():
+    if Path(name).expanduser().is_dir() and not (Path(name).expanduser() / "config.json").is_file():
         kind = "none: the directory has no config.json"  # not the type AutoConfig guessed from its name
     if kind not in ("smolvlm", "idefics3"):  # AutoConfig also guesses a type from the name of an empty directory
         raise PhrvlaError(f"{what} {name}: cannot load a SmolVLM config (model type {kind}); {advice}")
@@ -299,7 +299,7 @@ def pretrained_config(path: str):
         )
     try:
         with _quiet_hub_retries():
-            config = PreTrainedConfig.from_pretrained(path)
+            config = PreTrainedConfig.from_pretrained(local_path(path))
     except Exception as e:
         raise PhrvlaError(
             f"cannot load a pretrained policy config from {path} ({type(e).__name__}); --policy-path takes a SmolVLA "
@@ -311,9 +311,10 @@ def pretrained_config(path: str):
 
 
 def local_path(name: str | None) -> str | None:
-    """A hub id or directory as a run records it: an existing directory as its absolute path (symbolic links kept,
-    so that e.g. `checkpoints/last` stays the same start when it moves on), anything else as given."""
-    return os.path.abspath(name) if name is not None and Path(name).exists() else name
+    """A hub id or directory as a run records it: an existing directory as its absolute path (`~` expanded, which
+    neither transformers nor lerobot do; symbolic links kept, so that e.g. `checkpoints/last` stays the same start
+    when it moves on), anything else as given."""
+    return os.path.abspath(os.path.expanduser(name)) if name is not None and Path(name).expanduser().exists() else name
 
 
 def warn_if_untrained(store: TargetStore, vlm: str) -> None:

@@ -350,12 +350,16 @@ class _Pipeline:
             try:
                 job.result()
             except Exception as e:
+                self._mark_written(self.job_seq - len(self.jobs) - 1)  # the writes before it (were: left unmarked)
                 raise PhrvlaError(
                     f"writing {self.store.path} failed ({type(e).__name__}: {e}); completed episodes are kept, "
                     "fix the cause and re-run the same command"
                 ) from e
             block = False
-        done_seq = self.job_seq - len(self.jobs)
+        self._mark_written(self.job_seq - len(self.jobs))
+
+    def _mark_written(self, done_seq: int) -> None:
+        """Marks the episodes whose rows the first `done_seq` writes made durable."""
         ready = []
         while self.awaiting and self.awaiting[0][0] <= done_seq:
             ready.append(self.awaiting.popleft()[1])
@@ -450,8 +454,9 @@ class _Pipeline:
         )
         stream = _guarded(iter(loader))
         try:
+            stopped = (lambda: False) if self.stop is None else self.stop
             for item in stream:
-                if self.stop is not None and self.stop():
+                if stopped():
                     break  # the rows handed to the writer are made durable and marked below; buffered ones dropped
                 crash_point("decode")
                 ep, cam, _, _ = pieces.jobs[item["job"]]
@@ -463,15 +468,16 @@ class _Pipeline:
                 px = item["pixels"]
                 pending.append(((ep, cam), px))
                 num_pending += len(px)
-                while num_pending >= self.cfg.batch_size:
+                while num_pending >= self.cfg.batch_size and not stopped():  # a stop ends the piece between batches
                     self._run_batch(pending, self.cfg.batch_size, bar)
                     num_pending -= self.cfg.batch_size
                     encoded += self.cfg.batch_size
-            stopped = self.stop is not None and self.stop()
-            if num_pending and not stopped:
+                if stopped():
+                    break
+            if num_pending and not stopped():
                 self._run_batch(pending, num_pending, bar)
                 encoded += num_pending
-            if not stopped:
+            if not stopped():
                 for b in self.buffers.values():
                     b.flush()
             self._promote_finished()

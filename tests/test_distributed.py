@@ -301,13 +301,28 @@ def test_a_tasks_lease_is_renewed_while_held_and_a_gone_or_stale_one_stops_it(tm
 
     monkeypatch.setattr(leases, "CHECK_S", 0.0)
     monkeypatch.setattr(leases, "REFRESH_S", 0.05)
-    with leases.held_lease(tmp_path / "s.zarr", "abc") as path:
+    with leases.held_lease(tmp_path / "s.zarr", "abc") as lease:
+        path = lease.path
         assert path == tmp_path / ".s.zarr.lock.tasks-abc" and path.is_file()
         watch = leases.LeaseWatch(path, timeout=0.4)
         for _ in range(8):  # 0.8 s in all, twice the timeout: renewed meanwhile, so never stale
             assert not watch()
             time.sleep(0.1)
+        lease.give_back()  # Ctrl-C: the tasks stop, the driver waits for them
+        assert watch() and watch.why == "the run that started it stopped"
+        lease.settled = True
     assert not path.exists()  # given back
+    assert watch() and watch.why == "the run that started it stopped"
+    with leases.held_lease(tmp_path / "s.zarr", "settled") as lease:
+        lease.settled = True  # every task returned
+    assert not lease.path.exists() and not (tmp_path / ".s.zarr.lock.tasks-settled-left").exists()
+    assert leases.LeaseWatch(lease.path)()  # a task started after its driver stopped stops at once, unchecked before
+    with leases.held_lease(tmp_path / "s.zarr", "left") as lease:
+        watch = leases.LeaseWatch(lease.path)
+        assert not watch()
+    # not settled (the scheduler lost: no task's end could be waited for): its tasks see it gone, and other runs wait
+    left = tmp_path / ".s.zarr.lock.tasks-left-left"
+    assert not lease.path.exists() and left.is_file() and time.time() - left.stat().st_mtime < 5
     assert watch() and watch.why == "the run that started it stopped"
     # where no lease can be made beside the store (its parent read-only; the writer lock then guards the store's own
     # directory): none, and a warning, not a traceback
@@ -331,9 +346,13 @@ def test_no_run_writes_a_store_while_an_earlier_runs_tasks_may(tmp_path, split_d
     lease.touch()
     assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT) == 2
     err = capsys.readouterr().err
-    assert f"error: the Dask tasks of an earlier run on {out} may still be writing it (their lease {lease}" in err
+    assert f"error: the Dask tasks of an earlier run on {out} may still be writing it (their lease {lease} was" in err
     assert not out.exists()
-    old = time.time() - leases.TIMEOUT_S - 5  # older than any task waits for it: they have stopped
+    ahead = time.time() + 30  # set by a machine whose clock is ahead: still live
+    os.utime(lease, (ahead, ahead))
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT) == 2
+    assert "was dated 30 s ahead of this machine's clock" in capsys.readouterr().err
+    old = time.time() - 2 * leases.TIMEOUT_S - 5  # older than any task waits for it, with a margin: they stopped
     os.utime(lease, (old, old))
     assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--episodes", "0") == 0
     assert not lease.exists()  # removed
@@ -369,6 +388,9 @@ def test_a_task_that_stops_or_fails_returns_the_episodes_it_made_durable(
             lease.unlink()
 
     monkeypatch.setattr("phrvla.precompute.crash_point", give_back_after_four)
+    late = distributed._run_task(cfg, [1, 2, 3, 4, 5], str(tmp_path / "given-back"))  # started after its driver stopped
+    assert late["stopped"] == "the run that started it stopped" and late["frames"] == 0 and not late["durable"]
+    assert hits == []  # nothing decoded (nor the encoder loaded)
     result = distributed._run_task(cfg, [1, 2, 3, 4, 5], str(lease))
     assert result["stopped"] == "the run that started it stopped" and result["error"] is None
     assert hits.count("decode") == 4  # not one piece more
@@ -468,10 +490,10 @@ def test_ctrl_c_or_a_lost_scheduler_leaves_no_task_writing_the_store(
             p.wait(timeout=120)
             log.seek(0)
             printed = log.read()
-        if cut != "ctrl-c":  # no scheduler to wait on: the task stops after the batch it encodes and its writes
-            time.sleep(3)
+        if cut != "ctrl-c":  # no scheduler to wait on: the task stops after the forward it runs (2 s) and its writes
+            time.sleep(4)
         after = tree_digest(out)
-        time.sleep(5)  # two more forwards and a write of the slow worker, had its task gone on
+        time.sleep(6)  # three more forwards and a write of the slow worker, had its task gone on
         assert tree_digest(out) == after, printed[-3000:]  # was: the tasks went on writing after the driver left
         assert "Traceback" not in printed and "AllExit" not in printed, printed[-3000:]
         if cut == "ctrl-c":
@@ -482,5 +504,11 @@ def test_ctrl_c_or_a_lost_scheduler_leaves_no_task_writing_the_store(
             assert p.returncode == 2, printed[-3000:]
             assert f"phrvla-precompute: error: lost the Dask scheduler at {address}" in printed, printed[-3000:]
         assert check_store(TargetStore.open(out), LeRobotSource("phrvla/split", split_dataset_root)) == []
+    # the driver that lost its scheduler could not wait for its task: it left its lease, which a run waits for
+    (left,) = tmp_path.glob(".s.zarr.lock.tasks-*-left")
+    assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT) == 2
+    old = time.time() - 1000
+    os.utime(left, (old, old))
     assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT) == 0  # resumed here, in-process
+    assert not left.exists()
     assert_same_store(out, reference)
