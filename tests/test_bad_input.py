@@ -171,6 +171,7 @@ def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
         (["--episodes", "0,7"], "names episodes 7 that the dataset lacks"),
         (["--episodes", "1-999999999"], "names episodes 3-999999999 that the dataset lacks (it has 0..2)"),  # was: GBs
         (["--episodes", "3,4,5,6,7,8,9"], "names episodes 3, 4, 5, 6, 7 and 2 more that"),  # was: [3, 4, 5, 6, 7]
+        (["--episodes", "7,5,5"], "names episodes 5, 7 that the dataset lacks"),
         (["--dtype", "int8"], "float16 or float32"),
         (["--shard-rows", "10", "--chunk-rows", "4"], "--shard-rows (10) must be a multiple of --chunk-rows (4)"),
         (["--shard-rows", "0"], "--shard-rows must be positive, got 0"),  # was: "..., got None, 0"

@@ -364,7 +364,9 @@ def _cli(capsys, *args) -> tuple[int, str]:
     return rc, err
 
 
-def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
+def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys, monkeypatch):
+    from phrvla.policy_build import check_vlm, local_path
+
     base = ["--targets", siglip_store, "--vlm-path", vlm_dir, "--output-dir", tmp_path / "o", "--steps", 1]
     rc, err = _cli(capsys, *base, "--root", split_dataset_root, "--dataset", "phrvla/split")
     assert rc == 2 and "was computed from another dataset" in err
@@ -450,6 +452,10 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys):
     for missing in ("models/x/smolvlm", "./smolvlm"):  # no hub id: never looked up (was: 47 s of hub retries)
         rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", missing, "--output-dir", tmp_path / "o")
         assert rc == 2 and f"--vlm-path {missing}: no such directory" in err and "Retry" not in err
+    monkeypatch.setenv("HOME", str(tmp_path))  # `~/vlm`, as a pipeline config holds it (no shell expands it there)
+    (tmp_path / "vlm").symlink_to(vlm_dir)
+    assert check_vlm("~/vlm", "--vlm-path").model_type == "smolvlm"  # was: OSError, neither library expands `~`
+    assert local_path("~/vlm") == str(tmp_path / "vlm")  # recorded as its absolute path
     rc, err = _cli(capsys, "--targets", siglip_store, "--policy-path", "out/x/pretrained_model", *base[4:])
     assert rc == 2 and "--policy-path out/x/pretrained_model: no such directory; give a SmolVLA checkpoint" in err
     (tmp_path / "opt-350m").mkdir()  # empty: AutoConfig would guess a model type from the name
