@@ -22,6 +22,7 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator
+from concurrent.futures import CancelledError
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -379,8 +380,10 @@ def _stop_tasks(lease: Lease, running: dict, finished, collect, interrupted: boo
             except _LostScheduler as e:
                 log.warning("%s", e)
                 return
-            except PhrvlaError as e:  # e.g. marking its episodes failed: the others are still waited for
-                log.warning("%s", e)
+            except Exception as e:  # e.g. marking its episodes failed: the others are still waited for
+                log.warning(
+                    "%s", first_line(e) if isinstance(e, PhrvlaError) else f"{type(e).__name__}: {first_line(e)}"
+                )
         lease.settled = True
     except KeyboardInterrupt:
         log.warning(
@@ -435,6 +438,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
             )
             pending = sorted(tasks, key=lambda t: -t.num_frames)  # longest first: the last to finish is short
             running: dict = {}  # future -> Task
+            submitting = [False]
             failures: list[str] = []
             encoded = num_done = 0
             token = uuid.uuid4().hex[:8]
@@ -457,17 +461,27 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                         continue  # never two writers on one shard
                     indices = [e.index for e in task.episodes]
                     where = str(lease.path) if lease is not None else None
+                    submitting[0] = True  # a Ctrl-C before it is tracked: a task may run that nothing waits for
                     fut = client.submit(_run_task, task_cfg, indices, where, key=f"phrvla-task-{task.number}-{token}")
                     running[fut] = task
                     finished.add(fut)
+                    submitting[0] = False
                     pending.remove(task)
                     slots -= 1
 
             def collect(fut, stopping: bool = False) -> None:
                 nonlocal encoded, num_done
                 task = running.pop(fut)
+                lost = _LostScheduler(
+                    f"lost the Dask scheduler{' at ' + cfg.scheduler if cfg.scheduler else ''} (the task of "
+                    f"{task.describe()} was {fut.status}); completed episodes are kept: start it and its workers "
+                    "again, then re-run the same command to resume"
+                )
                 if fut.status == "finished":
-                    result = fut.result()
+                    try:
+                        result = fut.result()  # fetched from its worker now
+                    except (CancelledError, OSError) as e:  # the scheduler dropped meanwhile
+                        raise lost from e
                     if result["durable"]:
                         mark_with_frames(store, src, sorted(result["durable"]))
                     num_done += len(result["durable"])
@@ -481,12 +495,12 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                 elif fut.status == "error":
                     failures.append(_failure_message(task, fut.exception()))
                     log.warning("%s%s", failures[-1], "" if stopping else "; going on with the other tasks")
-                else:  # cancelled: the client lost its scheduler (its tasks stop once the lease is left, below)
-                    raise _LostScheduler(
-                        f"lost the Dask scheduler{' at ' + cfg.scheduler if cfg.scheduler else ''} (the task of "
-                        f"{task.describe()} was {fut.status}); completed episodes are kept: start it and its workers "
-                        "again, then re-run the same command to resume"
-                    )
+                elif fut.status == "cancelled" or client.status != "running":  # its tasks stop: the lease is left
+                    raise lost
+                else:  # "lost": the worker holding its result died after it finished (its rows may be written)
+                    why = "the Dask worker holding its result died before it was collected"
+                    failures.append(_failure_message(task, why))
+                    log.warning("%s%s", failures[-1], "" if stopping else "; going on with the other tasks")
                 bar.update(task.num_frames * len(cameras))
                 bar.set_postfix(episodes=f"{num_done}/{len(todo)}", refresh=False)
                 fut.release()
@@ -501,7 +515,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                             start_ready(lease)
                     except BaseException as e:  # Ctrl-C, a lost scheduler, an error marking episodes
                         # (a lost scheduler's tasks, the one it cancelled included, may still run: the lease is left)
-                        if lease is not None and not isinstance(e, _LostScheduler):
+                        if lease is not None and not isinstance(e, _LostScheduler) and not submitting[0]:
                             if not running:
                                 lease.settled = True
                             elif isinstance(e, KeyboardInterrupt) or client.status == "running":

@@ -4,9 +4,10 @@ The driver of a run on an existing cluster (`--scheduler`) keeps a lease file be
 `REFRESH_S` seconds while it runs. Each task checks the file before it starts and between batches of frames, and
 stops writing when it is gone, or when its modification time has not changed for `TIMEOUT_S` seconds of the
 worker's own clock (the driver was killed, or its machine lost). The driver removes the lease once its tasks have
-ended (it waits for them after Ctrl-C). A driver that cannot wait for them (its scheduler lost) renames the lease
-to `...-left`, which its tasks see as gone. A run that takes the store's writer lock while another run's lease, or
-a left one, is younger than `2 x TIMEOUT_S` by this machine's clock is refused (`check_no_live_tasks`).
+ended. A driver that stops early (Ctrl-C, its scheduler lost) renames the lease to `...-left`, which its tasks see
+as gone, and removes that too once it has seen them end. A run that takes the store's writer lock while another
+run's lease, or a left one, is younger than `2 x TIMEOUT_S` by this machine's clock is refused
+(`check_no_live_tasks`).
 """
 
 from __future__ import annotations
@@ -37,22 +38,32 @@ def lease_path(store: str | Path, token: str) -> Path:
 
 
 class Lease:
-    """A driver's lease (`held_lease`): set `settled` once no task of the run can still be running."""
+    """A driver's lease (`held_lease`): `give_back` when the run stops early; set `settled` once no task of the run
+    can still be running."""
 
     def __init__(self, path: Path):
-        self.path, self.settled = path, False
+        self.path, self.left = path, path.with_name(path.name + LEFT)
+        self.settled = self.given_back = False
+        self.turn = threading.Lock()  # the refresh thread never touches the file while it is given back or removed
 
     def give_back(self) -> None:
-        """The tasks stop at their next check (the driver then waits for them)."""
-        self.path.unlink(missing_ok=True)
+        """The tasks stop at their next check: the lease becomes `...-left` with a fresh time, which other runs wait
+        on until the run that gave it back has seen its tasks end (`settled`) or it has aged (`check_no_live_tasks`)."""
+        with self.turn:
+            self._leave()
+
+    def _leave(self) -> None:
+        self.given_back = True
+        if _quietly(os.replace, self.path, self.left):
+            _quietly(os.utime, self.left)
 
 
 @contextmanager
 def held_lease(store: str | Path, token: str) -> Iterator[Lease | None]:
-    """Creates the run's lease and touches it every `REFRESH_S` s from a thread; on the way out removes it (`settled`)
-    or leaves it renamed to `...-left` with a fresh time, for other runs to wait on. Where it cannot be created (a
-    read-only directory above the store, whose own directory the writer lock then guards), yields None after a
-    warning: the tasks run without one, as before session 17."""
+    """Creates the run's lease and touches it every `REFRESH_S` s from a thread; on the way out removes it where the
+    run's tasks have all ended (`settled`), and otherwise leaves it as `...-left` with a fresh time (`give_back`), for
+    other runs to wait on. Where it cannot be created (a read-only directory above the store, whose own directory
+    the writer lock then guards), yields None after a warning: the tasks run without one, as before session 17."""
     path = lease_path(store, token)
     try:
         path.touch()
@@ -68,15 +79,16 @@ def held_lease(store: str | Path, token: str) -> Iterator[Lease | None]:
 
     def refresh() -> None:
         while not done.wait(REFRESH_S):
-            try:
-                os.utime(path)
-            except FileNotFoundError:  # given back, or deleted from outside (then made again for the tasks to come)
-                if done.is_set() or lease.settled:
+            with lease.turn:
+                if done.is_set() or lease.given_back:
                     return
-                log.warning("the tasks' lease %s was deleted from outside; made again", path)
-                _quietly(path.touch)
-            except OSError:  # e.g. a network filesystem's passing ESTALE: the next refresh tries again
-                pass
+                try:
+                    os.utime(path)
+                except FileNotFoundError:  # deleted from outside: made again for the tasks to come
+                    log.warning("the tasks' lease %s was deleted from outside; made again", path)
+                    _quietly(path.touch)
+                except OSError:  # e.g. a network filesystem's passing ESTALE: the next refresh tries again
+                    pass
 
     thread = threading.Thread(target=refresh, name="phrvla-lease", daemon=True)
     thread.start()
@@ -84,12 +96,13 @@ def held_lease(store: str | Path, token: str) -> Iterator[Lease | None]:
         yield lease
     finally:
         done.set()
-        if lease.settled or not path.exists():
-            _quietly(path.unlink, missing_ok=True)
-        else:  # its tasks may still run: they see the lease gone, other runs wait for the left one to age
-            left = path.with_name(path.name + LEFT)
-            if _quietly(os.replace, path, left):
-                _quietly(os.utime, left)
+        with lease.turn:
+            if lease.settled:
+                _quietly(path.unlink, missing_ok=True)
+                _quietly(lease.left.unlink, missing_ok=True)
+            elif not lease.given_back:  # its tasks may still run (the scheduler lost): they see it gone, runs wait
+                lease._leave()
+        thread.join(timeout=REFRESH_S)
 
 
 def _quietly(fn, *args, **kwargs) -> bool:
@@ -150,6 +163,6 @@ def check_no_live_tasks(store: str | Path) -> None:
         when = f"touched {age:.0f} s ago" if age >= 0 else f"dated {-age:.0f} s ahead of this machine's clock"
         raise PhrvlaError(
             f"the Dask tasks of an earlier run on {store} may still be writing it (their lease {path} was {when}; "
-            f"they stop within {TIMEOUT_S:g} s of its last renewal); wait {2 * TIMEOUT_S:g} s, or delete it once "
-            "those workers are idle"
+            f"they stop within {TIMEOUT_S:g} s of its last renewal); wait {2 * TIMEOUT_S - age:.0f} s, or delete it "
+            "once those workers are idle"
         )

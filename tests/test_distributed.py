@@ -308,10 +308,12 @@ def test_a_tasks_lease_is_renewed_while_held_and_a_gone_or_stale_one_stops_it(tm
         for _ in range(8):  # 0.8 s in all, twice the timeout: renewed meanwhile, so never stale
             assert not watch()
             time.sleep(0.1)
-        lease.give_back()  # Ctrl-C: the tasks stop, the driver waits for them
+        lease.give_back()  # Ctrl-C: the tasks stop, the driver waits for them; other runs wait on the left one
         assert watch() and watch.why == "the run that started it stopped"
-        lease.settled = True
-    assert not path.exists()  # given back
+        time.sleep(0.3)  # six refreshes' time: never made again once given back (was: "deleted from outside")
+        assert not path.exists() and lease.left.is_file()
+        lease.settled = True  # its tasks have all returned
+    assert not path.exists() and not lease.left.exists()  # nothing left for other runs to wait on
     assert watch() and watch.why == "the run that started it stopped"
     with leases.held_lease(tmp_path / "s.zarr", "settled") as lease:
         lease.settled = True  # every task returned
@@ -324,6 +326,10 @@ def test_a_tasks_lease_is_renewed_while_held_and_a_gone_or_stale_one_stops_it(tm
     left = tmp_path / ".s.zarr.lock.tasks-left-left"
     assert not lease.path.exists() and left.is_file() and time.time() - left.stat().st_mtime < 5
     assert watch() and watch.why == "the run that started it stopped"
+    with leases.held_lease(tmp_path / "s.zarr", "twice") as lease:
+        lease.give_back()  # Ctrl-C, then Ctrl-C again before its tasks ended
+    assert not lease.path.exists() and lease.left.is_file()  # (was: nothing left, and the lock released)
+    assert "deleted from outside" not in caplog.text
     # where no lease can be made beside the store (its parent read-only; the writer lock then guards the store's own
     # directory): none, and a warning, not a traceback
     monkeypatch.setattr(leases, "lease_path", lambda store, token: tmp_path / "read-only" / "lease")
