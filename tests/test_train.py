@@ -586,6 +586,9 @@ def test_pretrained_policy_that_cannot_fit_the_dataset_is_refused(tmp_path, sigl
     _pretrained(vlm_dir, tmp_path / "fits")
     rc, err = _cli(capsys, *base, "--policy-path", tmp_path / "fits", "--policy-set", "max_state_dim=16")
     assert rc == 2 and f"weights of {tmp_path / 'fits'} do not fit this SmolVLA config (size mismatch" in err
+    # a layer more than the checkpoint has: tensors it lacks, none of another size (was: no test reached this check)
+    rc, err = _cli(capsys, *base, "--policy-path", tmp_path / "fits", "--policy-set", "num_vlm_layers=3")
+    assert rc == 2 and f"weights of {tmp_path / 'fits'} do not fit SmolVLA (model.vlm_with_expert." in err, err
     shutil.copytree(tmp_path / "fits", tmp_path / "no-weights")  # fits, but its weights are gone
     (tmp_path / "no-weights" / "model.safetensors").unlink()
     rc, err = _cli(capsys, *base, "--policy-path", tmp_path / "no-weights")
