@@ -472,6 +472,11 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
             def collect(fut, stopping: bool = False) -> None:
                 nonlocal encoded, num_done
                 task = running.pop(fut)
+
+                def fail(message: str) -> None:
+                    failures.append(message)
+                    log.warning("%s%s", message, "" if stopping else "; going on with the other tasks")
+
                 lost = _LostScheduler(
                     f"lost the Dask scheduler{' at ' + cfg.scheduler if cfg.scheduler else ''} (the task of "
                     f"{task.describe()} was {fut.status}); completed episodes are kept: start it and its workers "
@@ -490,17 +495,13 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                     why = result["error"] or (None if stopping else result["stopped"])
                     made = {order[p] for p in result["durable"]}
                     if why is not None and any(e.index not in made for e in task.episodes):  # a stop asked for: none
-                        failures.append(_failure_message(task, why, made))
-                        log.warning("%s%s", failures[-1], "" if stopping else "; going on with the other tasks")
+                        fail(_failure_message(task, why, made))
                 elif fut.status == "error":
-                    failures.append(_failure_message(task, fut.exception()))
-                    log.warning("%s%s", failures[-1], "" if stopping else "; going on with the other tasks")
+                    fail(_failure_message(task, fut.exception()))
                 elif fut.status == "cancelled" or client.status != "running":  # its tasks stop: the lease is left
                     raise lost
                 else:  # "lost": the worker holding its result died after it finished (its rows may be written)
-                    why = "the Dask worker holding its result died before it was collected"
-                    failures.append(_failure_message(task, why))
-                    log.warning("%s%s", failures[-1], "" if stopping else "; going on with the other tasks")
+                    fail(_failure_message(task, "the Dask worker holding its result died before it was collected"))
                 bar.update(task.num_frames * len(cameras))
                 bar.set_postfix(episodes=f"{num_done}/{len(todo)}", refresh=False)
                 fut.release()
