@@ -438,7 +438,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
             )
             pending = sorted(tasks, key=lambda t: -t.num_frames)  # longest first: the last to finish is short
             running: dict = {}  # future -> Task
-            submitting = [False]
+            submitting = False  # between a submit and its tracking: a task may run that nothing waits for
             failures: list[str] = []
             encoded = num_done = 0
             token = uuid.uuid4().hex[:8]
@@ -453,6 +453,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
             held = held_lease(cfg.out, token) if cfg.scheduler is not None else nullcontext(None)
 
             def start_ready(lease: Lease | None) -> None:
+                nonlocal submitting
                 slots = max(1, _num_threads(client)) - len(running)
                 for task in list(pending):
                     if slots <= 0:
@@ -461,32 +462,34 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                         continue  # never two writers on one shard
                     indices = [e.index for e in task.episodes]
                     where = str(lease.path) if lease is not None else None
-                    submitting[0] = True  # a Ctrl-C before it is tracked: a task may run that nothing waits for
+                    submitting = True
                     fut = client.submit(_run_task, task_cfg, indices, where, key=f"phrvla-task-{task.number}-{token}")
                     running[fut] = task
                     finished.add(fut)
-                    submitting[0] = False
+                    submitting = False
                     pending.remove(task)
                     slots -= 1
 
             def collect(fut, stopping: bool = False) -> None:
                 nonlocal encoded, num_done
-                task = running.pop(fut)
+                task, status = running.pop(fut), fut.status
 
                 def fail(message: str) -> None:
                     failures.append(message)
                     log.warning("%s%s", message, "" if stopping else "; going on with the other tasks")
 
-                lost = _LostScheduler(
-                    f"lost the Dask scheduler{' at ' + cfg.scheduler if cfg.scheduler else ''} (the task of "
-                    f"{task.describe()} was {fut.status}); completed episodes are kept: start it and its workers "
-                    "again, then re-run the same command to resume"
-                )
+                def lost() -> _LostScheduler:
+                    return _LostScheduler(
+                        f"lost the Dask scheduler{' at ' + cfg.scheduler if cfg.scheduler else ''} (the task of "
+                        f"{task.describe()} was {status}); completed episodes are kept: start it and its workers "
+                        "again, then re-run the same command to resume"
+                    )
+
                 if fut.status == "finished":
                     try:
                         result = fut.result()  # fetched from its worker now
                     except (CancelledError, OSError) as e:  # the scheduler dropped meanwhile
-                        raise lost from e
+                        raise lost() from e
                     if result["durable"]:
                         mark_with_frames(store, src, sorted(result["durable"]))
                     num_done += len(result["durable"])
@@ -499,7 +502,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                 elif fut.status == "error":
                     fail(_failure_message(task, fut.exception()))
                 elif fut.status == "cancelled" or client.status != "running":  # its tasks stop: the lease is left
-                    raise lost
+                    raise lost()
                 else:  # "lost": the worker holding its result died after it finished (its rows may be written)
                     fail(_failure_message(task, "the Dask worker holding its result died before it was collected"))
                 bar.update(task.num_frames * len(cameras))
@@ -516,7 +519,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                             start_ready(lease)
                     except BaseException as e:  # Ctrl-C, a lost scheduler, an error marking episodes
                         # (a lost scheduler's tasks, the one it cancelled included, may still run: the lease is left)
-                        if lease is not None and not isinstance(e, _LostScheduler) and not submitting[0]:
+                        if lease is not None and not isinstance(e, _LostScheduler) and not submitting:
                             if not running:
                                 lease.settled = True
                             elif isinstance(e, KeyboardInterrupt) or client.status == "running":

@@ -123,9 +123,10 @@ def policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str
     except ValueError as e:
         hint = ""
         if "n_action_steps" in str(e) and "chunk_size" in str(e):  # lerobot's own check, in its own words
-            given = "n_action_steps" in policy_overrides(cfg)
-            todo = "lower --policy-set n_action_steps" if given else "set --policy-set n_action_steps=N too"
-            hint = f"; {todo}, with N at most chunk_size" if not given else f"; {todo} to at most chunk_size"
+            if "n_action_steps" in policy_overrides(cfg):
+                hint = "; lower --policy-set n_action_steps to at most chunk_size"
+            else:
+                hint = "; set --policy-set n_action_steps=N too, with N at most chunk_size"
         raise PhrvlaError(f"{str(e).rstrip('.')}{hint}") from e
     if base is None:
         _check_dataset_fits(config, inputs, outputs)
@@ -233,7 +234,8 @@ def check_vlm(name: str, what: str, todo: str = ""):
     from transformers import AutoConfig
 
     advice = todo or "give a SmolVLM directory, or a hub id that is cached or reachable from here"
-    if not Path(name).expanduser().exists() and looks_local(name):  # no hub id: never tried on the hub
+    where = Path(name).expanduser()
+    if not where.exists() and looks_local(name):  # no hub id: never tried on the hub
         raise PhrvlaError(f"{what} {name}: no such directory; {advice}")
     vlm = None
     try:
@@ -242,7 +244,7 @@ def check_vlm(name: str, what: str, todo: str = ""):
         kind = vlm.model_type
     except (OSError, ValueError) as e:  # no such directory, no such hub id, no network (huggingface_hub errors)
         kind = f"none ({type(e).__name__})"
-    if Path(name).expanduser().is_dir() and not (Path(name).expanduser() / "config.json").is_file():
+    if where.is_dir() and not (where / "config.json").is_file():
         kind = "none: the directory has no config.json"  # not the type AutoConfig guessed from its name
     if kind not in ("smolvlm", "idefics3"):  # AutoConfig also guesses a type from the name of an empty directory
         raise PhrvlaError(f"{what} {name}: cannot load a SmolVLM config (model type {kind}); {advice}")
