@@ -363,7 +363,7 @@ class _LostScheduler(PhrvlaError):
     """The client lost its scheduler: no task's end can be waited for."""
 
 
-def _stop_tasks(lease: Lease, running: dict, finished, collect, interrupted: bool) -> None:
+def _stop_tasks(lease: Lease, driver: _Driver, interrupted: bool) -> None:
     """On a cluster that outlives this run, when it stops early (Ctrl-C, an error): gives back the lease, so that
     each running task stops after the batch it encodes and its writes in flight, and waits for them (their finished
     episodes are marked), so that no task writes the store once its lock is released; then the lease is `settled`.
@@ -371,12 +371,14 @@ def _stop_tasks(lease: Lease, running: dict, finished, collect, interrupted: boo
     lease.give_back()
     again = " (Ctrl-C again to leave them to stop on their own)" if interrupted else ""
     log.warning(
-        "stopping %d running Dask tasks: each finishes the batch it encodes and its writes%s", len(running), again
+        "stopping %d running Dask tasks: each finishes the batch it encodes and its writes%s",
+        len(driver.running),
+        again,
     )
     try:
-        for fut in finished:
+        for fut in driver.finished:
             try:
-                collect(fut, stopping=True)
+                driver.collect(fut, stopping=True)
             except _LostScheduler as e:
                 log.warning("%s", e)
                 return
@@ -389,8 +391,119 @@ def _stop_tasks(lease: Lease, running: dict, finished, collect, interrupted: boo
         log.warning(
             "left %d Dask tasks to stop on their own (they do within seconds); wait until those workers are idle "
             "before re-running",
-            len(running),
+            len(driver.running),
         )
+
+
+class _Driver:
+    """Submits one run's tasks to a Dask client (at most one per worker thread, never two on one shard, longest
+    first) and collects each as it finishes: its durable episodes marked complete, its failures kept."""
+
+    def __init__(self, client, cfg: PrecomputeConfig, task_cfg: PrecomputeConfig, store: TargetStore, src, cameras,
+                 todo: list[Episode]):  # fmt: skip
+        from distributed import as_completed
+
+        self.client, self.cfg, self.task_cfg, self.store, self.src = client, cfg, task_cfg, store, src
+        self.num_todo = len(todo)
+        threads = max(1, _num_threads(client))
+        frames = sum(e.length for e in todo)
+        tasks = plan_tasks(
+            todo,
+            shard_rows=store.layout.shard_rows,
+            task_frames=max(store.layout.shard_rows, -(-frames // (TASKS_PER_THREAD * threads))),
+        )
+        self.pending = sorted(tasks, key=lambda t: -t.num_frames)  # longest first: the last to finish is short
+        self.running: dict = {}  # future -> Task
+        self.submitting = False  # between a submit and its tracking: a task may run that nothing waits for
+        self.failures: list[str] = []
+        self.encoded = self.num_done = 0
+        self.token = uuid.uuid4().hex[:8]
+        self.finished = as_completed(loop=client.loop)
+        self.order = [e.index for e in store.episodes()]  # store position -> episode index
+        self.num_cameras = len(cameras)
+        self.bar = tqdm(
+            total=frames * len(cameras), unit="frame", disable=not cfg.progress, dynamic_ncols=True,
+            desc=f"precompute ({threads} workers)",
+        )  # fmt: skip
+
+    def run(self, lease: Lease | None) -> None:
+        """Every task submitted and collected; on Ctrl-C or an error, the tasks of a cluster that outlives this run
+        are stopped first (`_stop_tasks`)."""
+        try:
+            self.start_ready(lease)
+            for fut in self.finished:
+                self.collect(fut)
+                self.start_ready(lease)
+        except BaseException as e:  # Ctrl-C, a lost scheduler, an error marking episodes
+            # (a lost scheduler's tasks, the one it cancelled included, may still run: the lease is left)
+            if lease is not None and not isinstance(e, _LostScheduler) and not self.submitting:
+                if not self.running:
+                    lease.settled = True
+                elif isinstance(e, KeyboardInterrupt) or self.client.status == "running":
+                    _stop_tasks(lease, self, isinstance(e, KeyboardInterrupt))
+            raise
+        if lease is not None:
+            lease.settled = True  # every task returned
+
+    def start_ready(self, lease: Lease | None) -> None:
+        """Submits pending tasks while worker threads are free, skipping any that shares a shard with a running one."""
+        slots = max(1, _num_threads(self.client)) - len(self.running)
+        for task in list(self.pending):
+            if slots <= 0:
+                break
+            if any(task.shares_shard(r) for r in self.running.values()):
+                continue  # never two writers on one shard
+            indices = [e.index for e in task.episodes]
+            where = str(lease.path) if lease is not None else None
+            self.submitting = True
+            key = f"phrvla-task-{task.number}-{self.token}"
+            fut = self.client.submit(_run_task, self.task_cfg, indices, where, key=key)
+            self.running[fut] = task
+            self.finished.add(fut)
+            self.submitting = False
+            self.pending.remove(task)
+            slots -= 1
+
+    def collect(self, fut, stopping: bool = False) -> None:
+        """A returned task: its durable episodes marked complete, its failures kept (warned about unless
+        `stopping`); a lost scheduler raises `_LostScheduler`."""
+        task, status = self.running.pop(fut), fut.status
+
+        def fail(message: str) -> None:
+            self.failures.append(message)
+            log.warning("%s%s", message, "" if stopping else "; going on with the other tasks")
+
+        def lost() -> _LostScheduler:
+            scheduler = self.cfg.scheduler
+            return _LostScheduler(
+                f"lost the Dask scheduler{' at ' + scheduler if scheduler else ''} (the task of {task.describe()} "
+                f"was {status}); completed episodes are kept: start it and its workers again, then re-run the same "
+                "command to resume"
+            )
+
+        if status == "finished":
+            try:
+                result = fut.result()  # fetched from its worker now
+            except (CancelledError, OSError) as e:  # the scheduler dropped meanwhile
+                raise lost() from e
+            if result["durable"]:
+                mark_with_frames(self.store, self.src, sorted(result["durable"]))
+            self.num_done += len(result["durable"])
+            self.encoded += result["frames"]
+            self.failures.extend(result["failures"])
+            why = result["error"] or (None if stopping else result["stopped"])
+            made = {self.order[p] for p in result["durable"]}
+            if why is not None and any(e.index not in made for e in task.episodes):  # a stop asked for: none
+                fail(_failure_message(task, why, made))
+        elif status == "error":
+            fail(_failure_message(task, fut.exception()))
+        elif status == "cancelled" or self.client.status != "running":  # its tasks stop: the lease is left
+            raise lost()
+        else:  # "lost": the worker holding its result died after it finished (its rows may be written)
+            fail(_failure_message(task, "the Dask worker holding its result died before it was collected"))
+        self.bar.update(task.num_frames * self.num_cameras)
+        self.bar.set_postfix(episodes=f"{self.num_done}/{self.num_todo}", refresh=False)
+        fut.release()
 
 
 def _absolute_if_local(path: str | None) -> str | None:
@@ -408,8 +521,6 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
         client: an already connected `distributed.Client` (benchmarks reuse a cluster); None
             connects as `cfg` says.
     """
-    from distributed import as_completed
-
     t0 = time.perf_counter()
     src, cameras, episodes = open_source(cfg)
     task_cfg = replace(
@@ -429,107 +540,17 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
                 info = {**info, "checkpoint": cfg.encoder_path}
             store = open_or_create_store(cfg, src, cameras, info)
             todo = episodes_to_do(store, episodes)
-            threads = max(1, _num_threads(client))
-            frames = sum(e.length for e in todo)
-            tasks = plan_tasks(
-                todo,
-                shard_rows=store.layout.shard_rows,
-                task_frames=max(store.layout.shard_rows, -(-frames // (TASKS_PER_THREAD * threads))),
-            )
-            pending = sorted(tasks, key=lambda t: -t.num_frames)  # longest first: the last to finish is short
-            running: dict = {}  # future -> Task
-            submitting = False  # between a submit and its tracking: a task may run that nothing waits for
-            failures: list[str] = []
-            encoded = num_done = 0
-            token = uuid.uuid4().hex[:8]
-            finished = as_completed(loop=client.loop)
-            order = [e.index for e in store.episodes()]  # store position -> episode index
-            bar = tqdm(
-                total=frames * len(cameras), unit="frame", disable=not cfg.progress, dynamic_ncols=True,
-                desc=f"precompute ({threads} workers)",
-            )  # fmt: skip
+            driver = _Driver(client, cfg, task_cfg, store, src, cameras, todo)
             # the workers of a cluster of its own stop with this process; those of another cluster outlive it, so
             # their tasks hold a lease on the store that this run keeps and gives back (`phrvla.leases`)
-            held = held_lease(cfg.out, token) if cfg.scheduler is not None else nullcontext(None)
-
-            def start_ready(lease: Lease | None) -> None:
-                nonlocal submitting
-                slots = max(1, _num_threads(client)) - len(running)
-                for task in list(pending):
-                    if slots <= 0:
-                        break
-                    if any(task.shares_shard(r) for r in running.values()):
-                        continue  # never two writers on one shard
-                    indices = [e.index for e in task.episodes]
-                    where = str(lease.path) if lease is not None else None
-                    submitting = True
-                    fut = client.submit(_run_task, task_cfg, indices, where, key=f"phrvla-task-{task.number}-{token}")
-                    running[fut] = task
-                    finished.add(fut)
-                    submitting = False
-                    pending.remove(task)
-                    slots -= 1
-
-            def collect(fut, stopping: bool = False) -> None:
-                nonlocal encoded, num_done
-                task, status = running.pop(fut), fut.status
-
-                def fail(message: str) -> None:
-                    failures.append(message)
-                    log.warning("%s%s", message, "" if stopping else "; going on with the other tasks")
-
-                def lost() -> _LostScheduler:
-                    return _LostScheduler(
-                        f"lost the Dask scheduler{' at ' + cfg.scheduler if cfg.scheduler else ''} (the task of "
-                        f"{task.describe()} was {status}); completed episodes are kept: start it and its workers "
-                        "again, then re-run the same command to resume"
-                    )
-
-                if fut.status == "finished":
-                    try:
-                        result = fut.result()  # fetched from its worker now
-                    except (CancelledError, OSError) as e:  # the scheduler dropped meanwhile
-                        raise lost() from e
-                    if result["durable"]:
-                        mark_with_frames(store, src, sorted(result["durable"]))
-                    num_done += len(result["durable"])
-                    encoded += result["frames"]
-                    failures.extend(result["failures"])
-                    why = result["error"] or (None if stopping else result["stopped"])
-                    made = {order[p] for p in result["durable"]}
-                    if why is not None and any(e.index not in made for e in task.episodes):  # a stop asked for: none
-                        fail(_failure_message(task, why, made))
-                elif fut.status == "error":
-                    fail(_failure_message(task, fut.exception()))
-                elif fut.status == "cancelled" or client.status != "running":  # its tasks stop: the lease is left
-                    raise lost()
-                else:  # "lost": the worker holding its result died after it finished (its rows may be written)
-                    fail(_failure_message(task, "the Dask worker holding its result died before it was collected"))
-                bar.update(task.num_frames * len(cameras))
-                bar.set_postfix(episodes=f"{num_done}/{len(todo)}", refresh=False)
-                fut.release()
-
+            held = held_lease(cfg.out, driver.token) if cfg.scheduler is not None else nullcontext(None)
             t1 = time.perf_counter()
             try:
                 with held as lease:
-                    try:
-                        start_ready(lease)
-                        for fut in finished:
-                            collect(fut)
-                            start_ready(lease)
-                    except BaseException as e:  # Ctrl-C, a lost scheduler, an error marking episodes
-                        # (a lost scheduler's tasks, the one it cancelled included, may still run: the lease is left)
-                        if lease is not None and not isinstance(e, _LostScheduler) and not submitting:
-                            if not running:
-                                lease.settled = True
-                            elif isinstance(e, KeyboardInterrupt) or client.status == "running":
-                                _stop_tasks(lease, running, finished, collect, isinstance(e, KeyboardInterrupt))
-                        raise
-                    if lease is not None:
-                        lease.settled = True  # every task returned
+                    driver.run(lease)
             finally:
-                bar.close()
+                driver.bar.close()
             pipeline_seconds = time.perf_counter() - t1
     finally:
         src.close()
-    return finish_report(cfg, episodes, todo, (encoded, failures, num_done), t0, pipeline_seconds)
+    return finish_report(cfg, episodes, todo, (driver.encoded, driver.failures, driver.num_done), t0, pipeline_seconds)

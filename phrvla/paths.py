@@ -50,3 +50,9 @@ def enclosing_data(path: str | Path, *, itself: bool = False) -> str | None:
 def looks_local(name: str) -> bool:
     """A name that is no hub id (`org/name`), so a path: absolute, relative (./, ../), under ~, or deeper."""
     return name.count("/") != 1 or name.startswith((".", "/", "~"))
+
+
+def missing_path(name: str) -> bool:
+    """`name` is no existing file or directory (`~` expanded) and no hub id either: refused before any hub
+    look-up."""
+    return not Path(name).expanduser().exists() and looks_local(name)

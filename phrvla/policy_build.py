@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from phrvla.errors import PhrvlaError, first_line
-from phrvla.paths import looks_local
+from phrvla.paths import missing_path
 from phrvla.policy.configuration_phrvla import PHRVLAConfig
 from phrvla.policy.modeling_phrvla import PHRVLAPolicy, without_vlm_weights
 from phrvla.store import TargetStore
@@ -235,7 +235,7 @@ def check_vlm(name: str, what: str, todo: str = ""):
 
     advice = todo or "give a SmolVLM directory, or a hub id that is cached or reachable from here"
     where = Path(name).expanduser()
-    if not where.exists() and looks_local(name):  # no hub id: never tried on the hub
+    if missing_path(name):  # never tried on the hub
         raise PhrvlaError(f"{what} {name}: no such directory; {advice}")
     vlm = None
     try:
@@ -294,7 +294,7 @@ def check_image_size(config: PHRVLAConfig, vlm) -> None:
 def pretrained_config(path: str):
     from lerobot.configs.policies import PreTrainedConfig
 
-    if not Path(path).expanduser().exists() and looks_local(path):  # no hub id: never tried on the hub
+    if missing_path(path):  # never tried on the hub
         raise PhrvlaError(
             f"--policy-path {path}: no such directory; give a SmolVLA checkpoint directory, e.g. "
             "OUTPUT_DIR/checkpoints/last/pretrained_model, or a hub id like lerobot/smolvla_base"

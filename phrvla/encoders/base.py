@@ -13,7 +13,7 @@ import torch
 
 from phrvla import RANDOM_INIT_FLAG
 from phrvla.errors import PhrvlaError
-from phrvla.paths import looks_local
+from phrvla.paths import missing_path
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +87,8 @@ def resolve_checkpoint(path: str) -> tuple[Path, str, str | None]:
     Returns:
         (directory, "local" | "hub", hub revision or None).
     """
+    if missing_path(path):
+        raise PhrvlaError(f"encoder path {path} does not exist; pass a checkpoint directory or a hub id like org/name")
     p = Path(path).expanduser()
     if p.exists():
         if not p.is_dir():
@@ -94,8 +96,6 @@ def resolve_checkpoint(path: str) -> tuple[Path, str, str | None]:
                 f"encoder path {path} is a file; pass the checkpoint directory (the one with config.json)"
             )
         return p.resolve(), "local", None
-    if looks_local(path):
-        raise PhrvlaError(f"encoder path {path} does not exist; pass a checkpoint directory or a hub id like org/name")
     from huggingface_hub import snapshot_download
 
     patterns = ["*.json", "*.safetensors", "*.txt", "*.model"]
