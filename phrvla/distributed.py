@@ -38,6 +38,7 @@ from phrvla.precompute import (
     PrecomputeConfig,
     PrecomputeReport,
     _encoder_mismatch,
+    check_encoder_output,
     encode_episodes,
     episodes_to_do,
     finish_report,
@@ -132,14 +133,23 @@ def _replaced(encoder: FrameEncoder, path: str | None) -> bool:
     return (weights_sha256(Path(path)), config_sha256(Path(path))) != (info.weights_sha256, info.config_sha256)
 
 
-def _prepare_worker(cfg: PrecomputeConfig) -> dict:
-    """Loads the encoder (kept for the worker's tasks), checks the dataset is readable here; returns the encoder info.
+def _prepare_worker(cfg: PrecomputeConfig, cameras: list[str]) -> dict:
+    """Loads the encoder (kept for the worker's tasks), checks the dataset is readable here and the encoder's output
+    on each camera's first frame (`check_encoder_output`); returns the encoder info.
 
-    Opening the dataset once also pays lerobot's first-use imports before any task is timed.
+    Opening the dataset once also pays lerobot's first-use imports before any task is timed. A refusal is returned
+    as {"error": message}, not raised: the worker would log it with a traceback before the driver's one line.
     """
-    info = _worker_encoder(cfg, recheck=True).info.to_json()
-    LeRobotSource(cfg.dataset, cfg.root).close()
-    return info
+    try:
+        encoder = _worker_encoder(cfg, recheck=True)
+        src = LeRobotSource(cfg.dataset, cfg.root)
+        try:
+            check_encoder_output(encoder, src, cameras)
+        finally:
+            src.close()
+    except PhrvlaError as e:
+        return {"error": str(e)}
+    return encoder.info.to_json()
 
 
 def _collector(durable: list[int], positions: dict[int, int]):
@@ -329,7 +339,7 @@ def _failure_message(task: Task, error: BaseException | str, durable: set[int] =
     return f"{left.describe()} ({left.num_frames} frames): {why}"
 
 
-def _worker_infos(client, cfg: PrecomputeConfig) -> dict:
+def _worker_infos(client, cfg: PrecomputeConfig, cameras: list[str]) -> dict:
     """Prepares every worker (`_prepare_worker`); returns the encoder info, refusing workers that disagree on it."""
     workers = list(client.scheduler_info()["workers"])
     if not workers:
@@ -342,13 +352,19 @@ def _worker_infos(client, cfg: PrecomputeConfig) -> dict:
                 "(`dask worker ADDRESS`) or raise --scheduler-timeout"
             ) from e
         workers = list(client.scheduler_info()["workers"])
-    futures = [client.submit(_prepare_worker, cfg, workers=[w], allow_other_workers=False, pure=False) for w in workers]
+    futures = [
+        client.submit(_prepare_worker, cfg, cameras, workers=[w], allow_other_workers=False, pure=False)
+        for w in workers
+    ]
     try:
         infos = client.gather(futures)
     except PhrvlaError:
         raise
     except Exception as e:
         raise PhrvlaError(f"preparing the Dask workers failed ({type(e).__name__}: {first_line(e)})") from e
+    refused = next((info["error"] for info in infos if "error" in info), None)
+    if refused is not None:
+        raise PhrvlaError(refused)
     for w, info in zip(workers[1:], infos[1:], strict=True):
         for key, what in (("weights_sha256", "weights"), ("config_sha256", "model or preprocessing configs")):
             if info[key] != infos[0][key]:
@@ -535,7 +551,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
     )
     try:
         with writing(cfg.out), nullcontext(client) if client is not None else connect(cfg) as client:
-            info = _worker_infos(client, task_cfg)
+            info = _worker_infos(client, task_cfg, cameras)
             if cfg.encoder_path is not None:  # recorded as given, as a single-process run records it
                 info = {**info, "checkpoint": cfg.encoder_path}
             store = open_or_create_store(cfg, src, cameras, info)

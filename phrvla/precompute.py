@@ -35,7 +35,7 @@ from phrvla.dataset import Episode, LeRobotSource, recorded_elsewhere
 from phrvla.encoders import FrameEncoder, load_encoder
 from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory
 from phrvla.faults import crash_point
-from phrvla.paths import enclosing_data
+from phrvla.paths import enclosing_data, writable_dir
 from phrvla.store import (
     ARRAYS,
     DamagedStoreError,
@@ -191,7 +191,9 @@ def _check_out_path(out: Path) -> None:
     inside = enclosing_data(out)
     if inside:  # replacing or re-recording that would delete this store
         raise PhrvlaError(f"--out {out} is inside {inside}; choose a path outside it")
-    if out.exists() and not is_store(out):
+    if not out.exists():  # under a file, or where nothing can be written: said before the encoder loads
+        writable_dir(out, "--out", create=False)
+    elif not is_store(out):
         if out.is_dir() and not any(out.iterdir()):
             out.rmdir()  # an empty directory is as good as none
             return
@@ -425,6 +427,12 @@ class _Pipeline:
             )
         ):
             out = self.encoder.encode(torch.cat(pixels))  # (B, P, D) float32
+        if out.shape[1:] != (self.encoder.info.num_patches, self.encoder.info.dim):  # zarr would cut or repeat them
+            raise PhrvlaError(
+                f"the encoder gave latents of shape {tuple(out.shape[1:])}, where the store holds "
+                f"{(self.encoder.info.num_patches, self.encoder.info.dim)}: a frame of another size than the first "
+                "frames? (complete episodes are kept)"
+            )
         crash_point("encode")
         offset = 0
         for key, n in owners:
@@ -500,6 +508,37 @@ class _Pipeline:
 
 
 # -- entry point ----------------------------------------------------------------------------------------------------
+def check_encoder_output(encoder: FrameEncoder, src: LeRobotSource, cameras: list[str]) -> None:
+    """Encodes the first frame of each camera: an encoder whose preprocessing and model disagree (a processor that
+    resizes to another size than the model's, frames kept at their own aspect) is refused in one line before the
+    store is made, rather than failing every batch or writing latents of another shape than the store records."""
+    want = (encoder.info.num_patches, encoder.info.dim)
+    preprocess = encoder.preprocessor()
+    for cam in cameras:
+        try:
+            frames = src.decode(src.episodes[0], cam, 0, 1)  # (1, 3, H, W) uint8
+        except PhrvlaError:
+            continue  # a damaged frame fails its episode when the run reaches it
+        pixels = preprocess(frames)
+        problem = None
+        try:
+            got = tuple(encoder.encode(pixels).shape[1:])  # (P, D)
+        except Exception as e:  # e.g. position embeddings of another size than the processed frames' patches
+            problem = f"fails on it ({type(e).__name__}: {first_line(e)})"
+        else:
+            if got != want:
+                problem = (
+                    f"gives {got[0]} latents of width {got[1]} for it, where its config makes {want[0]} of {want[1]}"
+                )
+        if problem:
+            rows, cols = encoder.info.image_size
+            raise PhrvlaError(
+                f"encoder {encoder.info.checkpoint}: camera '{cam}''s first frame, {tuple(frames.shape[-2:])} "
+                f"pixels, preprocessed to {tuple(pixels.shape[1:])}, {problem}; make its processor config "
+                f"resize and crop frames to the model's {rows} x {cols}"
+            )
+
+
 def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: list[str], info: dict) -> TargetStore:
     """Opens the store for resuming, or creates it; refuses a store of another dataset, encoder or camera set.
 
@@ -760,6 +799,7 @@ def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None
     try:
         with writing(cfg.out):  # from before the store is opened, created or replaced to its last write
             encoder = encoder or load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
+            check_encoder_output(encoder, src, cameras)
             store = open_or_create_store(cfg, src, cameras, encoder.info.to_json())
             todo = episodes_to_do(store, episodes)
             t1 = time.perf_counter()

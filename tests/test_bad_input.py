@@ -130,6 +130,37 @@ def test_output_is_an_existing_non_store_directory(tmp_path, dataset_root, sigli
     assert (out / "notes.txt").read_text() == "keep me" and len(list(out.iterdir())) == 1
 
 
+def _edited(model_dir: Path, dest: Path, name: str, **changes) -> Path:
+    """A copy of a checkpoint whose processor config `name` has `changes`."""
+    copy = copy_tree(model_dir, dest)
+    config = json.loads((copy / name).read_text())
+    (copy / name).write_text(json.dumps({**config, **changes}))
+    return copy
+
+
+def test_encoder_whose_processor_and_model_disagree_is_refused_before_the_store(
+    tmp_path, dataset_root, siglip_dir, vjepa2_dir, capsys
+):
+    # was: a traceback from the first batch, a store left behind that the fixed checkpoint could not resume
+    # (SigLIP); for V-JEPA 2, frames kept at their own aspect gave 6 patch tokens, zarr kept the first 4 of them,
+    # and the store was marked complete
+    cases = [
+        (_edited(siglip_dir, tmp_path / "sg", "preprocessor_config.json", size={"height": 48, "width": 48}),
+         "siglip", "preprocessed to (3, 48, 48), fails on it (RuntimeError"),
+        (_edited(vjepa2_dir, tmp_path / "vj", "video_preprocessor_config.json", do_center_crop=False),
+         "vjepa2", "gives 6 latents of width 32 for it, where its config makes 4 of 32"),
+    ]  # fmt: skip
+    wide = tiny.SyntheticSpec(episode_lengths=[4, 4], cameras={WRIST: (48, 64)})  # frames wider than high
+    tiny.make_dataset(root := tmp_path / "wide", repo_id=REPO_ID, spec=wide)
+    for model, encoder, what in cases:
+        out = tmp_path / f"{encoder}.zarr"
+        assert precompute(*_base(root, model, out, encoder=encoder)) == 2
+        line = _error_line(capsys)
+        assert f"camera '{WRIST}''s first frame, (48, 64) pixels" in line and what in line, line
+        assert "resize and crop frames to the model's 32 x 32" in line
+        assert not out.exists()
+
+
 def test_resume_into_mismatched_store_is_refused_and_leaves_it_intact(
     tmp_path, dataset_root, split_dataset_root, siglip_store, siglip_dir, vjepa2_dir, capsys
 ):
@@ -216,9 +247,16 @@ def test_cuda_requested_without_gpu(tmp_path, dataset_root, siglip_dir, capsys):
     assert "no CUDA device is available" in _error_line(capsys)
 
 
-def test_output_location_not_writable(dataset_root, siglip_dir, capsys):
-    assert precompute(*_base(dataset_root, siglip_dir, "/proc/phrvla-test/s.zarr")) == 2
-    assert "cannot create the store at /proc/phrvla-test/s.zarr" in _error_line(capsys)
+def test_output_location_not_writable(tmp_path, dataset_root, capsys):
+    (tmp_path / "notes.txt").write_text("keep me")
+    cases = [
+        ("/proc/phrvla-test/s.zarr", "cannot create --out /proc/phrvla-test/s.zarr (No such file or directory)"),
+        (tmp_path / "notes.txt" / "s.zarr", f"--out {tmp_path}/notes.txt/s.zarr is under {tmp_path}/notes.txt, a file"),
+    ]
+    for out, message in cases:  # said before the encoder loads (was: after it, and "File exists" under a file)
+        assert precompute(*_base(dataset_root, "/nonexistent/encoder", out)) == 2
+        assert message in _error_line(capsys)
+    assert (tmp_path / "notes.txt").read_text() == "keep me"
 
 
 def test_a_decode_worker_that_dies_gives_a_clear_error(tmp_path, dataset_root, siglip_dir, monkeypatch, capsys):

@@ -234,6 +234,23 @@ def test_a_scheduler_without_workers_is_one_line(tmp_path, split_dataset_root, s
     assert not (tmp_path / "s.zarr").exists()
 
 
+@pytest.mark.slow
+def test_a_refusal_on_the_workers_is_one_line(tmp_path, split_dataset_root, siglip_dir, capfd):
+    """An encoder whose processor and model disagree, found by `check_encoder_output` on each worker: the driver's
+    one line, no store, and no traceback from the workers (was: distributed's "Compute Failed" log first)."""
+    from conftest import copy_tree
+
+    model = copy_tree(siglip_dir, tmp_path / "siglip-48")
+    config = json.loads((model / "preprocessor_config.json").read_text())
+    (model / "preprocessor_config.json").write_text(json.dumps({**config, "size": {"height": 48, "width": 48}}))
+    assert precompute(*_args(split_dataset_root, model, tmp_path / "s.zarr"), *LAYOUT, "--workers", "1") == 2
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and "Compute Failed" not in err, err
+    lines = [line for line in err.splitlines() if "error:" in line]
+    assert len(lines) == 1 and "preprocessed to (3, 48, 48), fails on it" in lines[0], err
+    assert not (tmp_path / "s.zarr").exists()
+
+
 _PAUSING_DRIVER = """
 import pathlib, sys, time
 import phrvla.distributed as d

@@ -91,6 +91,33 @@ def test_vjepa2_store_matches_direct_forward(tmp_path, dataset_root, vjepa2_dir)
     assert enc["name"] == "vjepa2" and enc["patch_grid"] == [2, 2] and enc["random_init"] is True
 
 
+@pytest.mark.slow
+def test_vjepa2_at_its_processors_crop_size(tmp_path, dataset_root, vjepa2_dir):
+    """A video processor that crops frames to another size than the model config's crop_size (V-JEPA 2's rotary
+    position embeddings take any size): the store's grid is the processor's (was: the config's, and zarr kept the
+    first 4 of the 9 patch tokens)."""
+    import json
+
+    from conftest import copy_tree
+
+    model = copy_tree(vjepa2_dir, tmp_path / "vjepa2-48")
+    config = json.loads((model / "video_preprocessor_config.json").read_text())
+    config.update(crop_size={"height": 48, "width": 48}, size={"shortest_edge": 54})
+    (model / "video_preprocessor_config.json").write_text(json.dumps(config))
+    out = tmp_path / "vjepa2.zarr"
+    rc = precompute(
+        "--dataset", REPO_ID, "--root", dataset_root, "--encoder", "vjepa2", "--encoder-path", model,
+        "--cameras", WRIST, "--out", out,
+    )  # fmt: skip
+    assert rc == 0
+    g = zarr.open_group(out, mode="r")
+    ref = _vjepa2_reference(model, _frames_via_lerobot_dataset(dataset_root, WRIST))
+    assert ref.shape == (sum(LENGTHS), 9, 32)  # (48/16)^2
+    np.testing.assert_allclose(g[WRIST]["patch"][:].astype(np.float32), ref, rtol=2e-3, atol=2e-3)
+    np.testing.assert_allclose(g[WRIST]["mean"][:], ref.mean(axis=1), rtol=2e-3, atol=2e-3)
+    assert g.attrs["encoder"]["patch_grid"] == [3, 3] and g.attrs["encoder"]["image_size"] == [48, 48]
+
+
 def test_batch_size_does_not_change_the_store(tmp_path, dataset_root, siglip_dir, siglip_store):
     out = tmp_path / "b64.zarr"
     rc = precompute(

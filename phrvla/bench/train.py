@@ -133,6 +133,16 @@ def _store(path: Path, src, num_patches: int = 196, dim: int = 768) -> None:
     store.mark_complete(list(range(len(src.episodes))))
 
 
+def _step_flops(run, it, step_fn, counter) -> int:
+    """Matrix-product FLOPs (`torch.utils.flop_counter`: matmuls, convolutions, attention; no elementwise work) of
+    one step's forward and backward."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counted:
+        step_fn(run, next(it), next(counter))
+    return counted.get_total_flops()
+
+
 def _timed_steps(run, it, num_steps: int, step_fn, counter) -> list[float]:
     """Wall seconds of `num_steps` steps; `counter` numbers them (noise and time derive from the step)."""
     return [timed(lambda: step_fn(run, next(it), next(counter)))[0] for _ in range(num_steps)]  # CUDA synced
@@ -231,6 +241,8 @@ def run(args: argparse.Namespace) -> int:
         # round first (the rounds are interleaved, so a slow spell of the machine cancels out)
         step = {k: statistics.median(v) for k, v in times.items()}
         per_round = {k: [a / b for a, b in zip(times[k], times["plain"], strict=True)] for k in times if k != "plain"}
+        # one more step of each, counted: the FLOPs a variant adds, against which its extra time can be read
+        flops = {name: _step_flops(r, iters[name], fn, counters[name]) for name, (r, fn) in variants.items()}
 
         # loaders alone: lerobot samples vs samples + targets, and targets alone vs the disk; the models, their
         # optimizers and the step loaders' workers go first (at real size they fill much of the memory)
@@ -326,6 +338,8 @@ def run(args: argparse.Namespace) -> int:
         "workers": args.workers,
         "torch_threads": torch.get_num_threads(),
         "step_s": {k: round(v, 4) for k, v in step.items()},
+        "step_GFLOP": {k: round(v / 1e9, 4) for k, v in flops.items()},  # matrix products, forward and backward
+        "aux_flop_ratio": round(flops["phr"] / flops["plain"], 4),
         "aux_overhead": round(ratio["phr"], 3),
         "control_ratio": round(ratio["control"], 3) if "control" in ratio else None,
         "online_overhead": round(ratio["online"], 3) if "online" in ratio else None,
@@ -353,7 +367,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"train step (mean of {args.steps} steps, median of {args.rounds} rounds): plain {step['plain']:.3f} s, "
         f"PHR {step['phr']:.3f} s{online}\n"
-        f"  aux_overhead {result['aux_overhead']}  {side_ratios}"
+        f"  aux_overhead {result['aux_overhead']} (FLOPs {result['aux_flop_ratio']})  {side_ratios}"
         f"loader_cost {result['loader_cost']}  target_read_efficiency {result['target_read_efficiency']} "
         f"({result['target_MBps']} of {result['sequential_MBps']} MB/s)\n"
         f"  one-process window reads: zarr {path_rate['zarr']:.0f}/s, phrvla.shards {path_rate['direct']:.0f}/s "

@@ -21,6 +21,16 @@ def _preprocess(processor, frames: torch.Tensor) -> torch.Tensor:
     return processor(videos=[f[None] for f in frames], return_tensors="pt")["pixel_values_videos"]
 
 
+def _frame_size(processor, config) -> tuple[int, int]:
+    """(H, W) of the frames the video processor makes: its centre crop, which may differ from the model config's
+    `crop_size` (V-JEPA 2's rotary position embeddings take any size); without one, the config's, which
+    `phrvla.precompute.check_encoder_output` then checks on the dataset's frames."""
+    crop = processor.crop_size if getattr(processor, "do_center_crop", False) else None
+    if isinstance(crop, dict) and {"height", "width"} <= crop.keys():
+        return int(crop["height"]), int(crop["width"])
+    return config.crop_size, config.crop_size
+
+
 @register_encoder("vjepa2", default_checkpoint="facebook/vjepa2-vitl-fpc64-256")
 class VJEPA2Encoder(FrameEncoder):
     """V-JEPA 2 video encoder applied frame by frame; its video processor prepares the frames."""
@@ -33,14 +43,13 @@ class VJEPA2Encoder(FrameEncoder):
         self.model = frozen.model.to(device)
         self.device = device
         config = frozen.config
-        crop = config.crop_size
-        grid = crop // config.patch_size
+        height, width = _frame_size(self.processor, config)
         self.info = frozen.describe(
             name="vjepa2",
             processor=self.processor,
-            image_size=(crop, crop),
+            image_size=(height, width),
             patch_size=config.patch_size,
-            patch_grid=(grid, grid),
+            patch_grid=(height // config.patch_size, width // config.patch_size),
             dim=config.hidden_size,
             frame_latent=(
                 "encoder last_hidden_state of the frame as a still clip "
