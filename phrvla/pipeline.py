@@ -30,6 +30,7 @@ it evaluates. An output made with other settings stops the pipeline, naming the 
 
 from __future__ import annotations
 
+import difflib
 import functools
 import io
 import json
@@ -157,10 +158,17 @@ def _check_argv(cli: str, argv: list[str], where: str) -> None:
     import contextlib
     import io
 
+    parser = _parser(cli).build_parser()
+    known = [o for o in parser._option_string_actions if o.startswith("--")]
+    for flag in argv:  # before parsing: argparse names a missing required option first, not a misspelt one
+        if re.fullmatch(r"--[a-z0-9-]+", flag) and flag not in known:
+            close = difflib.get_close_matches(flag, known, n=1)
+            hint = f"; did you mean {close[0]} (`{close[0][2:].replace('-', '_')}`)?" if close else ""
+            raise PhrvlaError(f"{where}: unrecognized arguments: {flag} ({cli} has no such option{hint})")
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            args = _parser(cli).build_parser().parse_args(argv)
+            args = parser.parse_args(argv)
     except SystemExit as e:
         msg = err.getvalue().strip().splitlines()[-1] if err.getvalue().strip() else "invalid options"
         raise PhrvlaError(f"{where}: {msg.split(': error: ')[-1]} (an option of {cli})") from e

@@ -118,6 +118,8 @@ def policy_config(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str
         target_dim=int(store.attrs["dim"]),
     )
     kwargs.update(policy_overrides(cfg))
+    if kwargs.get("chunk_size", 1) < 1:  # lerobot's own check would advise n_action_steps <= it (its type is checked)
+        raise PhrvlaError(f"--policy-set chunk_size must be at least 1, got {kwargs['chunk_size']}")
     try:
         config = PHRVLAConfig(**kwargs)
     except ValueError as e:

@@ -103,11 +103,15 @@ def test_an_unknown_option_is_refused_naming_the_step(tmp_path):
     with pytest.raises(PhrvlaError, match=r"step 'train phr-s0': unrecognized arguments: --lamda"):
         load(_write(tmp_path, text.replace("lambda = 0.02", "lamda = 0.02")))
     for key, short in (("lambda = 0.02", "lam = 0.02"), ("horizon = 3", "hor = 3")):  # were --lambda, --horizon
-        given = "--" + short.replace(" = ", " ")
-        with pytest.raises(PhrvlaError, match=f"unrecognized arguments: {given}"):
+        given = "--" + short.split(" = ")[0]
+        with pytest.raises(PhrvlaError, match=f"unrecognized arguments: {given} "):
             load(_write(tmp_path, text.replace(key, short)))
     with pytest.raises(PhrvlaError, match="unknown key 'trian'"):
         load(_write(tmp_path, text.replace("[train]", "[trian]")))
+    # a required option misspelt: named as such (was: "the following arguments are required: --encoder")
+    hint = r"phrvla-precompute has no such option; did you mean --encoder \(`encoder`\)\?"
+    with pytest.raises(PhrvlaError, match=rf"step 'precompute targets': unrecognized arguments: --encodr \({hint}"):
+        load(_write(tmp_path, text.replace(SIGLIP, SIGLIP.replace("encoder", "encodr"))))
 
 
 RUNS = '[[runs]]\nname = "phr"\nlambda = 0.02\n'

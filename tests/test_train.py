@@ -386,6 +386,8 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys, 
     assert rc == 2 and '--policy-set optimizer_lr: expects a number, got "abc"' in err
     rc, err = _cli(capsys, *base, "--policy-set", "chunk_size=10.5")
     assert rc == 2 and "--policy-set chunk_size: expects an integer, got 10.5" in err
+    rc, err = _cli(capsys, *base, "--policy-set", "chunk_size=0")  # was: advised n_action_steps <= 0
+    assert rc == 2 and "--policy-set chunk_size must be at least 1, got 0" in err and "n_action_steps" not in err
     rc, err = _cli(capsys, *base, "--policy-set", "chunk_size=4")  # below SmolVLA's n_action_steps, 50
     assert rc == 2 and "set --policy-set n_action_steps=N too, with N at most chunk_size" in err
     rc, err = _cli(capsys, *base, "--policy-set", "chunk_size=4", "--policy-set", "n_action_steps=5")  # given
@@ -486,6 +488,19 @@ def test_an_interrupted_run_is_told_to_resume_with_the_flag(monkeypatch, capsys)
     with pytest.raises(SystemExit) as exit_:
         train_cli.entry()
     assert exit_.value.code == 130  # re-running the same command would be refused: the run dir holds checkpoints
+    assert "interrupted; checkpoints already saved are kept; re-run with --resume" in capsys.readouterr().err
+
+
+def test_ctrl_c_of_launched_processes_is_told_to_resume_too(monkeypatch, capsys):
+    """`accelerate launch --cpu --num_processes 2`: torchrun ends the processes before they print (was: exit 130,
+    silently)."""
+    import phrvla.launch
+
+    monkeypatch.setattr(phrvla.launch, "relaunch_if_needed", lambda module, argv: 130)  # what torchrun() gives
+    monkeypatch.setattr(sys, "argv", ["phrvla-train", "--targets", "s.zarr", "--vlm-path", "v", "--steps", "1"])
+    with pytest.raises(SystemExit) as exit_:
+        train_cli.entry()
+    assert exit_.value.code == 130
     assert "interrupted; checkpoints already saved are kept; re-run with --resume" in capsys.readouterr().err
 
 
