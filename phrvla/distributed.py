@@ -133,7 +133,7 @@ def _replaced(encoder: FrameEncoder, path: str | None) -> bool:
     return (weights_sha256(Path(path)), config_sha256(Path(path))) != (info.weights_sha256, info.config_sha256)
 
 
-def _prepare_worker(cfg: PrecomputeConfig, cameras: list[str]) -> dict:
+def _prepare_worker(cfg: PrecomputeConfig, cameras: list[str], episodes: list[int]) -> dict:
     """Loads the encoder (kept for the worker's tasks), checks the dataset is readable here and the encoder's output
     on each camera's first frame (`check_encoder_output`); returns the encoder info.
 
@@ -144,7 +144,8 @@ def _prepare_worker(cfg: PrecomputeConfig, cameras: list[str]) -> dict:
         encoder = _worker_encoder(cfg, recheck=True)
         src = LeRobotSource(cfg.dataset, cfg.root)
         try:
-            check_encoder_output(encoder, src, cameras)
+            by_index = {e.index: e for e in src.episodes}
+            check_encoder_output(encoder, src, cameras, [by_index[i] for i in episodes])
         finally:
             src.close()
     except PhrvlaError as e:
@@ -339,7 +340,7 @@ def _failure_message(task: Task, error: BaseException | str, durable: set[int] =
     return f"{left.describe()} ({left.num_frames} frames): {why}"
 
 
-def _worker_infos(client, cfg: PrecomputeConfig, cameras: list[str]) -> dict:
+def _worker_infos(client, cfg: PrecomputeConfig, cameras: list[str], episodes: list[int]) -> dict:
     """Prepares every worker (`_prepare_worker`); returns the encoder info, refusing workers that disagree on it."""
     workers = list(client.scheduler_info()["workers"])
     if not workers:
@@ -353,7 +354,7 @@ def _worker_infos(client, cfg: PrecomputeConfig, cameras: list[str]) -> dict:
             ) from e
         workers = list(client.scheduler_info()["workers"])
     futures = [
-        client.submit(_prepare_worker, cfg, cameras, workers=[w], allow_other_workers=False, pure=False)
+        client.submit(_prepare_worker, cfg, cameras, episodes, workers=[w], allow_other_workers=False, pure=False)
         for w in workers
     ]
     try:
@@ -551,7 +552,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
     )
     try:
         with writing(cfg.out), nullcontext(client) if client is not None else connect(cfg) as client:
-            info = _worker_infos(client, task_cfg, cameras)
+            info = _worker_infos(client, task_cfg, cameras, [e.index for e in episodes[:3]])
             if cfg.encoder_path is not None:  # recorded as given, as a single-process run records it
                 info = {**info, "checkpoint": cfg.encoder_path}
             store = open_or_create_store(cfg, src, cameras, info)

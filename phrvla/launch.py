@@ -79,8 +79,9 @@ def torchrun(args: list[str]) -> int:
     """`python -m torch.distributed.run ARGS` in this process; the exit code of the first process that failed.
 
     The processes print their own one-line errors; torchrun's `ChildFailedError` traceback and its elastic agent's
-    log lines would only repeat them, so none is printed. Ctrl-C stops all processes and gives 130 (a signal N:
-    128 + N). What torchrun changes in this process (signal handlers, OMP_NUM_THREADS and other environment
+    log lines would only repeat them, so none is printed. Ctrl-C stops all processes and raises KeyboardInterrupt
+    here (torchrun ends them before they say so; the CLI prints its one line, exit 130); another signal N gives
+    128 + N. What torchrun changes in this process (signal handlers, OMP_NUM_THREADS and other environment
     variables, the thread's name, its loggers' levels) is put back afterwards.
     """
     import signal
@@ -104,9 +105,9 @@ def torchrun(args: list[str]) -> int:
     except ChildFailedError as e:
         code = e.get_first_failure()[1].exitcode  # negative: killed by that signal
         return code if code > 0 else 128 - code if code < 0 else 1
-    except KeyboardInterrupt:
-        return 130
-    except SignalException as e:
+    except SignalException as e:  # torchrun's agent turns the signals it handles into this
+        if e.sigval == signal.SIGINT:
+            raise KeyboardInterrupt from None
         return 128 + int(e.sigval)
     except torch.distributed.DistError as e:  # e.g. its rendezvous port is taken
         raise PhrvlaError(

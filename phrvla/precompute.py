@@ -508,34 +508,46 @@ class _Pipeline:
 
 
 # -- entry point ----------------------------------------------------------------------------------------------------
-def check_encoder_output(encoder: FrameEncoder, src: LeRobotSource, cameras: list[str]) -> None:
-    """Encodes the first frame of each camera: an encoder whose preprocessing and model disagree (a processor that
+def check_encoder_output(
+    encoder: FrameEncoder, src: LeRobotSource, cameras: list[str], episodes: list[Episode]
+) -> None:
+    """Encodes one frame of each camera, the first of the first selected episode that decodes (a damaged video
+    fails its episode when the run reaches it): an encoder whose preprocessing and model disagree (a processor that
     resizes to another size than the model's, frames kept at their own aspect) is refused in one line before the
     store is made, rather than failing every batch or writing latents of another shape than the store records."""
-    want = (encoder.info.num_patches, encoder.info.dim)
+    want, size = (encoder.info.num_patches, encoder.info.dim), tuple(encoder.info.image_size)
     preprocess = encoder.preprocessor()
     for cam in cameras:
+        frames = None
+        for ep in episodes[:3]:  # a few: one damaged episode is no reason to skip the check
+            try:
+                frames = src.decode(ep, cam, 0, 1)  # (1, 3, H, W) uint8
+                break
+            except Exception:  # as `_Pieces`: torchcodec and lerobot raise errors of their own
+                continue
+        if frames is None:
+            continue
+        where = f"encoder {encoder.info.checkpoint}: camera '{cam}''s first frame, {tuple(frames.shape[-2:])} pixels"
         try:
-            frames = src.decode(src.episodes[0], cam, 0, 1)  # (1, 3, H, W) uint8
+            pixels = preprocess(frames)
+        except Exception as e:
+            raise PhrvlaError(f"{where}: its processor fails on it ({type(e).__name__}: {first_line(e)})") from e
+        where += f", preprocessed to {tuple(pixels.shape[1:])},"
+        resize = f"; make its processor config resize and crop frames to the model's {size[0]} x {size[1]}"
+        try:
+            with naming_out_of_memory(
+                lambda why: f"the encoder ran out of {encoder.device.type} memory on a single frame ({why})"
+            ):
+                got = tuple(encoder.encode(pixels).shape[1:])  # (P, D)
         except PhrvlaError:
-            continue  # a damaged frame fails its episode when the run reaches it
-        pixels = preprocess(frames)
-        problem = None
-        try:
-            got = tuple(encoder.encode(pixels).shape[1:])  # (P, D)
+            raise
         except Exception as e:  # e.g. position embeddings of another size than the processed frames' patches
-            problem = f"fails on it ({type(e).__name__}: {first_line(e)})"
-        else:
-            if got != want:
-                problem = (
-                    f"gives {got[0]} latents of width {got[1]} for it, where its config makes {want[0]} of {want[1]}"
-                )
-        if problem:
-            rows, cols = encoder.info.image_size
+            advice = resize if tuple(pixels.shape[-2:]) != size else ""  # else: not the processor's doing
+            raise PhrvlaError(f"{where} fails on it ({type(e).__name__}: {first_line(e)}){advice}") from e
+        if got != want:
             raise PhrvlaError(
-                f"encoder {encoder.info.checkpoint}: camera '{cam}''s first frame, {tuple(frames.shape[-2:])} "
-                f"pixels, preprocessed to {tuple(pixels.shape[1:])}, {problem}; make its processor config "
-                f"resize and crop frames to the model's {rows} x {cols}"
+                f"{where} gives {got[0]} latents of width {got[1]} for it, where its config makes {want[0]} of "
+                f"{want[1]}{resize}"
             )
 
 
@@ -799,7 +811,7 @@ def run_precompute(cfg: PrecomputeConfig, *, encoder: FrameEncoder | None = None
     try:
         with writing(cfg.out):  # from before the store is opened, created or replaced to its last write
             encoder = encoder or load_encoder(cfg.encoder, cfg.encoder_path, cfg.device)
-            check_encoder_output(encoder, src, cameras)
+            check_encoder_output(encoder, src, cameras, episodes)
             store = open_or_create_store(cfg, src, cameras, encoder.info.to_json())
             todo = episodes_to_do(store, episodes)
             t1 = time.perf_counter()

@@ -101,20 +101,24 @@ def test_dataset_of_older_lerobot_version(tmp_path, dataset_root, siglip_dir, ca
     assert "is a LeRobot v2.1 dataset, phrvla reads v3.0" in _error_line(capsys)
 
 
-def test_truncated_video_fails_only_its_episode(tmp_path, split_dataset_root, siglip_dir, capsys):
+@pytest.mark.parametrize("episode", [2, 0])  # 0: the first frame the encoder is tried on (was: a traceback)
+def test_truncated_video_fails_only_its_episode(tmp_path, split_dataset_root, siglip_dir, capsys, episode):
     root = copy_tree(split_dataset_root, tmp_path / "split")
-    video = root / "videos" / WRIST / "chunk-000" / "file-002.mp4"  # episode 2 alone
+    video = root / "videos" / WRIST / "chunk-000" / f"file-00{episode}.mp4"  # that episode alone
     good = video.read_bytes()
     video.write_bytes(good[: len(good) // 3])
     out = tmp_path / "s.zarr"
     args = ["--dataset", "phrvla/split", "--root", root, "--encoder", "siglip", "--encoder-path", siglip_dir]
+    if episode == 0:  # left out: the rest runs as if it were whole
+        assert precompute(*args, "--out", tmp_path / "rest.zarr", "--episodes", "1-5") == 0
+        assert "5 episodes written" in capsys.readouterr().out
     assert precompute(*args, "--out", out) == 1
     err = capsys.readouterr().err
     assert "Traceback" not in err
-    assert f"failed: episode 2, camera {WRIST}, file {video}" in err
+    assert f"failed: episode {episode}, camera {WRIST}, file {video}" in err
     assert "error: 1 of the 6 episodes to encode failed and were left incomplete" in err
-    assert zarr.open_group(out, mode="r")["meta"]["complete"][:].tolist() == [True, True, False, True, True, True]
-    video.write_bytes(good)  # repaired: the re-run computes episode 2 only
+    assert zarr.open_group(out, mode="r")["meta"]["complete"][:].tolist() == [i != episode for i in range(6)]
+    video.write_bytes(good)  # repaired: the re-run computes that episode only
     assert precompute(*args, "--out", out) == 0
     assert "1 episodes written, 5 already complete" in capsys.readouterr().out
     assert zarr.open_group(out, mode="r")["meta"]["complete"][:].all()

@@ -8,6 +8,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 from dataclasses import replace
@@ -494,9 +495,17 @@ def test_an_interrupted_run_is_told_to_resume_with_the_flag(monkeypatch, capsys)
 def test_ctrl_c_of_launched_processes_is_told_to_resume_too(monkeypatch, capsys):
     """`accelerate launch --cpu --num_processes 2`: torchrun ends the processes before they print (was: exit 130,
     silently)."""
+    from torch.distributed.elastic.multiprocessing.api import SignalException
+
     import phrvla.launch
 
-    monkeypatch.setattr(phrvla.launch, "relaunch_if_needed", lambda module, argv: 130)  # what torchrun() gives
+    def run(args):  # torch.distributed.run's run: Ctrl-C reaches its agent's handler while the processes work
+        raise SignalException("Process got signal: 2", sigval=signal.SIGINT)
+
+    monkeypatch.setattr(phrvla.launch, "_lone_cpu_process", lambda: True)
+    monkeypatch.setattr(phrvla.launch, "requested_processes", lambda argv: 2)
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.setattr("torch.distributed.run.run", run)
     monkeypatch.setattr(sys, "argv", ["phrvla-train", "--targets", "s.zarr", "--vlm-path", "v", "--steps", "1"])
     with pytest.raises(SystemExit) as exit_:
         train_cli.entry()

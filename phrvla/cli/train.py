@@ -145,8 +145,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     from phrvla.launch import relaunch_if_needed
 
     rc = relaunch_if_needed("phrvla.cli.train", None if argv is None else list(argv))
-    if rc == 130:  # Ctrl-C stopped the N processes, ended by torchrun before their own message: said once here
-        raise KeyboardInterrupt
     if rc is not None:  # `accelerate launch --cpu --num_processes N`: the N processes ran
         return rc
     from phrvla.train import train
