@@ -13,7 +13,7 @@ import numpy as np
 from phrvla.dataset import LeRobotSource, recorded_elsewhere
 from phrvla.errors import PhrvlaError, listed
 from phrvla.paths import looks_local
-from phrvla.store import ARRAYS, FRAMES_DIGEST, DamagedStoreError, TargetStore, being_read, being_written
+from phrvla.store import ARRAYS, FRAMES_DIGEST, DamagedStoreError, TargetStore, being_read, being_written, damaged
 
 log = logging.getLogger(__name__)
 AGAINST = {"zero": "against zero dynamics", "mean": "against the mean latent"}  # an R²'s trivial predictor
@@ -158,14 +158,37 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
             "checked against the dataset; make the store again with phrvla-precompute --overwrite"
         )
     complete = store.complete()
+    filled = store.filled_rows(complete)
+    reported = {}  # (camera, array) -> (N,) bool: rows of files reported damaged, not checked episode by episode
+    for cam in store.cameras:
+        for name in ARRAYS:
+            reported[cam, name] = np.zeros(store.num_frames, dtype=bool)
+            lost = store.lost_files(cam, name, filled)
+            for what in sorted(set(lost.values())):
+                files = [k for k, w in lost.items() if w == what]
+                one = len(files) == 1
+                why = f", though {'it holds' if one else 'they hold'} rows of complete episodes" * (what == "missing")
+                problems.append(_damaged_files(store, cam, name, files, f"{'is' if one else 'are'} {what}{why}"))
+            for k in lost:
+                reported[cam, name][_file_rows(store, cam, name, k)] = True
     work = [(e, cam) for e, ok in zip(src.episodes, complete, strict=True) if ok for cam in store.cameras]
     for ep, cam in tqdm(work, desc="check", unit="segment", disable=not progress):
         rows = slice(ep.first, ep.last + 1)
         where = f"episode {ep.index}, camera {cam}"
-        try:
-            v = {name: store.read(cam, name, rows).astype(np.float32) for name in ARRAYS}
-        except DamagedStoreError as e:
-            problems.append(f"{where}: {e}")
+        v = {}
+        for name in ARRAYS:
+            if reported[cam, name][rows].any():  # its damage is said once per file, not once per episode
+                continue
+            try:
+                v[name] = store.read(cam, name, rows).astype(np.float32)
+            except DamagedStoreError as e:
+                unreadable = _unreadable_files(store, cam, name, ep)
+                for k, error in unreadable.items():
+                    problems.append(_damaged_files(store, cam, name, [k], "is truncated or corrupt", error))
+                    reported[cam, name][_file_rows(store, cam, name, k)] = True
+                if not unreadable:  # each file reads alone: said of the episode
+                    problems.append(f"{where}: {e}")
+        if len(v) < len(ARRAYS):  # a damaged file: nothing to compare
             continue
         bad = [name for name in ARRAYS if not np.isfinite(v[name]).all()]
         if bad:
@@ -184,12 +207,40 @@ def check_store(store: TargetStore, src: LeRobotSource, *, progress: bool = Fals
     return problems
 
 
+def _file_rows(store: TargetStore, cam: str, name: str, k: int) -> slice:
+    """The rows file k of `cam/name` holds."""
+    n = store.file_rows(cam, name)
+    return slice(k * n, min((k + 1) * n, store.num_frames))
+
+
+def _damaged_files(store: TargetStore, cam: str, name: str, files: list[int], what: str, error=None) -> str:
+    """The problem of files of `cam/name`, named with their rows: "... file c/1/0/0 (rows 8-15) is missing ..."."""
+    named = []
+    for k in files:
+        rows = _file_rows(store, cam, name, k)
+        named.append(f"{store.file_key(cam, name, k)} (rows {rows.start}-{rows.stop - 1})")
+    plural = "s" if len(files) > 1 else ""
+    return str(damaged(store.path, f"{cam}/{name} file{plural} {listed(named)} {what}", error))
+
+
+def _unreadable_files(store: TargetStore, cam: str, name: str, ep) -> dict[int, BaseException | None]:
+    """The files k of `cam/name` holding rows of episode `ep` that cannot be read, with zarr's error."""
+    n = store.file_rows(cam, name)
+    unreadable = {}
+    for k in range(ep.first // n, ep.last // n + 1):
+        try:
+            store.read(cam, name, _file_rows(store, cam, name, k))
+        except DamagedStoreError as e:
+            unreadable[k] = e.__cause__
+    return unreadable
+
+
 def open_any(path: str, root: str | Path | None = None) -> TargetStore | LeRobotSource:
     """Opens PATH as a target store, a dataset directory, or a dataset repo id (at `root` when given)."""
-    from phrvla.store import is_store
+    from phrvla.store import is_store, looks_like_store
 
     p = Path(path).expanduser()
-    if is_store(p):
+    if is_store(p) or looks_like_store(p):  # the latter with its root zarr.json lost: a damaged store
         return TargetStore.open(p, mode="r")
     if (p / "meta" / "info.json").is_file():
         return LeRobotSource(p.name, p)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import shutil
 import uuid
 from collections.abc import Iterator
@@ -121,11 +122,16 @@ class StoreExistsError(PhrvlaError):
 
 def damaged(path: Path, what: str, error: BaseException | None = None) -> DamagedStoreError:
     """The one-line error for a damaged part `what` of the store at `path`."""
-    cause = f" ({type(error).__name__}: {first_line(error)})" if error is not None else ""
+    cause = f" ({type(error).__name__}: {_readable(error)})" if error is not None else ""
     return DamagedStoreError(
         f"target store {path} is damaged: {what}{cause}; delete the whole store (rm -r {path}) and run "
         "phrvla-precompute again, or restore it from a copy"
     )
+
+
+def _readable(error: BaseException) -> str:
+    """The first line of an error, without the raw checksum bytes zarr appends to a mismatch."""
+    return re.sub(r"\. Stored: b.*", "", first_line(error))
 
 
 def writer_lock(path: str | Path) -> Path:
@@ -194,6 +200,25 @@ def is_store(path: str | Path) -> bool:
     """True when `path` is a directory holding a phrvla target store."""
     meta = Path(path) / "zarr.json"
     return meta.is_file() and f'"{FORMAT}"' in meta.read_text(errors="replace")
+
+
+def looks_like_store(path: str | Path) -> bool:
+    """True when `path` holds a store's own arrays (meta/complete, a camera's patch), whatever its root zarr.json
+    holds: a store whose root metadata was lost or cut short, rather than some other directory."""
+    p = Path(path)
+    if not (p / "meta" / "complete" / "zarr.json").is_file():
+        return False
+    return any((d / "patch" / "zarr.json").is_file() for d in p.iterdir() if d.is_dir())
+
+
+def _lost_root(path: Path) -> str:
+    """What is wrong with the root zarr.json of a directory that `looks_like_store` but is no `is_store`."""
+    meta = path / "zarr.json"
+    if not meta.exists():
+        return "its root zarr.json is missing"
+    if not meta.is_file() or not meta.read_text(errors="replace").strip():
+        return "its root zarr.json is empty"
+    return f"its root zarr.json has no format '{FORMAT}' (cut short or overwritten)"
 
 
 class TargetStore:
@@ -325,6 +350,8 @@ class TargetStore:
         if not path.exists():
             raise PhrvlaError(f"target store {path} does not exist")
         if not is_store(path):
+            if looks_like_store(path):
+                raise damaged(path, _lost_root(path))
             raise PhrvlaError(f"{path} is not a phrvla target store (no zarr.json with format '{FORMAT}')")
         try:
             root = zarr.open_group(store=LocalStore(path, read_only=mode == "r"), mode=mode, zarr_format=3)
@@ -344,7 +371,11 @@ class TargetStore:
             raise PhrvlaError(
                 f"{where} has format version {version}, newer than this phrvla reads ({FORMAT_VERSION}); upgrade phrvla"
             )
-        missing = [k for k in ("cameras", "num_frames", "num_patches", "dim", "dtype", "layout") if k not in a]
+        missing = [
+            k
+            for k in ("dataset", "encoder", "cameras", "num_frames", "num_patches", "dim", "dtype", "layout")
+            if k not in a
+        ]
         if missing:
             raise damaged(self.path, f"its root attributes lack {', '.join(missing)}")
         if version >= 3 and FRAMES_DIGEST not in self.root.get("meta", {}):
@@ -414,6 +445,31 @@ class TargetStore:
                 done[e.first : e.last + 1] = True
         return done
 
+    def file_rows(self, group: str, name: str) -> int:
+        """Rows per file of array `group/name`: a shard's (patch arrays), a chunk's (unsharded: mean arrays)."""
+        arr = self._open(group, name)
+        return (arr.shards or arr.chunks)[0]
+
+    def file_key(self, group: str, name: str, k: int) -> str:
+        """The file of array `group/name` holding rows from k x `file_rows` on, relative to the array: c/k/0/0."""
+        return "/".join(["c", str(k)] + ["0"] * (self._open(group, name).ndim - 1))
+
+    def lost_files(self, group: str, name: str, required: np.ndarray) -> dict[int, str]:
+        """Files k of array `group/name` holding rows where `required` ((N,) bool) is True that are missing, or too
+        short to hold a shard index, with what is wrong: zarr reads both as NaN fill, not as damage."""
+        arr, rows = self._open(group, name), self.file_rows(group, name)
+        index_bytes = 16 * (rows // arr.chunks[0]) + 4 if arr.shards else 1  # (offset, nbytes) pairs and a crc32c
+        lost = {}
+        for k in np.unique(np.flatnonzero(required) // rows).tolist():
+            try:
+                size = (self.path / group / name / self.file_key(group, name, k)).stat().st_size
+            except FileNotFoundError:
+                lost[k] = "missing"
+                continue
+            if size < index_bytes:
+                lost[k] = f"truncated ({size} bytes)"
+        return lost
+
     def array(self, camera: str, name: str) -> zarr.Array:
         if camera not in self.cameras:
             raise PhrvlaError(
@@ -477,10 +533,9 @@ class TargetStore:
     def _sync_rows(self, camera: str, first: int, last: int) -> None:
         """fsync of every shard (or chunk) file of a camera's arrays that holds a row of `first..last`."""
         for name in ARRAYS:
-            arr = self._open(camera, name)
-            rows, rest = (arr.shards or arr.chunks)[0], ["0"] * (arr.ndim - 1)
+            rows = self.file_rows(camera, name)
             files = [
-                self.path / camera / name / "/".join(["c", str(k), *rest])
+                self.path / camera / name / self.file_key(camera, name, k)
                 for k in range(first // rows, last // rows + 1)
             ]
             self._sync_files(files, self.path / camera / name)

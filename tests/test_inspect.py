@@ -146,23 +146,57 @@ def _truncate(path, size=10):
     path.write_bytes(path.read_bytes()[:size])
 
 
+def _advice(store) -> str:
+    return f"; delete the whole store (rm -r {store}) and run phrvla-precompute again, or restore it from a copy"
+
+
 def test_check_reports_a_truncated_shard_as_a_problem(tmp_path, siglip_store, capsys):
     store = _damaged(tmp_path, siglip_store, lambda s: _truncate(s / WRIST / "patch" / "c" / "1" / "0" / "0"))
     rc, s = _json(capsys, store, "--check")
     assert rc == 1
-    [problem] = s["check"]["problems"]  # episode 1 alone has rows in shard 1
-    assert problem.startswith(f"episode 1, camera {WRIST}: target store {store} is damaged: reading {WRIST}/patch")
-    assert problem.endswith("and run phrvla-precompute again, or restore it from a copy")
+    assert s["check"]["problems"] == [  # too short for its shard index, which zarr would read as NaN fill
+        f"target store {store} is damaged: {WRIST}/patch file c/1/0/0 (rows 8-15) is truncated (10 bytes)"
+        + _advice(store)
+    ]
+
+
+def test_check_reports_a_lost_or_corrupt_shard_once_and_readably(tmp_path, siglip_store, capsys):
+    def edit(s):
+        (s / WRIST / "patch" / "c" / "0" / "0" / "0").unlink()  # rows of episodes 0 and 1
+        for k in ("1", "2"):
+            (s / FRONT / "delta_mean" / "c" / k / "0").unlink()
+        _truncate(s / FRONT / "delta_patch" / "c" / "0" / "0" / "0", 100)  # its index intact in size, not in crc32c
+
+    store = _damaged(tmp_path, siglip_store, edit)
+    rc, s = _json(capsys, store, "--check")
+    assert rc == 1
+    assert s["check"]["problems"] == [
+        f"target store {store} is damaged: {WRIST}/patch file c/0/0/0 (rows 0-7) is missing, though it holds rows of "
+        "complete episodes" + _advice(store),
+        f"target store {store} is damaged: {FRONT}/delta_mean files c/1/0 (rows 8-15), c/2/0 (rows 16-23) are "
+        "missing, though they hold rows of complete episodes" + _advice(store),
+        f"target store {store} is damaged: {FRONT}/delta_patch file c/0/0/0 (rows 0-7) is truncated or corrupt "
+        "(ValueError: Stored and computed checksum do not match)" + _advice(store),
+    ]  # was: "non-finite values in patch" per episode, and the corrupt shard once per episode, with raw crc bytes
 
 
 def _broken_json(s):
     (s / WRIST / "mean" / "zarr.json").write_text("{")
 
 
-def _no_num_frames(s):
-    meta = json.loads((s / "zarr.json").read_text())
-    del meta["attributes"]["num_frames"]
-    (s / "zarr.json").write_text(json.dumps(meta))
+def _without(*keys):
+    def edit(s):
+        meta = json.loads((s / "zarr.json").read_text())
+        for key in keys:
+            del meta["attributes"][key]
+        (s / "zarr.json").write_text(json.dumps(meta))
+
+    return edit
+
+
+def _cut_before_the_format(s):
+    text = (s / "zarr.json").read_text()
+    (s / "zarr.json").write_text(text[: text.index('"phrvla-targets"')])
 
 
 @pytest.mark.parametrize(
@@ -170,7 +204,12 @@ def _no_num_frames(s):
     [
         (lambda s: _truncate(s / "meta" / "complete" / "c" / "0", 3), "reading meta/complete failed (RuntimeError: "),
         (_broken_json, "its array metadata cannot be read (JSONDecodeError: "),
-        (_no_num_frames, "its root attributes lack num_frames"),
+        (_without("num_frames"), "its root attributes lack num_frames"),
+        (_without("encoder"), "its root attributes lack encoder"),  # was: KeyError: 'encoder'
+        (_without("dataset", "encoder"), "its root attributes lack dataset, encoder"),
+        (lambda s: (s / "zarr.json").write_text(""), "its root zarr.json is empty"),  # was: "neither a ... store"
+        (_cut_before_the_format, "its root zarr.json has no format 'phrvla-targets' (cut short or overwritten)"),
+        (lambda s: (s / "zarr.json").unlink(), "its root zarr.json is missing"),
     ],
 )
 def test_a_damaged_store_is_one_line_and_a_check_problem(tmp_path, siglip_store, edit, what, capsys):

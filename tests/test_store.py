@@ -13,7 +13,7 @@ from conftest import FRONT, LENGTHS, REPO_ID, WRIST, precompute
 
 from phrvla.dataset import LeRobotSource
 from phrvla.errors import PhrvlaError
-from phrvla.store import StoreLayout, TargetStore
+from phrvla.store import DamagedStoreError, StoreLayout, TargetStore
 
 
 def test_store_opens_with_plain_zarr_and_dask(siglip_store):
@@ -137,6 +137,19 @@ def test_newer_format_version_is_refused(tmp_path, siglip_store):
         TargetStore.open(copy)
 
 
+def test_root_attributes_without_dataset_or_encoder_are_damage(tmp_path, siglip_store):
+    import shutil
+
+    copy = tmp_path / "bare.zarr"
+    shutil.copytree(siglip_store, copy)
+    g = zarr.open_group(copy, mode="r+")
+    del g.attrs["dataset"], g.attrs["encoder"]
+    with pytest.raises(
+        DamagedStoreError, match=f"^target store {copy} is damaged: its root attributes lack dataset, encoder;"
+    ):
+        TargetStore.open(copy)
+
+
 def test_layout_rejects_bad_values():
     with pytest.raises(PhrvlaError, match=r"--shard-rows \(8\) must be a multiple of --chunk-rows \(3\)"):
         StoreLayout(chunk_rows=3, shard_rows=8)
@@ -168,7 +181,7 @@ def test_a_new_store_writes_its_completion_flags(tmp_path, dataset_root):
 
     src = LeRobotSource(REPO_ID, dataset_root)
     store = TargetStore.create(
-        tmp_path / "new.zarr", attrs={"dataset": src.identity()}, episodes=src.episodes,
+        tmp_path / "new.zarr", attrs={"dataset": src.identity(), "encoder": {}}, episodes=src.episodes,
         num_frames=src.total_frames, cameras=[WRIST], num_patches=4, dim=8, layout=StoreLayout(),
     )  # fmt: skip
     assert (store.path / "meta" / "complete" / "c" / "0").is_file()  # all False, yet written: a lost one is damage
