@@ -78,13 +78,14 @@ def patch_delta_norms(store: TargetStore, camera: str, episode: Episode) -> np.n
 
     Δ_t = s_{t+1} - s_t is `delta_patch[t]`; the episode's last row (always 0) is left out.
     """
-    arr = store.array(camera, "delta_patch")
+    store.array(camera, "delta_patch")  # an unknown camera is refused by name
     stop = episode.last  # rows first..last-1 hold the T - 1 valid deltas
-    blocks = [
-        np.linalg.norm(arr[a : min(a + _READ_ROWS, stop)].astype(np.float32), axis=-1)  # (rows, P)
-        for a in range(episode.first, stop, _READ_ROWS)
-    ]
-    return np.concatenate(blocks) if blocks else np.zeros((0, store.attrs["num_patches"]), np.float32)
+    blocks = []
+    for a in range(episode.first, stop, _READ_ROWS):
+        d = store.read(camera, "delta_patch", slice(a, min(a + _READ_ROWS, stop)))  # (rows, P, D)
+        blocks.append(np.linalg.norm(d.astype(np.float32), axis=-1))  # (rows, P)
+    norms = np.concatenate(blocks) if blocks else np.zeros((0, store.attrs["num_patches"]), np.float32)
+    return _finite(store, camera, episode, "delta_patch", norms)
 
 
 def episode_norms(store: TargetStore, episode: Episode) -> dict[str, np.ndarray]:
@@ -94,8 +95,19 @@ def episode_norms(store: TargetStore, episode: Episode) -> dict[str, np.ndarray]
 
 def mean_delta_norms(store: TargetStore, camera: str, episode: Episode) -> np.ndarray:
     """‖Δ_t‖ of the patch-mean latent at every valid step of an episode, (T - 1,) float32."""
-    d = store.array(camera, "delta_mean")[episode.first : episode.last].astype(np.float32)  # (T - 1, D)
-    return np.linalg.norm(d, axis=-1)
+    store.array(camera, "delta_mean")  # an unknown camera is refused by name
+    d = store.read(camera, "delta_mean", slice(episode.first, episode.last)).astype(np.float32)  # (T - 1, D)
+    return _finite(store, camera, episode, "delta_mean", np.linalg.norm(d, axis=-1))
+
+
+def _finite(store: TargetStore, camera: str, episode: Episode, name: str, norms: np.ndarray) -> np.ndarray:
+    """`norms` of `name` rows, refused where not finite: a lost file of a complete episode reads as NaN fill."""
+    if not np.isfinite(norms).all():
+        raise PhrvlaError(
+            f"episode {episode.index}, camera {camera}: {name} holds non-finite values, so it cannot be plotted; "
+            f"run phrvla-inspect {store.path} --check to find what is damaged"
+        )
+    return norms
 
 
 def task_title(episode: Episode, width: int = 110) -> str:

@@ -231,6 +231,31 @@ def test_bad_input_is_one_line_and_exit_2(grid_store, dataset_root, runs, tmp_pa
     assert "--frames must be positive" in _error(capsys, grid_store, "--plot", tmp_path / "p", "--frames", "0")
 
 
+@pytest.mark.parametrize("name", ["delta_patch", "delta_mean"])
+def test_a_lost_shard_of_what_is_plotted_is_refused_in_one_line(grid_store, tmp_path, name, capsys):
+    store = copy_tree(grid_store, tmp_path / "lost.zarr")
+    shard = store / WRIST / name / "c" / "0" / "0"
+    (shard / "0" if shard.is_dir() else shard).unlink()  # read as NaN fill (was: a traceback, or a curve left out)
+    err = _error(capsys, store, "--plot", tmp_path / "p")
+    assert err == (
+        f"phrvla-inspect: error: episode 0, camera {WRIST}: {name} holds non-finite values, so it cannot be plotted; "
+        f"run phrvla-inspect {store} --check to find what is damaged"
+    )
+    assert list((tmp_path / "p").iterdir()) == []
+
+
+def test_a_corrupt_shard_of_what_is_plotted_is_refused_in_one_line(grid_store, tmp_path, capsys):
+    store = copy_tree(grid_store, tmp_path / "corrupt.zarr")
+    shard = store / WRIST / "delta_patch" / "c" / "0" / "0" / "0"
+    shard.write_bytes(shard.read_bytes()[:100])
+    err = _error(capsys, store, "--plot", tmp_path / "p")  # was: zarr's checksum ValueError, a traceback
+    assert err.startswith(
+        f"phrvla-inspect: error: target store {store} is damaged: reading {WRIST}/delta_patch failed "
+        "(ValueError: Stored and computed checksum do not match); delete the whole store"
+    )
+    assert list((tmp_path / "p").iterdir()) == []
+
+
 @pytest.mark.parametrize("name", ["siglip", "vjepa2"])
 def test_grid_extent_is_where_the_encoders_processor_puts_its_input(name):
     """A marker pixel of a 48 x 64 frame lands where `grid_extent` maps it in the processed 32 x 32 input."""
