@@ -79,9 +79,10 @@ def torchrun(args: list[str]) -> int:
     """`python -m torch.distributed.run ARGS` in this process; the exit code of the first process that failed.
 
     The processes print their own one-line errors; torchrun's `ChildFailedError` traceback and its elastic agent's
-    log lines would only repeat them, so none is printed. Ctrl-C stops all processes and raises KeyboardInterrupt
-    here (torchrun ends them before they say so; the CLI prints its one line, exit 130); another signal N gives
-    128 + N. What torchrun changes in this process (signal handlers, OMP_NUM_THREADS and other environment
+    log lines would only repeat them, so none is printed. Ctrl-C or SIGTERM (which `accelerate launch` sends this
+    process on Ctrl-C, and kills it 5 s later) stops all processes and raises KeyboardInterrupt here: torchrun ends
+    them before they say so, and the CLI prints its one line (exit 130). Another signal N gives 128 + N.
+    What torchrun changes in this process (signal handlers, OMP_NUM_THREADS and other environment
     variables, the thread's name, its loggers' levels) is put back afterwards.
     """
     import signal
@@ -106,7 +107,7 @@ def torchrun(args: list[str]) -> int:
         code = e.get_first_failure()[1].exitcode  # negative: killed by that signal
         return code if code > 0 else 128 - code if code < 0 else 1
     except SignalException as e:  # torchrun's agent turns the signals it handles into this
-        if e.sigval == signal.SIGINT:
+        if e.sigval in (signal.SIGINT, signal.SIGTERM):  # on Ctrl-C accelerate's launcher sends SIGTERM at once
             raise KeyboardInterrupt from None
         return 128 + int(e.sigval)
     except torch.distributed.DistError as e:  # e.g. its rendezvous port is taken

@@ -492,7 +492,8 @@ def test_an_interrupted_run_is_told_to_resume_with_the_flag(monkeypatch, capsys)
     assert "interrupted; checkpoints already saved are kept; re-run with --resume" in capsys.readouterr().err
 
 
-def test_ctrl_c_of_launched_processes_is_told_to_resume_too(monkeypatch, capsys):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])  # SIGTERM: accelerate launch's, on Ctrl-C
+def test_ctrl_c_of_launched_processes_is_told_to_resume_too(monkeypatch, capsys, sig):
     """`accelerate launch --cpu --num_processes 2`: torchrun ends the processes before they print (was: exit 130,
     silently)."""
     from torch.distributed.elastic.multiprocessing.api import SignalException
@@ -500,7 +501,7 @@ def test_ctrl_c_of_launched_processes_is_told_to_resume_too(monkeypatch, capsys)
     import phrvla.launch
 
     def run(args):  # torch.distributed.run's run: Ctrl-C reaches its agent's handler while the processes work
-        raise SignalException("Process got signal: 2", sigval=signal.SIGINT)
+        raise SignalException(f"Process got signal: {sig}", sigval=sig)
 
     monkeypatch.setattr(phrvla.launch, "_lone_cpu_process", lambda: True)
     monkeypatch.setattr(phrvla.launch, "requested_processes", lambda argv: 2)
