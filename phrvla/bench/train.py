@@ -13,6 +13,8 @@
                             memory in use (no fresh or copy-on-write pages on either side: the loaders'
                             workers live across rounds, as a trainer's live across its run)
     direct_vs_zarr          random H-row window reads in one process: phrvla.shards / zarr-python
+    aux_flop_ratio          matrix-product FLOPs of one PHR step / one plain step (`torch.utils.flop_counter`,
+                            forward and backward): the share of the work the head adds, whatever the machine
 
 The ratios are medians of per-round ratios (`per_round` in the JSON line lists them), so they need not equal
 the ratio of the median step times or rates printed beside them. `--no-online` leaves out the online variant
