@@ -484,8 +484,11 @@ def _reshape_mean(store: Path) -> None:
         ),
         (_cut_root_metadata, "is damaged: its root zarr.json cannot be read (JSONDecodeError"),
         (_reshape_mean, f"is damaged: {WRIST}/mean has shape (23, 32), expected (24, 32); delete the whole store"),
+        # cut before its format: was "exists and is not a phrvla target store" (never deleted, even with --overwrite)
+        (lambda store: (store / "zarr.json").write_text(""), "is damaged: its root zarr.json is empty"),
+        (lambda store: (store / "zarr.json").unlink(), "is damaged: its root zarr.json is missing"),
     ],
-    ids=["array-lost", "root-metadata-cut", "array-shape-changed"],
+    ids=["array-lost", "root-metadata-cut", "array-shape-changed", "root-metadata-empty", "root-metadata-lost"],
 )
 def test_overwrite_replaces_a_store_that_cannot_be_opened(
     tmp_path, dataset_root, siglip_store, siglip_dir, capsys, damage, message
