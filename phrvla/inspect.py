@@ -53,10 +53,11 @@ def summarize_store(store: TargetStore) -> dict:
     filled = store.filled_rows()
     complete = store.complete()
     itemsize = np.dtype(a["dtype"]).itemsize
-    cameras = {}
+    cameras, lost = {}, 0
     for cam in store.cameras:
         arrays = {}
         for name in ARRAYS:
+            lost += len(store.lost_files(cam, name, store.filled_rows(complete)))
             arr = store.array(cam, name)
             row_bytes = int(np.prod(arr.shape[1:])) * itemsize
             on_disk = _dir_bytes(store.path / cam / name)
@@ -94,6 +95,7 @@ def summarize_store(store: TargetStore) -> dict:
             "frames_total": store.num_frames,
             "being_written": being_written(store.path),  # a phrvla-precompute holds its writer lock now
             "being_read": being_read(store.path),  # a phrvla-train holds its readers lock now
+            "files_lost": lost,  # missing or cut files holding rows of complete episodes (`--check` names them)
         },
         "bytes_on_disk": _dir_bytes(store.path),  # the whole store, meta/ and metadata included
         "bytes_targets_on_disk": disk,  # the cameras' arrays: what `compression_ratio` divides by
@@ -390,6 +392,14 @@ def format_summary(summary: dict) -> str:
         f"{cov['frames_filled']}/{cov['frames_total']} frames"
         + (" (a phrvla-precompute is writing to it now)" if cov.get("being_written") else "")
         + (" (a phrvla-train is reading it now)" if cov.get("being_read") else ""),
+        *(
+            [
+                f"  WARNING: {cov['files_lost']} files holding rows of complete episodes are missing or cut short: "
+                f"run phrvla-inspect {s['path']} --check"
+            ]
+            if cov.get("files_lost")
+            else []
+        ),  # fmt: skip
         f"  on disk {s['bytes_on_disk'] / 1e6:.2f} MB in all; targets {s['bytes_targets_on_disk'] / 1e6:.2f} MB, "
         f"raw {s['bytes_raw'] / 1e6:.2f} MB, compression {s['compression_ratio']}x",
         "  cameras:",

@@ -178,6 +178,9 @@ def test_check_reports_a_lost_or_corrupt_shard_once_and_readably(tmp_path, sigli
         f"target store {store} is damaged: {FRONT}/delta_patch file c/0/0/0 (rows 0-7) is truncated or corrupt "
         "(ValueError: Stored and computed checksum do not match)" + _advice(store),
     ]  # was: "non-finite values in patch" per episode, and the corrupt shard once per episode, with raw crc bytes
+    assert inspect(store) == 0  # the summary points at --check (was: "3/3 episodes" and nothing else)
+    out = capsys.readouterr().out
+    assert "WARNING: 3 files holding rows of complete episodes are missing or cut short: run phrvla-inspect" in out
 
 
 def _broken_json(s):
