@@ -251,8 +251,9 @@ def connect(cfg: PrecomputeConfig) -> Iterator:
                     # the client's gathers cut short by Ctrl-C end in AllExit, which asyncio would report as "Task
                     # exception was never retrieved" with a traceback for each while the process exits
                     logging.getLogger("asyncio").disabled = True
-                    _quiet_workers(client)
                     raise
+                finally:  # the cluster closes next, after a run, a refusal or Ctrl-C: a worker's heartbeat that
+                    _quiet_workers(client)  # finds the scheduler gone first would log a traceback
     finally:
         for c, level in zip(chatter, levels, strict=True):
             c.setLevel(level)
@@ -279,9 +280,10 @@ def _silence_distributed() -> None:
 
 
 def _quiet_workers(client) -> None:
-    """Before an interrupted local cluster closes: its workers log nothing more. A worker whose heartbeat finds the
-    scheduler already gone logs an error with a traceback (seen once in CI, session 15), which is teardown chatter
-    after the one-line "interrupted" message, not news. Best effort: a cluster that cannot be reached stays as is."""
+    """Before a local cluster closes (after a run, a refusal or Ctrl-C): its workers log nothing more. A worker whose
+    heartbeat finds the scheduler already gone logs an error with a traceback (seen in CI after the one-line
+    "interrupted" in session 15, and after a refusal in session 18), which is teardown chatter, not news. Best
+    effort: a cluster that cannot be reached stays as is."""
     try:
         client.run(_silence_distributed)
     except BaseException:  # a second Ctrl-C included: the run is stopping either way

@@ -370,7 +370,7 @@ def test_read_only_output_location(tmp_path, dataset_root, siglip_dir):
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr
     lines = [line for line in r.stderr.splitlines() if line.startswith("phrvla-precompute: error:")]
-    assert len(lines) == 1 and f"cannot create the store at {out} (Read-only file system)" in lines[0], r.stderr
+    assert len(lines) == 1 and f"cannot create --out {out} (Read-only file system)" in lines[0], r.stderr
 
 
 class _Payload:

@@ -42,6 +42,7 @@ def test_store_summary(siglip_store, capsys):
     assert s["coverage"] == {
         "episodes_complete": 3, "episodes_total": 3, "frames_filled": 24, "frames_total": 24, "being_written": False,
         "being_read": False,
+        "files_lost": 0,
     }  # fmt: skip
     patch = s["cameras"][WRIST]["patch"]
     assert patch["shape"] == [24, 16, 32] and patch["chunks"] == [4, 16, 32] and patch["shards"] == [8, 16, 32]
