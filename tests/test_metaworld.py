@@ -149,11 +149,13 @@ def _eval(*args) -> int:
 def test_eval_runs_an_exported_checkpoint_end_to_end(tmp_path, checkpoint, capsys):
     out = tmp_path / "results"
     rc = _eval(
-        "--policy-path", checkpoint, "--tasks", "reach-v3", "--episodes", 1, "--max-steps", 8, "--image-size", SIZE,
-        "--seed", 3, "--out", out,
+        "--policy-path", checkpoint, "--tasks", "reach-v3", "--episodes", 1, "--max-steps", 8, "--seed", 3,
+        "--out", out,
     )  # fmt: skip
     printed = capsys.readouterr()
     assert rc == 0 and "average success" in printed.out
+    assert "WARNING: its VLM (" in printed.err and "randomly initialised" in printed.err  # was: said nowhere
+    assert "rendering at" not in printed.err  # at the size it was trained on (was: 128 px, whatever that was)
     assert "Running rollout" not in printed.err and "Stepping through eval batches" not in printed.err  # lerobot's
     results = json.loads((out / "results.json").read_text())
     assert results == read_results(out)
@@ -161,7 +163,9 @@ def test_eval_runs_an_exported_checkpoint_end_to_end(tmp_path, checkpoint, capsy
     assert task["num_episodes"] == results["average"]["num_episodes"] == 1 and task["episodes"][0]["seed"] == 3
     rate = results["average"]["success_rate"]
     assert 0.0 <= rate <= 1.0 and rate == task["success_rate"] == results["tiers"]["easy"]["success_rate"]
+    assert results["settings"]["image_size"] == SIZE and results["settings"]["random_init"].startswith("its VLM (")
     md = (out / "results.md").read_text()
+    assert "**WARNING: its VLM (" in md and "randomly initialised: these rates say nothing about the method.**" in md
     assert f"| **Average** | **{100 * rate:.1f}%** |" in md and "| episodes | 1 |" in md
     assert "| Easy |" in md and "| Medium |" not in md
 
@@ -301,6 +305,19 @@ def test_bad_input(tmp_path, checkpoint, vlm_dir, capsys):
     assert "but the Meta-World env gives only observation.image, observation.state" in _one_line_error(
         capsys, "phrvla-eval"
     )
+    # were tracebacks in the first rollout (another state or action width, no postprocessor), or the VLM blamed
+    # for the checkpoint's own weights missing
+    other = SmolVLAConfig(**tiny.smolvla_kwargs(vlm_dir, image_size=SIZE, cameras=(mw.IMAGE_KEY,), state_dim=8))
+    SmolVLAPolicy(other).save_pretrained(tmp_path / "widths")
+    assert _eval("--policy-path", tmp_path / "widths", "--tasks", "reach-v3", *ev) == 2
+    assert "was trained on state [8], action [4], but the Meta-World env gives a state of 4" in _one_line_error(
+        capsys, "phrvla-eval"
+    )
+    for lost in ("policy_postprocessor.json", "model.safetensors"):
+        shutil.copytree(checkpoint, tmp_path / "lost", dirs_exist_ok=True)
+        (tmp_path / "lost" / lost).unlink()
+        assert _eval("--policy-path", tmp_path / "lost", "--tasks", "reach-v3", *ev) == 2
+        assert f"{tmp_path / 'lost'} has no {lost}" in _one_line_error(capsys, "phrvla-eval")
     # a checkpoint that loads its VLM's weights first (as one trained from lerobot/smolvla_base), whose VLM is gone
     shutil.copytree(checkpoint, tmp_path / "moved")
     cfg = json.loads((tmp_path / "moved" / "config.json").read_text())

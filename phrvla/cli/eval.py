@@ -22,7 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_task_arguments(p)
     p.add_argument("--episodes", type=int, default=10, help="episodes per task (default 10)")
     p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i (default 1000)")
-    p.add_argument("--image-size", type=int, default=128, help="render size (default 128; lerobot-eval: 480)")
+    p.add_argument(
+        "--image-size", type=int, help="render size (default: the size the policy was trained on; lerobot-eval: 480)"
+    )
     p.add_argument("--max-steps", type=int, default=500, help="steps per episode (default 500, Meta-World's limit)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--batch-size", type=int, default=1, help="environments stepped together (default 1)")

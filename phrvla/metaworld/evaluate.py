@@ -36,6 +36,8 @@ from phrvla.paths import writable_dir
 
 log = logging.getLogger("phrvla.metaworld")
 ENV_INPUTS = (IMAGE_KEY, STATE_KEY)  # what lerobot's Meta-World env gives a policy
+ENV_DIM = 4  # its state (hand x, y, z, gripper) and action (dx, dy, dz, gripper) widths
+PROCESSORS = ("policy_preprocessor.json", "policy_postprocessor.json")  # what phrvla-train and lerobot export
 
 
 @dataclass
@@ -47,7 +49,7 @@ class EvalConfig:
     tasks: tuple[str, ...]  # Meta-World task names
     num_episodes: int = 10  # episodes per task
     seed: int = 1000  # episode i is reset with seed + i (keep it apart from the recording's seeds)
-    image_size: int = 128  # render size; SmolVLA resizes images itself (resize_imgs_with_padding)
+    image_size: int | None = None  # render size; None: the checkpoint's camera size (SmolVLA resizes it itself)
     max_steps: int = MAX_STEPS  # steps per episode (lerobot-eval: 500)
     device: str = "cpu"
     batch_size: int = 1  # environments stepped together (lerobot-eval's --eval.batch_size)
@@ -69,7 +71,8 @@ def check_settings(tasks: list[str], num_episodes: int, batch_size: int, image_s
         raise PhrvlaError("no tasks to evaluate; give --tasks or --tier")
     if num_episodes < 1 or batch_size < 1:
         raise PhrvlaError(f"--episodes {num_episodes} and --batch-size {batch_size} must be >= 1")
-    check_image_size(image_size)
+    if image_size is not None:
+        check_image_size(image_size)
     check_max_steps(max_steps)
 
 
@@ -78,7 +81,7 @@ def load_policy(path: Path, device: str):
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
 
-    from phrvla.policy.loading import load_smolvla
+    from phrvla.policy.loading import WEIGHTS, load_smolvla
 
     try:
         kind = json.loads((path / "config.json").read_text()).get("type")
@@ -105,8 +108,24 @@ def load_policy(path: Path, device: str):
             f"{path} expects inputs {sorted(config.input_features)}, but the Meta-World env gives only "
             f"{', '.join(ENV_INPUTS)}; train on {IMAGE_KEY} and {STATE_KEY} only (the gripper camera is a target)"
         )
-    if not (path / "policy_preprocessor.json").is_file():
-        raise PhrvlaError(f"{path} has no policy_preprocessor.json; export it with its processors (phrvla-train does)")
+    widths = {
+        what: tuple(getattr(features.get(key), "shape", ()))
+        for what, features, key in (
+            ("state", config.input_features, STATE_KEY),
+            ("action", config.output_features, "action"),
+        )
+    }
+    if any(shape != (ENV_DIM,) for shape in widths.values()):
+        seen = ", ".join(f"{what} {list(shape)}" for what, shape in widths.items())
+        raise PhrvlaError(
+            f"{path} was trained on {seen}, but the Meta-World env gives a state of {ENV_DIM} and takes actions of "
+            f"{ENV_DIM} (hand position, gripper); evaluate a policy trained on Meta-World data (phrvla-make-metaworld)"
+        )
+    for name in PROCESSORS:
+        if not (path / name).is_file():
+            raise PhrvlaError(f"{path} has no {name}; export it with its processors (phrvla-train does)")
+    if not (path / WEIGHTS).is_file():
+        raise PhrvlaError(f"{path} has no {WEIGHTS}: the checkpoint lacks its weights; copy it whole")
     config.device = device
     try:
         policy = load_smolvla(path, config)
@@ -127,6 +146,19 @@ def load_policy(path: Path, device: str):
     return policy, pre, post
 
 
+def random_init_parts(config) -> str | None:
+    """ "its VLM (DIR) is" when the checkpoint's policy was built around a VLM that `phrvla.tiny` made untrained
+    (its config says so); else None. The checkpoint's own weights were trained from there, and cannot be told apart."""
+    from phrvla import RANDOM_INIT_FLAG
+
+    vlm = Path(config.vlm_model_name or "") / "config.json"
+    try:
+        flagged = vlm.is_file() and json.loads(vlm.read_text()).get(RANDOM_INIT_FLAG)
+    except (OSError, ValueError, AttributeError):
+        flagged = False
+    return f"its VLM ({vlm.parent}) is" if flagged else None
+
+
 def evaluate(cfg: EvalConfig) -> dict:
     """Evaluates the checkpoint on every task; writes `results.json` and `results.md`; returns the results."""
     import contextlib
@@ -144,12 +176,23 @@ def evaluate(cfg: EvalConfig) -> dict:
     start = time.perf_counter()
     writable_dir(cfg.out, "--out", create=False)  # before the rollouts, whose results would otherwise be lost
     policy, pre, post = load_policy(cfg.policy_path, cfg.device)
+    trained_at = policy.config.input_features[IMAGE_KEY].shape[-1]  # (3, H, W), as recorded
+    image_size = cfg.image_size or trained_at
+    check_image_size(image_size)
+    if image_size != trained_at:
+        log.warning(
+            "rendering at %d px, but the policy was trained on %d px frames: SmolVLA resizes them, but the detail it "
+            "sees differs from training (leave --image-size out to render at %d)", image_size, trained_at, trained_at
+        )  # fmt: skip
+    untrained = random_init_parts(policy.config)
+    if untrained:
+        log.warning("WARNING: %s randomly initialised: the success rates say nothing about the method", untrained)
     env_pre, env_post = make_env_pre_post_processors(MetaworldEnvConfig(task=",".join(cfg.tasks)), policy.config)
     per_task = {}
     # lerobot's rollout bars switch off only inside SLURM: --no-progress tells eval_policy it is there
     bars = contextlib.nullcontext() if cfg.progress else mock.patch.object(lerobot_eval, "inside_slurm", lambda: True)
     for task in tqdm(cfg.tasks, desc="tasks", disable=not cfg.progress or len(cfg.tasks) == 1):
-        factory = partial(make_env, task, image_size=cfg.image_size, max_steps=cfg.max_steps)
+        factory = partial(make_env, task, image_size=image_size, max_steps=cfg.max_steps)
         envs = gym.vector.SyncVectorEnv([factory] * cfg.batch_size)
         set_seed(cfg.seed)
         try:
@@ -172,12 +215,14 @@ def evaluate(cfg: EvalConfig) -> dict:
         "policy_path": str(cfg.policy_path),
         "episodes_per_task": cfg.num_episodes,
         "seed": cfg.seed,
-        "image_size": cfg.image_size,
+        "image_size": image_size,
         "max_steps": cfg.max_steps,
         "device": cfg.device,
         "batch_size": cfg.batch_size,
         "seconds": round(time.perf_counter() - start, 1),
     }
+    if untrained:
+        results["settings"]["random_init"] = untrained
     write_results(results, cfg.out)
     return results
 
@@ -254,8 +299,10 @@ def write_results(results: dict, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     s = results.get("settings", {})
-    head = ", ".join(f"{k} {v}" for k, v in s.items() if k != "policy_path")
+    head = ", ".join(f"{k} {v}" for k, v in s.items() if k not in ("policy_path", "random_init"))
     md = f"# Meta-World closed-loop evaluation\n\nPolicy: `{s.get('policy_path')}`; {head}.\n\n"
+    if s.get("random_init"):
+        md += f"**WARNING: {s['random_init']} randomly initialised: these rates say nothing about the method.**\n\n"
     md += "Success rate; a tier is the mean of its tasks, the average the mean of the tiers.\n\n"
     (out / "results.md").write_text(md + results_table(results))
 
