@@ -256,7 +256,7 @@ def _one_line_error(capsys, prog: str) -> str:
     return last
 
 
-def test_bad_input(tmp_path, checkpoint, vlm_dir, capsys):
+def test_bad_input(tmp_path, checkpoint, vlm_dir, recorded, capsys):
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
@@ -333,4 +333,12 @@ def test_bad_input(tmp_path, checkpoint, vlm_dir, capsys):
     assert _eval("--policy-path", tmp_path / "partial", "--tasks", "reach-v3", *ev) == 2
     err = _one_line_error(capsys, "phrvla-eval")
     assert "lacks 2 of the policy's tensors (model.action_out_proj.bias, model.action_out_proj.weight)" in err
-    assert not (tmp_path / "r").exists()
+    # a dataset's or store's directory (was: a dataset recorded into the other, results written into it)
+    data = recorded[0]
+    assert _record("--tasks", "reach-v3", "--out", data / "sub", "--repo-id", "a/b")[0] == 2
+    assert f"--out {data / 'sub'} is inside dataset {data}; choose a directory outside it" in _one_line_error(
+        capsys, "phrvla-make-metaworld"
+    )
+    assert _eval("--policy-path", checkpoint, "--tasks", "reach-v3", "--out", data, "--episodes", 1) == 2
+    assert f"--out {data} is inside dataset {data}" in _one_line_error(capsys, "phrvla-eval")
+    assert not (tmp_path / "r").exists() and not (data / "sub").exists() and not (data / "results.json").exists()

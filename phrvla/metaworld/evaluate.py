@@ -32,7 +32,7 @@ from phrvla.metaworld.env import (
     make_env,
     tier_of,
 )
-from phrvla.paths import writable_dir
+from phrvla.paths import enclosing_data, writable_dir
 
 log = logging.getLogger("phrvla.metaworld")
 ENV_INPUTS = (IMAGE_KEY, STATE_KEY)  # what lerobot's Meta-World env gives a policy
@@ -63,6 +63,9 @@ class EvalConfig:
                 "point it at an exported checkpoint, e.g. OUTPUT_DIR/checkpoints/last/pretrained_model"
             )
         check_settings(self.tasks, self.num_episodes, self.batch_size, self.image_size, self.max_steps)
+        inside = enclosing_data(self.out, itself=True)  # results written into a dataset or a store
+        if inside:
+            raise PhrvlaError(f"--out {self.out} is inside {inside}; choose a directory outside it")
 
 
 def check_settings(tasks: list[str], num_episodes: int, batch_size: int, image_size: int, max_steps: int) -> None:

@@ -68,8 +68,13 @@ class RecordConfig:
 
 
 def _check_out_free(out: Path) -> None:
+    from phrvla.paths import enclosing_data
+
     if out.exists():
         raise PhrvlaError(f"--out {out} exists; choose a new directory or delete it")
+    inside = enclosing_data(out)  # a dataset nested in another, or in a store, goes with it when that is remade
+    if inside:
+        raise PhrvlaError(f"--out {out} is inside {inside}; choose a directory outside it")
 
 
 @dataclass
