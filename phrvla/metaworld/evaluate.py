@@ -150,8 +150,9 @@ def load_policy(path: Path, device: str):
 
 
 def random_init_parts(config) -> str | None:
-    """ "its VLM (DIR) is" when the checkpoint's policy was built around a VLM that `phrvla.tiny` made untrained
-    (its config says so); else None. The checkpoint's own weights were trained from there, and cannot be told apart."""
+    """What is untrained, as the start of a sentence ("its VLM (DIR) is"), when the checkpoint's policy was built
+    around a VLM that `phrvla.tiny` made untrained (its config says so); else None. The checkpoint's own weights were
+    trained from there, and cannot be told apart."""
     from phrvla import RANDOM_INIT_FLAG
 
     vlm = Path(config.vlm_model_name or "") / "config.json"
