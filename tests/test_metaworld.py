@@ -178,11 +178,17 @@ def test_eval_counts_successes_through_lerobots_rollout(tmp_path, checkpoint, mo
         return real_step(self, np.clip(self.expert_policy.get_action(self.raw_obs), -1, 1).astype(np.float32))
 
     monkeypatch.setattr(mw.MetaworldSim, "step", expert_step)
+    import phrvla.metaworld.evaluate as evaluation
+
+    warned = []
+    monkeypatch.setattr(evaluation.log, "warning", lambda msg, *args: warned.append(msg % args))
     cfg = EvalConfig(
-        policy_path=checkpoint, out=tmp_path / "r", tasks=("reach-v3",), num_episodes=2, seed=0, image_size=SIZE,
-        max_steps=48, batch_size=2, progress=False,
+        policy_path=checkpoint, out=tmp_path / "r", tasks=("reach-v3",), num_episodes=2, seed=0,
+        image_size=2 * SIZE, max_steps=48, batch_size=2, progress=False,
     )  # fmt: skip
     results = evaluate(cfg)
+    assert results["settings"]["image_size"] == 2 * SIZE  # as asked, with a warning (the expert drives anyway)
+    assert f"rendering at {2 * SIZE} px, but the policy was trained on {SIZE} px frames" in warned[0]
     # the recorder's seeds 0 and 1: the expert succeeds from seed 0 within 48 steps, not from seed 1
     assert results["tasks"]["reach-v3"]["episodes"] == [{"seed": 0, "success": True}, {"seed": 1, "success": False}]
     assert results["average"]["success_rate"] == 0.5
