@@ -85,6 +85,15 @@ def tree_digest(path: Path) -> str:
     return h.hexdigest()
 
 
+def sigint_default() -> None:
+    """`preexec_fn` of a process a test Ctrl-C's: SIGINT back to its default, so that Python raises KeyboardInterrupt
+    there even when the tests run with SIGINT ignored (a CI job started in the background with `&` inherits that,
+    and an ignored signal stays ignored across exec: the process would never see the Ctrl-C)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def hold_lock(lock_file: Path, kind: str = "exclusive") -> subprocess.Popen:
     """Another process holding `phrvla.locks.exclusive(lock_file)` (or `.shared`), as a running phrvla CLI holds
     it, with a forked child (`.child`, its pid) that would outlive it if it were killed, as DataLoader workers

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import REPO_ID, assert_same_store, precompute
+from conftest import REPO_ID, assert_same_store, precompute, sigint_default
 
 from phrvla.dataset import Episode, LeRobotSource
 from phrvla.distributed import CRASH_ENV, plan_tasks
@@ -274,7 +274,10 @@ def test_ctrl_c_on_a_local_cluster_is_one_line_and_the_run_resumes(tmp_path, spl
     args = [*_args(split_dataset_root, siglip_dir, out), *LAYOUT, "--workers", "2", "--no-progress"]
     cmd = [sys.executable, "-c", _PAUSING_DRIVER, str(tmp_path), *map(str, args)]
     # Ctrl-C in a terminal signals the whole process group: the driver and every Dask process it started
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    p = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        preexec_fn=sigint_default,
+    )  # fmt: skip
     deadline = time.monotonic() + 240
     while not (tmp_path / "PAUSED").exists() and p.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -472,7 +475,7 @@ def slow_cluster(tmp_path):
 def _start_driver(args, log):
     return subprocess.Popen(
         [sys.executable, "-m", "phrvla.cli.precompute", *map(str, args)],
-        stdout=log, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+        stdout=log, stderr=subprocess.STDOUT, text=True, start_new_session=True, preexec_fn=sigint_default,
     )  # fmt: skip
 
 
