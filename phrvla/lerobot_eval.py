@@ -1,4 +1,4 @@
-"""Results of `lerobot-eval` (LIBERO) in the schema of `phrvla-eval`'s results.json.
+"""Results of `lerobot-eval` (LIBERO; Meta-World too) in the schema of `phrvla-eval`'s results.json.
 
 lerobot 0.4.4's `lerobot-eval --output_dir DIR` writes `DIR/eval_info.json` (`eval_main` dumps what
 `eval_policy_all` returns):
@@ -19,6 +19,9 @@ builds them, so `compare_tables` puts LIBERO runs side by side like Meta-World o
   episodes for every task, so this is also the mean of the suite's tasks;
 - the average is the mean of the groups, as the paper averages its four suites (with equal episodes
   per suite it equals lerobot's `overall.pc_success`, which is kept next to it as `lerobot_overall`).
+
+Meta-World runs (`--env.type=metaworld`), where lerobot 0.4.4 makes every task a group of its own, are read as
+phrvla-eval writes them: a task by its name (`reach-v3`) in its difficulty tier, a tier the mean of its tasks.
 
 A metric value may be a per-episode list (what lerobot 0.4.4's `eval_one` writes) or a scalar; a
 scalar counts as one value, as lerobot's own `_accumulate_to` counts it.
@@ -56,6 +59,29 @@ def _rate(pc) -> float | None:
     except (TypeError, ValueError):
         return None
     return None if math.isnan(pc) else pc / 100
+
+
+def _metaworld_tier(task: str) -> str | None:
+    from phrvla.metaworld import TIERS  # the task lists only: no simulator import
+
+    return next((tier for tier, tasks in TIERS.items() if task in tasks), None)
+
+
+def _as_metaworld(tasks: dict) -> tuple[dict, dict]:
+    """lerobot-eval's Meta-World results, where every task is a group of its own (`reach-v3/0`), as phrvla-eval
+    writes them: a task by its name in its difficulty tier, a tier the mean of its tasks (so that both evaluators'
+    runs share rows in one table, and the average is the mean of the tiers, as the paper's)."""
+    named = {name.split("/")[0]: {**t, "tier": _metaworld_tier(name.split("/")[0])} for name, t in tasks.items()}
+    tiers = {}
+    for tier in dict.fromkeys(t["tier"] for t in named.values()):
+        rows = [t for t in named.values() if t["tier"] == tier]
+        rates = [t["success_rate"] for t in rows if t["success_rate"] is not None]
+        tiers[tier] = {
+            "success_rate": sum(rates) / len(rates) if rates else None,
+            "num_tasks": len(rows),
+            "num_episodes": sum(t["num_episodes"] for t in rows),
+        }
+    return named, tiers
 
 
 def read_eval_info(path: str | Path) -> dict:
@@ -131,6 +157,8 @@ def read_eval_info(path: str | Path) -> dict:
             "num_episodes": len(pooled),
         }
 
+    if all(_metaworld_tier(g) for g in order) and len(entries) == len(order):  # one task per group: Meta-World
+        tasks, tiers = _as_metaworld(tasks)
     rates = [t["success_rate"] for t in tiers.values() if t["success_rate"] is not None]
     overall = info.get("overall") if isinstance(info.get("overall"), dict) else {}
     average = {

@@ -73,6 +73,28 @@ def test_rates_per_task_suite_and_average_from_a_hand_built_file(tmp_path):
     assert "| libero_spatial/0 (libero_spatial) | 100.0% |" in lines
 
 
+def test_metaworld_runs_are_read_by_task_name_in_tiers(tmp_path):
+    """lerobot-eval --env.type=metaworld makes every task a group of its own (task id 0): read as phrvla-eval's
+    results (was: `reach-v3/0` in a group `reach-v3`, rows apart from phrvla-eval's, the average over tasks)."""
+    from phrvla.metaworld.evaluate import summarize
+
+    T, F = True, False
+    info = _eval_info({"reach-v3": [[T, T]], "button-press-v3": [[T, F]], "basketball-v3": [[F, F, F, F]]})
+    results = read_eval_info(_dump(info, tmp_path / "eval"))
+    easy, medium = ("reach-v3", "button-press-v3"), ("basketball-v3",)
+    assert sorted(results["tasks"]) == sorted(easy + medium)
+    assert [results["tasks"][t]["tier"] for t in (*easy, *medium)] == ["easy", "easy", "medium"]
+    ours = summarize(
+        {t: {k: results["tasks"][t][k] for k in ("tier", "success_rate", "num_episodes")} for t in results["tasks"]}
+    )
+    assert results["tiers"] == ours["tiers"]  # phrvla-eval's: a tier the mean of its tasks
+    assert results["tiers"]["easy"]["success_rate"] == 0.75 and results["tiers"]["medium"]["success_rate"] == 0.0
+    assert results["average"]["success_rate"] == 0.375  # the mean of the tiers, not of the 3 tasks (0.5)
+    assert results["average"]["lerobot_overall"]["success_rate"] == 0.375  # 3 of 8 episodes, lerobot's pooled
+    lines = compare_tables({"lerobot-eval": results}).splitlines()
+    assert "| Easy | 75.0% |" in lines and "| reach-v3 (Easy) | 100.0% |" in lines
+
+
 def test_scalar_metrics_count_as_lerobot_accumulates_them(tmp_path, monkeypatch):
     """lerobot's eval_policy_all aggregates canned task metrics, one of them scalars (older eval_one)."""
     from lerobot.scripts import lerobot_eval
