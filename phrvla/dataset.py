@@ -419,6 +419,10 @@ class LeRobotSource:
                 raise PhrvlaError(f"camera '{key}' is not in the dataset; its cameras are: {', '.join(self.cameras)}")
         return keys
 
+    def episodes_of(self, indices: list[int]) -> list[Episode]:
+        """The episodes numbered `indices`, in that order."""
+        return [self._by_index[i] for i in indices]
+
     def select_episodes(self, spec: str | None) -> list[Episode]:
         """Episodes named by `spec` ("0-9,15,20-"; "-4" is 0-4; None or "all" means all), in row order."""
         if spec is None or spec.strip() == "all":

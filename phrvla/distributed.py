@@ -144,8 +144,7 @@ def _prepare_worker(cfg: PrecomputeConfig, cameras: list[str], episodes: list[in
         encoder = _worker_encoder(cfg, recheck=True)
         src = LeRobotSource(cfg.dataset, cfg.root)
         try:
-            by_index = {e.index: e for e in src.episodes}
-            check_encoder_output(encoder, src, cameras, [by_index[i] for i in episodes])
+            check_encoder_output(encoder, src, cameras, src.episodes_of(episodes))
         finally:
             src.close()
     except PhrvlaError as e:
@@ -192,10 +191,9 @@ def _run_task(cfg: PrecomputeConfig, indices: list[int], lease: str | None = Non
             why = _encoder_mismatch(store, encoder.info.to_json())
             if why is not None:
                 raise PhrvlaError(f"a Dask worker loads another encoder than the store's: the store has {why}")
-            by_index = {e.index: e for e in src.episodes}
             positions = {e.index: i for i, e in enumerate(store.episodes())}
             mark = _collector(durable, positions)
-            episodes = [by_index[i] for i in indices]
+            episodes = src.episodes_of(indices)
             result["frames"], result["failures"], _ = encode_episodes(
                 src, encoder, store, cfg, episodes, mark=mark, stop=watch
             )
@@ -382,38 +380,6 @@ class _LostScheduler(PhrvlaError):
     """The client lost its scheduler: no task's end can be waited for."""
 
 
-def _stop_tasks(lease: Lease, driver: _Driver, interrupted: bool) -> None:
-    """On a cluster that outlives this run, when it stops early (Ctrl-C, an error): gives back the lease, so that
-    each running task stops after the batch it encodes and its writes in flight, and waits for them (their finished
-    episodes are marked), so that no task writes the store once its lock is released; then the lease is `settled`.
-    A second Ctrl-C, or the scheduler lost meanwhile, leaves them to stop on their own (the lease is left)."""
-    lease.give_back()
-    again = " (Ctrl-C again to leave them to stop on their own)" if interrupted else ""
-    log.warning(
-        "stopping %d running Dask tasks: each finishes the batch it encodes and its writes%s",
-        len(driver.running),
-        again,
-    )
-    try:
-        for fut in driver.finished:
-            try:
-                driver.collect(fut, stopping=True)
-            except _LostScheduler as e:
-                log.warning("%s", e)
-                return
-            except Exception as e:  # e.g. marking its episodes failed: the others are still waited for
-                log.warning(
-                    "%s", first_line(e) if isinstance(e, PhrvlaError) else f"{type(e).__name__}: {first_line(e)}"
-                )
-        lease.settled = True
-    except KeyboardInterrupt:
-        log.warning(
-            "left %d Dask tasks to stop on their own (they do within seconds); wait until those workers are idle "
-            "before re-running",
-            len(driver.running),
-        )
-
-
 class _Driver:
     """Submits one run's tasks to a Dask client (at most one per worker thread, never two on one shard, longest
     first) and collects each as it finishes: its durable episodes marked complete, its failures kept."""
@@ -441,13 +407,13 @@ class _Driver:
         self.order = [e.index for e in store.episodes()]  # store position -> episode index
         self.num_cameras = len(cameras)
         self.bar = tqdm(
-            total=frames * len(cameras), unit="frame", disable=not cfg.progress, dynamic_ncols=True,
+            total=frames * self.num_cameras, unit="frame", disable=not cfg.progress, dynamic_ncols=True,
             desc=f"precompute ({threads} workers)",
         )  # fmt: skip
 
     def run(self, lease: Lease | None) -> None:
         """Every task submitted and collected; on Ctrl-C or an error, the tasks of a cluster that outlives this run
-        are stopped first (`_stop_tasks`)."""
+        are stopped first (`stop`)."""
         try:
             self.start_ready(lease)
             for fut in self.finished:
@@ -459,10 +425,42 @@ class _Driver:
                 if not self.running:
                     lease.settled = True
                 elif isinstance(e, KeyboardInterrupt) or self.client.status == "running":
-                    _stop_tasks(lease, self, isinstance(e, KeyboardInterrupt))
+                    self.stop(lease, isinstance(e, KeyboardInterrupt))
             raise
         if lease is not None:
             lease.settled = True  # every task returned
+
+    def stop(self, lease: Lease, interrupted: bool) -> None:
+        """On a cluster that outlives this run, when it stops early (Ctrl-C, an error): gives back the lease, so that
+        each running task stops after the batch it encodes and its writes in flight, and waits for them (their
+        finished episodes are marked), so that no task writes the store once its lock is released; then the lease is
+        `settled`. A second Ctrl-C, or the scheduler lost meanwhile, leaves them to stop on their own (the lease is
+        left)."""
+        lease.give_back()
+        again = " (Ctrl-C again to leave them to stop on their own)" if interrupted else ""
+        log.warning(
+            "stopping %d running Dask tasks: each finishes the batch it encodes and its writes%s",
+            len(self.running),
+            again,
+        )
+        try:
+            for fut in self.finished:
+                try:
+                    self.collect(fut, stopping=True)
+                except _LostScheduler as e:
+                    log.warning("%s", e)
+                    return
+                except Exception as e:  # e.g. marking its episodes failed: the others are still waited for
+                    log.warning(
+                        "%s", first_line(e) if isinstance(e, PhrvlaError) else f"{type(e).__name__}: {first_line(e)}"
+                    )
+            lease.settled = True
+        except KeyboardInterrupt:
+            log.warning(
+                "left %d Dask tasks to stop on their own (they do within seconds); wait until those workers are idle "
+                "before re-running",
+                len(self.running),
+            )
 
     def start_ready(self, lease: Lease | None) -> None:
         """Submits pending tasks while worker threads are free, skipping any that shares a shard with a running one."""

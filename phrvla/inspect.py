@@ -50,14 +50,14 @@ def _dir_bytes(path: Path) -> int:
 def summarize_store(store: TargetStore) -> dict:
     """Encoder, cameras, shapes, dtype, bytes on disk, compression and coverage of a target store."""
     a = store.attrs
-    filled = store.filled_rows()
     complete = store.complete()
+    filled = store.filled_rows(complete)
     itemsize = np.dtype(a["dtype"]).itemsize
     cameras, lost = {}, 0
     for cam in store.cameras:
         arrays = {}
         for name in ARRAYS:
-            lost += len(store.lost_files(cam, name, store.filled_rows(complete)))
+            lost += len(store.lost_files(cam, name, filled))
             arr = store.array(cam, name)
             row_bytes = int(np.prod(arr.shape[1:])) * itemsize
             on_disk = _dir_bytes(store.path / cam / name)
@@ -239,10 +239,10 @@ def _unreadable_files(store: TargetStore, cam: str, name: str, ep) -> dict[int, 
 
 def open_any(path: str, root: str | Path | None = None) -> TargetStore | LeRobotSource:
     """Opens PATH as a target store, a dataset directory, or a dataset repo id (at `root` when given)."""
-    from phrvla.store import is_store, looks_like_store
+    from phrvla.store import holds_store
 
     p = Path(path).expanduser()
-    if is_store(p) or looks_like_store(p):  # the latter with its root zarr.json lost: a damaged store
+    if holds_store(p):  # one whose root zarr.json was lost too: a damaged store
         return TargetStore.open(p, mode="r")
     if (p / "meta" / "info.json").is_file():
         return LeRobotSource(p.name, p)

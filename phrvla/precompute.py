@@ -42,8 +42,8 @@ from phrvla.store import (
     StoreExistsError,
     StoreLayout,
     TargetStore,
+    holds_store,
     is_store,
-    looks_like_store,
     replacing,
     writing,
 )
@@ -194,7 +194,7 @@ def _check_out_path(out: Path) -> None:
         raise PhrvlaError(f"--out {out} is inside {inside}; choose a path outside it")
     if not out.exists():  # under a file, or where nothing can be written: said before the encoder loads
         writable_dir(out, "--out", create=False)
-    elif not is_store(out) and not looks_like_store(out):  # the latter: a damaged store, refused or replaced later
+    elif not holds_store(out):  # a store, damaged or not, is refused or replaced later
         if out.is_dir() and not any(out.iterdir()):
             out.rmdir()  # an empty directory is as good as none
             return
@@ -582,7 +582,7 @@ def open_or_create_store(cfg: PrecomputeConfig, src: LeRobotSource, cameras: lis
             layout=cfg.layout,
         )
 
-    if not is_store(cfg.out) and not looks_like_store(cfg.out):
+    if not holds_store(cfg.out):
         try:
             return create()
         except StoreExistsError:  # a concurrent run created it first: resume into it if it matches
@@ -684,7 +684,7 @@ def open_source(cfg: PrecomputeConfig) -> tuple[LeRobotSource, list[str], list[E
     try:
         out = Path(cfg.out)
         _check_out_path(out)
-        store = _open_existing(out) if (is_store(out) or looks_like_store(out)) and not cfg.overwrite else None
+        store = _open_existing(out) if holds_store(out) and not cfg.overwrite else None
         cameras = src.select_cameras(default_cameras(cfg, src, store))
         episodes = src.select_episodes(cfg.episodes)
         if store is not None:  # fail before loading a large encoder

@@ -202,17 +202,20 @@ def is_store(path: str | Path) -> bool:
     return meta.is_file() and f'"{FORMAT}"' in meta.read_text(errors="replace")
 
 
-def looks_like_store(path: str | Path) -> bool:
-    """True when `path` holds a store's own arrays (meta/complete, a camera's patch), whatever its root zarr.json
-    holds: a store whose root metadata was lost or cut short, rather than some other directory."""
+def holds_store(path: str | Path) -> bool:
+    """True when `path` is a store (`is_store`) or holds a store's own arrays (meta/complete, a camera's patch)
+    whatever its root zarr.json holds: a store whose root metadata was lost or cut short, which `TargetStore.open`
+    calls damaged, rather than some other directory."""
     p = Path(path)
+    if is_store(p):
+        return True
     if not (p / "meta" / "complete" / "zarr.json").is_file():
         return False
     return any((d / "patch" / "zarr.json").is_file() for d in p.iterdir() if d.is_dir())
 
 
 def _lost_root(path: Path) -> str:
-    """What is wrong with the root zarr.json of a directory that `looks_like_store` but is no `is_store`."""
+    """What is wrong with the root zarr.json of a directory that `holds_store` but is no `is_store`."""
     meta = path / "zarr.json"
     if not meta.exists():
         return "its root zarr.json is missing"
@@ -350,7 +353,7 @@ class TargetStore:
         if not path.exists():
             raise PhrvlaError(f"target store {path} does not exist")
         if not is_store(path):
-            if looks_like_store(path):
+            if holds_store(path):
                 raise damaged(path, _lost_root(path))
             raise PhrvlaError(f"{path} is not a phrvla target store (no zarr.json with format '{FORMAT}')")
         try:
