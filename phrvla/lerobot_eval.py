@@ -34,6 +34,7 @@ import math
 from pathlib import Path
 
 from phrvla.errors import PhrvlaError
+from phrvla.metaworld import tier_of  # the task lists only: no simulator import
 
 FILENAME = "eval_info.json"
 LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")  # table order
@@ -61,17 +62,11 @@ def _rate(pc) -> float | None:
     return None if math.isnan(pc) else pc / 100
 
 
-def _metaworld_tier(task: str) -> str | None:
-    from phrvla.metaworld import TIERS  # the task lists only: no simulator import
-
-    return next((tier for tier, tasks in TIERS.items() if task in tasks), None)
-
-
 def _as_metaworld(tasks: dict) -> tuple[dict, dict]:
     """lerobot-eval's Meta-World results, where every task is a group of its own (`reach-v3/0`), as phrvla-eval
     writes them: a task by its name in its difficulty tier, a tier the mean of its tasks (so that both evaluators'
     runs share rows in one table, and the average is the mean of the tiers, as the paper's)."""
-    named = {name.split("/")[0]: {**t, "tier": _metaworld_tier(name.split("/")[0])} for name, t in tasks.items()}
+    named = {name.split("/")[0]: {**t, "tier": tier_of(name.split("/")[0])} for name, t in tasks.items()}
     tiers = {}
     for tier in dict.fromkeys(t["tier"] for t in named.values()):
         rows = [t for t in named.values() if t["tier"] == tier]
@@ -157,7 +152,7 @@ def read_eval_info(path: str | Path) -> dict:
             "num_episodes": len(pooled),
         }
 
-    if all(_metaworld_tier(g) for g in order) and len(entries) == len(order):  # one task per group: Meta-World
+    if all(tier_of(g) for g in order) and len(entries) == len(order):  # one task per group: Meta-World
         tasks, tiers = _as_metaworld(tasks)
     rates = [t["success_rate"] for t in tiers.values() if t["success_rate"] is not None]
     overall = info.get("overall") if isinstance(info.get("overall"), dict) else {}

@@ -874,15 +874,14 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
 
 def _untrained(p: Pipeline) -> list[str]:
     """Which of the run's models are random-weight ones (the store's encoder, the VLM)."""
-    from phrvla import RANDOM_INIT_FLAG
+    from phrvla import is_random_init
     from phrvla.store import TargetStore, is_store
 
     out = []
     if is_store(p.store) and TargetStore.open(p.store).attrs["encoder"].get("random_init"):
         out.append("the target encoder is")
     for vlm in _vlm_paths(p):
-        config = (p.output_dir / "models" / "smolvlm-tiny" if vlm == TINY else Path(str(vlm))) / "config.json"
-        if vlm and config.is_file() and json.loads(config.read_text()).get(RANDOM_INIT_FLAG):
+        if vlm and is_random_init(p.output_dir / "models" / "smolvlm-tiny" if vlm == TINY else Path(str(vlm))):
             out.append("the VLM is")
             break
     return out

@@ -322,10 +322,9 @@ def local_path(name: str | None) -> str | None:
 
 
 def warn_if_untrained(store: TargetStore, vlm: str) -> None:
-    from phrvla import RANDOM_INIT_FLAG
+    from phrvla import is_random_init
 
     if store.attrs["encoder"].get("random_init"):
         log.warning("WARNING: the store's targets come from a randomly initialised encoder (tests/demo)")
-    config = Path(vlm) / "config.json"
-    if config.is_file() and json.loads(config.read_text()).get(RANDOM_INIT_FLAG):
+    if is_random_init(vlm):
         log.warning("WARNING: the VLM at %s is randomly initialised (built by phrvla.tiny for tests and demos)", vlm)

@@ -17,6 +17,11 @@ TASK_DESCRIPTIONS: dict[str, str] = _TABLE["TASK_DESCRIPTIONS"]
 TIERS = {tier: tuple(tasks) for tier, tasks in _TABLE["DIFFICULTY_TO_TASKS"].items()}  # easy, medium, hard, very_hard
 
 
+def tier_of(task: str) -> str | None:
+    """The difficulty tier lerobot assigns to a task; None for a name that is no Meta-World task."""
+    return next((tier for tier, tasks in TIERS.items() if task in tasks), None)
+
+
 def add_task_arguments(parser) -> None:
     """`--tasks a,b` or `--tier NAME` (exactly one), as `resolve_tasks` reads them; no mujoco import."""
     which = parser.add_mutually_exclusive_group(required=True)

@@ -26,7 +26,7 @@ from lerobot.envs.metaworld import MetaworldEnv  # noqa: E402
 from lerobot.utils.constants import OBS_IMAGE, OBS_STATE  # noqa: E402
 
 from phrvla.errors import PhrvlaError  # noqa: E402
-from phrvla.metaworld import TASK_DESCRIPTIONS, TIERS, resolve_tasks  # noqa: E402, F401  (re-exported)
+from phrvla.metaworld import TASK_DESCRIPTIONS, TIERS, resolve_tasks, tier_of  # noqa: E402, F401  (re-exported)
 
 IMAGE_KEY = OBS_IMAGE  # "observation.image": the corner2 view, the policy's camera in lerobot-eval
 STATE_KEY = OBS_STATE  # "observation.state": agent_pos, the first 4 entries of the raw observation
@@ -34,11 +34,6 @@ GRIPPER_KEY = "observation.images.gripper"  # gripperPOV: a source of targets on
 GRIPPER_CAMERA = "gripperPOV"
 MAX_STEPS = 500  # Meta-World's max_path_length: stepping further raises inside metaworld
 TIER_NAMES = {"easy": "Easy", "medium": "Medium", "hard": "Hard", "very_hard": "Very Hard"}
-
-
-def tier_of(task: str) -> str:
-    """The difficulty tier lerobot assigns to a task."""
-    return next(tier for tier, tasks in TIERS.items() if task in tasks)
 
 
 def check_image_size(image_size: int) -> None:

@@ -153,14 +153,14 @@ def random_init_parts(config) -> str | None:
     """What is untrained, as the start of a sentence ("its VLM (DIR) is"), when the checkpoint's policy was built
     around a VLM that `phrvla.tiny` made untrained (its config says so); else None. The checkpoint's own weights were
     trained from there, and cannot be told apart."""
-    from phrvla import RANDOM_INIT_FLAG
+    from phrvla import is_random_init
 
-    vlm = Path(config.vlm_model_name or "") / "config.json"
+    vlm = Path(config.vlm_model_name or "")
     try:
-        flagged = vlm.is_file() and json.loads(vlm.read_text()).get(RANDOM_INIT_FLAG)
+        flagged = is_random_init(vlm)
     except (OSError, ValueError, AttributeError):
         flagged = False
-    return f"its VLM ({vlm.parent}) is" if flagged else None
+    return f"its VLM ({vlm}) is" if flagged else None
 
 
 def evaluate(cfg: EvalConfig) -> dict:
@@ -293,9 +293,9 @@ def compare_tables(results: dict[str, dict]) -> str:
 
 def _group_of(task: str, results: dict[str, dict]) -> str | None:
     """A Meta-World task's tier; any other task's group as the first run that has it recorded it."""
-    if any(task in tasks for tasks in TIERS.values()):
-        return tier_of(task)
-    return next((r["tasks"][task].get("tier") for r in results.values() if r["tasks"].get(task, {}).get("tier")), None)
+    return tier_of(task) or next(
+        (r["tasks"][task].get("tier") for r in results.values() if r["tasks"].get(task, {}).get("tier")), None
+    )
 
 
 def write_results(results: dict, out: Path) -> None:
