@@ -244,6 +244,19 @@ def test_a_lost_shard_of_what_is_plotted_is_refused_in_one_line(grid_store, tmp_
     assert list((tmp_path / "p").iterdir()) == []
 
 
+def test_check_with_plot_keeps_the_checks_problems_when_the_figures_are_refused(grid_store, tmp_path, capsys):
+    store = copy_tree(grid_store, tmp_path / "lost.zarr")
+    shard = store / WRIST / "delta_patch" / "c" / "0" / "0"
+    (shard / "0" if shard.is_dir() else shard).unlink()
+    assert inspect(store, "--check", "--plot", tmp_path / "p", "--no-progress") == 1
+    out = capsys.readouterr().out  # was: the figures' refusal alone (exit 2), the check's list lost
+    problems = [line for line in out.splitlines() if line.startswith("  - ")]
+    assert len(problems) >= 2 and "delta_patch" in problems[0], out
+    assert problems[-1].startswith("  - no figures written: episode 0, camera") and "non-finite" in problems[-1]
+    assert f"check: {len(problems)} problems" in out
+    assert list((tmp_path / "p").iterdir()) == []
+
+
 def test_a_corrupt_shard_of_what_is_plotted_is_refused_in_one_line(grid_store, tmp_path, capsys):
     store = copy_tree(grid_store, tmp_path / "corrupt.zarr")
     shard = store / WRIST / "delta_patch" / "c" / "0" / "0" / "0"

@@ -163,10 +163,23 @@ def _target(args: argparse.Namespace) -> Outputs:
         if args.check:
             problems = check_store(target, src, progress=not (args.json or args.no_progress))
             summary["check"] = {"ok": not problems, "problems": problems}
-        figures, tables = _store_figures(args, target, src, summary) if _wants_figures(args) else ([], [])
+        figures, tables = _figures_after_check(args, target, src, summary) if _wants_figures(args) else ([], [])
     finally:
         src.close()
     return summary, figures, tables
+
+
+def _figures_after_check(args: argparse.Namespace, store, src, summary: dict) -> tuple[list[Rendered], list[Table]]:
+    """The store's figures; when they are refused after `--check` found problems, the refusal joins the problems
+    (which it would otherwise replace) and no figure is written."""
+    try:
+        return _store_figures(args, store, src, summary)
+    except PhrvlaError as e:
+        problems = summary.get("check", {}).get("problems")
+        if not problems:
+            raise
+        problems.append(f"no figures written: {e}")
+        return [], []
 
 
 def _store_figures(args: argparse.Namespace, store, src, summary: dict) -> tuple[list[Rendered], list[Table]]:
