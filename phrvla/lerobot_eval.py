@@ -20,8 +20,9 @@ builds them, so `compare_tables` puts LIBERO runs side by side like Meta-World o
 - the average is the mean of the groups, as the paper averages its four suites (with equal episodes
   per suite it equals lerobot's `overall.pc_success`, which is kept next to it as `lerobot_overall`).
 
-Meta-World runs (`--env.type=metaworld`), where lerobot 0.4.4 makes every task a group of its own, are read as
-phrvla-eval writes them: a task by its name (`reach-v3`) in its difficulty tier, a tier the mean of its tasks.
+Meta-World runs (`--env.type=metaworld`), where lerobot 0.4.4 makes every task named in `--env.task` a group of
+its own and a tier named there (`easy`) a group of its tasks by id, are read as phrvla-eval writes them: a task by
+its name (`reach-v3`) in its difficulty tier, a tier the mean of its tasks.
 
 A metric value may be a per-episode list (what lerobot 0.4.4's `eval_one` writes) or a scalar; a
 scalar counts as one value, as lerobot's own `_accumulate_to` counts it.
@@ -34,7 +35,7 @@ import math
 from pathlib import Path
 
 from phrvla.errors import PhrvlaError
-from phrvla.metaworld import tier_of  # the task lists only: no simulator import
+from phrvla.metaworld import TIERS, tier_of  # the task lists only: no simulator import
 
 FILENAME = "eval_info.json"
 LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")  # table order
@@ -62,11 +63,35 @@ def _rate(pc) -> float | None:
     return None if math.isnan(pc) else pc / 100
 
 
-def _as_metaworld(tasks: dict) -> tuple[dict, dict]:
-    """lerobot-eval's Meta-World results, where every task is a group of its own (`reach-v3/0`), as phrvla-eval
-    writes them: a task by its name in its difficulty tier, a tier the mean of its tasks (so that both evaluators'
-    runs share rows in one table, and the average is the mean of the tiers, as the paper's)."""
-    named = {name.split("/")[0]: {**t, "tier": tier_of(name.split("/")[0])} for name, t in tasks.items()}
+def _metaworld_task(group: str, task_id: int) -> str | None:
+    """The Meta-World task of lerobot-eval's (group, task id), as lerobot's `create_metaworld_envs` builds them: a
+    tier (`easy`) lists its tasks by id, any other group is one task (id 0), `metaworld-` prefix or not; None for
+    an entry that is not Meta-World."""
+    group = group.removeprefix("metaworld-")
+    if group in TIERS:
+        return TIERS[group][task_id] if 0 <= task_id < len(TIERS[group]) else None
+    return group if tier_of(group) and task_id == 0 else None
+
+
+def _as_metaworld(entries: list[tuple[str, int, list[float], list | None]]) -> tuple[dict, dict] | None:
+    """lerobot-eval's Meta-World results (`reach-v3/0`, or `easy/3` with `--env.task=easy`) as phrvla-eval writes
+    them: a task by its name in its difficulty tier (episodes of a task given twice pooled), a tier the mean of its
+    tasks (so that both evaluators' runs share rows in one table, and the average is the mean of the tiers, as the
+    paper's). None when some entry is not a Meta-World task."""
+    names = [_metaworld_task(group, task_id) for group, task_id, _, _ in entries]
+    if None in names:
+        return None
+    pooled: dict[str, tuple[list[float], list | None]] = {}
+    for name, (_, _, successes, episodes) in zip(names, entries, strict=True):
+        before, listed = pooled.get(name, ([], []))
+        pooled[name] = (before + successes, None if episodes is None or listed is None else listed + episodes)
+    named = {}
+    for tier in TIERS:  # rows in lerobot's tier order, tasks as listed within each
+        for name, (successes, episodes) in pooled.items():
+            if tier_of(name) == tier:
+                named[name] = {"tier": tier, "success_rate": _mean(successes), "num_episodes": len(successes)}
+                if episodes is not None:
+                    named[name]["episodes"] = [{"success": bool(e)} for e in episodes]
     tiers = {}
     for tier in dict.fromkeys(t["tier"] for t in named.values()):
         rows = [t for t in named.values() if t["tier"] == tier]
@@ -152,8 +177,9 @@ def read_eval_info(path: str | Path) -> dict:
             "num_episodes": len(pooled),
         }
 
-    if all(tier_of(g) for g in order) and len(entries) == len(order):  # one task per group: Meta-World
-        tasks, tiers = _as_metaworld(tasks)
+    metaworld = _as_metaworld(entries)
+    if metaworld is not None:
+        tasks, tiers = metaworld
     rates = [t["success_rate"] for t in tiers.values() if t["success_rate"] is not None]
     overall = info.get("overall") if isinstance(info.get("overall"), dict) else {}
     average = {

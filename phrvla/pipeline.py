@@ -73,6 +73,16 @@ PIPELINE_SETS_HELP = (
     "targets: [precompute] out; output_dir: the output directory's runs/; resume: when a run is short of its steps; "
     "dataset and root: [data]; a run's seeds: [train] seeds"
 )
+# options of the other steps that the pipeline gives them itself, by section, with where they come from
+SECTION_SETS = {
+    "[precompute]": ({"dataset", "root"}, "dataset and root: [data]"),
+    "[data] record": ({"out", "repo_id"}, "out: [data] root; repo_id: [data] repo_id"),
+    "[eval]": ({"policy_path", "out"}, "policy_path: each run's last checkpoint; out: the output directory's eval/"),
+}
+EVAL_PLACEHOLDERS = {  # what an [eval] command must place
+    "policy_path": 'each run\'s checkpoint, e.g. "--policy.path={policy_path}"',
+    "out": 'the run\'s evaluation directory, e.g. "--output_dir={out}"',
+}
 SECTIONS = {"base", "name", "description", "hardware", "output_dir", "data", "precompute", "train", "runs", "eval"}
 EXTERNAL_EVALUATORS = ("lerobot-eval",)  # [eval] command = [...] may run these
 SHAPES = {"name": str, "description": str, "hardware": str, "output_dir": str, "data": dict, "precompute": dict,
@@ -260,7 +270,7 @@ def _read(path: Path, depth: int = 0) -> dict:
     """The config's TOML, with its `base` chain merged in."""
     try:
         doc = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise PhrvlaError(f"cannot read pipeline config {path}: {e}") from e
     if "base" not in doc:
         return doc
@@ -330,12 +340,29 @@ def _check_shape(doc: dict, where: str) -> None:
         _check_name(r["name"], f"{where}: run name")
     for section, what in [(doc["train"], "[train]"), *((r, f"run '{r['name']}'") for r in doc["runs"])]:
         given = sorted(
-            PIPELINE_SETS & set(section) | ({"seed", "seeds"} & set(section) if section is not doc["train"] else set())
+            PIPELINE_SETS & {k.replace("-", "_") for k in section}
+            | ({"seed", "seeds"} & set(section) if section is not doc["train"] else set())
         )
         if given:  # was: silently overridden or ignored, or failing only when the run started
             raise PhrvlaError(
                 f"{where}: {what} sets `{given[0]}`, which the pipeline sets itself ({PIPELINE_SETS_HELP}); remove it"
             )
+    given_by = {"[precompute]": doc["precompute"], "[data] record": data.get("record", {}), "[eval]": {}}
+    if "command" not in doc.get("eval", {}):
+        given_by["[eval]"] = doc.get("eval", {})
+    for what, section in given_by.items():
+        keys, help_ = SECTION_SETS[what]
+        given = sorted(k for k in section if k.replace("-", "_") in keys)
+        if given:  # was: given twice on the step's command line, the config's value winning (argparse keeps the last)
+            raise PhrvlaError(f"{where}: {what} sets `{given[0]}`, which the pipeline sets itself ({help_}); remove it")
+    episodes = doc["precompute"].get("episodes")
+    if episodes is not None and not (
+        isinstance(episodes, (str, list)) or (isinstance(episodes, int) and not isinstance(episodes, bool))
+    ):
+        raise PhrvlaError(
+            f'{where}: `precompute.episodes` must be a string like "0-9,15", an integer or an array of them, '
+            f"got {_kind(episodes)}"
+        )
     names = [r["name"] for r in doc["runs"]]
     twice = next((n for n in names if names.count(n) > 1), None)
     if twice is not None:
@@ -358,6 +385,15 @@ def _check_shape(doc: dict, where: str) -> None:
                     f"{where}: `eval.command` argument '{arg}': unknown placeholder or stray brace ({e}); the "
                     "placeholders are {policy_path} and {out}, write {{ and }} for literal braces"
                 ) from e
+        for name, example in EVAL_PLACEHOLDERS.items():  # was: every run scoring one policy, or results never found
+            if not any(f"{{{name}}}" in str(a) for a in command):
+                raise PhrvlaError(f"{where}: `eval.command` never uses {{{name}}}; it must place {example}")
+        others = sorted(set(doc["eval"]) - {"command"})
+        if others:  # was: silently ignored
+            raise PhrvlaError(
+                f"{where}: [eval] has `command` and `{others[0]}`; with a command, its evaluator's options go in "
+                "the command itself"
+            )
 
 
 def _seeds(train: dict, where: str) -> list[int]:
@@ -442,7 +478,8 @@ def plan(p: Pipeline) -> list[Step]:
     for run in p.runs:
         for seed in p.seeds:
             tag = f"{run['name']}-s{seed}"
-            opts = {**p.train, **{k: v for k, v in run.items() if k != "name"}, "seed": seed}
+            # a run's policy_set adds to [train]'s, field by field (was: replaced it, dropping chunk size and the rest)
+            opts = _merged(p.train, {k: v for k, v in run.items() if k != "name"}) | {"seed": seed}
             if opts.get("vlm_path") == TINY:
                 opts["vlm_path"] = str(models / "smolvlm-tiny")
             run_dir = out / "runs" / tag
@@ -474,7 +511,24 @@ def plan(p: Pipeline) -> list[Step]:
     for s in steps:
         if s.cli not in EXTERNAL_EVALUATORS:  # lerobot-eval's options are its own (documented next to the config)
             _check_argv(s.cli, s.argv, _where(p, s.name))
+        else:  # found now, not after the first run has trained
+            try:
+                external_command(s.cli)
+            except PhrvlaError as e:
+                raise PhrvlaError(f"{_where(p, s.name)}: {e}") from e
     return steps
+
+
+def external_command(cli: str) -> str:
+    """The executable of an external evaluator: on PATH, else beside this Python (a venv's bin/, which `make demo`
+    and `.venv/bin/phrvla-pipeline` do not put on PATH)."""
+    import sys
+
+    beside = Path(sys.executable).parent / cli
+    found = shutil.which(cli) or (str(beside) if os.access(beside, os.X_OK) else None)
+    if found is None:
+        raise PhrvlaError(f"{cli} is neither on PATH nor in {beside.parent}; install lerobot in this environment")
+    return found
 
 
 def _episodes_arg(precompute: dict) -> str | None:
@@ -575,6 +629,8 @@ def _train_todo(argv: list[str], where: str, episodes: str | None = None) -> lis
     state = last / "training_state"
     try:
         step, why = _run_mismatch(args, state, episodes)
+    except PhrvlaError as e:  # e.g. the dataset it compares the run with is not where [data] says
+        raise PhrvlaError(f"{where}: {e}") from e
     except (OSError, ValueError, KeyError) as e:
         raise PhrvlaError(
             f"{where}: the last checkpoint of {args.output_dir} is missing or damaged ({type(e).__name__}); point "
@@ -836,26 +892,34 @@ def run(p: Pipeline, *, dry_run: bool = False) -> Path | None:
     # a store or run the config changed is refused before any step runs: a precompute would extend or replace the
     # store a run trained on, and restoring the config could not undo that (the precompute steps first: they say
     # which stores they replace). The main loop asks each step again: a recording may have changed its answer
-    for s in p.steps:
-        if s.cli in ("phrvla-precompute", "phrvla-train"):
-            s.todo()
+    record = next((s for s in p.steps if s.cli == "phrvla-make-metaworld"), None)
+    # a dataset to record first: the steps after it are asked once it is there (was: refused, the dataset missing
+    # that the recording would make); a dry run cannot ask them
+    recording = record is not None and record.todo() is not None
+    if not recording:
+        for s in p.steps:
+            if s.cli in ("phrvla-precompute", "phrvla-train"):
+                s.todo()
     ran = set()  # the steps run (or, in a dry run, that would run)
     for s in p.steps:
-        extra = s.todo()
+        unknown = dry_run and recording and s is not record
+        extra = [] if unknown else s.todo()
         if extra is None and s.after not in ran:
             print(f"pipeline {p.name}: skip (done): {s.name}")
             continue
         ran.add(s.name)
         argv = [*s.argv, *(extra or [])]
-        print(
-            f"pipeline {p.name}: {s.name}{' (resuming)' if extra else ''}\n  $ {shlex.join([s.cli, *argv])}", flush=True
-        )
+        how = " (or skip: decided once the dataset is recorded)" if unknown else " (resuming)" if extra else ""
+        print(f"pipeline {p.name}: {s.name}{how}\n  $ {shlex.join([s.cli, *argv])}", flush=True)
         if dry_run:
             continue
         if s.cli in EXTERNAL_EVALUATORS:
             import subprocess
 
-            rc = subprocess.run([s.cli, *argv]).returncode
+            try:
+                rc = subprocess.run([external_command(s.cli), *argv]).returncode
+            except OSError as e:  # was: a traceback (e.g. no lerobot-eval on PATH under `make demo`)
+                raise PhrvlaError(f"pipeline {p.name}: step '{s.name}': cannot run {s.cli}: {e}") from e
         else:
             rc = run_cli(s.cli, _parser(s.cli).main, argv, f"re-run phrvla-pipeline {p.path} to resume")
         if rc == 130:  # the step was interrupted (its own line said so): the pipeline is too
@@ -901,13 +965,23 @@ def _how_averaged(p: Pipeline, results: dict[str, dict]) -> list[str]:
     """For lerobot-eval results: where the figures come from and how the average is formed."""
     if "command" not in p.eval:
         return []  # Meta-World: the table as phrvla-eval writes it
+    from phrvla.metaworld import TIERS
     from phrvla.metaworld.evaluate import _pct
 
     pooled = ", ".join(f"{k} {_pct(r['average']['lerobot_overall']['success_rate'])}" for k, r in results.items())
+    if results and all(set(r["tiers"]) <= set(TIERS) for r in results.values()):  # read as Meta-World's
+        how = (
+            "a task is its success over its episodes, a difficulty tier the mean of its tasks, the average the mean "
+            "of the tiers (as phrvla-eval forms them)"
+        )
+    else:
+        how = (
+            "a suite is its success over all its episodes (lerobot's `per_group` `pc_success`), the average the mean "
+            "of the suites, as the paper averages them"
+        )
     return [
-        "Success rates from lerobot-eval's `eval_info.json`: a suite is its success over all its episodes "
-        "(lerobot's `per_group` `pc_success`), the average the mean of the suites, as the paper averages them. "
-        f"lerobot's own overall figure (all episodes pooled): {pooled}.",
+        f"Success rates from lerobot-eval's `eval_info.json`: {how}. lerobot's own overall figure (all episodes "
+        f"pooled): {pooled}.",
         "",
     ]
 
@@ -920,10 +994,11 @@ def write_results(p: Pipeline) -> Path:
     results = {f"{r['name']}-s{s}": read(p.output_dir / "eval" / f"{r['name']}-s{s}") for r in p.runs for s in p.seeds}
     summary = {}
     for r in p.runs:
-        avgs = [results[f"{r['name']}-s{s}"]["average"]["success_rate"] or 0.0 for s in p.seeds]
+        avgs = [results[f"{r['name']}-s{s}"]["average"]["success_rate"] for s in p.seeds]
+        known = None not in avgs  # a run without a success rate (no episode) is not counted as 0 %
         summary[r["name"]] = {
-            "mean": statistics.fmean(avgs),
-            "std": statistics.stdev(avgs) if len(avgs) > 1 else None,  # one seed: no spread to tell
+            "mean": statistics.fmean(avgs) if known else None,
+            "std": statistics.stdev(avgs) if known and len(avgs) > 1 else None,  # one seed: no spread to tell
             "seeds": p.seeds,
         }
     lines = [
@@ -948,6 +1023,8 @@ def write_results(p: Pipeline) -> Path:
             f"| {k} | {v['mean']:.3f} ± {v['std']:.3f} | {len(v['seeds'])} |"
             if v["std"] is not None
             else f"| {k} | {v['mean']:.3f} (one seed: no spread) | 1 |"
+            if v["mean"] is not None
+            else f"| {k} | – (a seed has no success rate) | {len(v['seeds'])} |"
             for k, v in summary.items()
         ),
     ]

@@ -11,6 +11,7 @@ import pytest
 
 from phrvla.errors import PhrvlaError
 from phrvla.lerobot_eval import read_eval_info
+from phrvla.metaworld import TIERS
 from phrvla.metaworld.evaluate import compare_tables
 
 
@@ -95,6 +96,28 @@ def test_metaworld_runs_are_read_by_task_name_in_tiers(tmp_path):
     assert "| Easy | 75.0% |" in lines and "| reach-v3 (Easy) | 100.0% |" in lines
 
 
+def test_metaworld_tiers_and_prefixed_names_are_read_by_task_name(tmp_path):
+    """`--env.task=easy` makes a group `easy` of its tasks by id, `metaworld-reach-v3` a group of one (was: rows
+    `easy/0`, `easy/1`, ... apart from phrvla-eval's, and a prefixed name not read as Meta-World)."""
+    T, F = True, False
+    info = _eval_info({"easy": [[T, T], [F, F], [T, F]], "metaworld-basketball-v3": [[T, F]]})
+    results = read_eval_info(_dump(info, tmp_path / "eval"))
+    first = TIERS["easy"][:3]
+    assert list(results["tasks"]) == [*first, "basketball-v3"]
+    assert [results["tasks"][t]["success_rate"] for t in first] == [1.0, 0.0, 0.5]
+    assert results["tiers"]["easy"] == {"success_rate": 0.5, "num_tasks": 3, "num_episodes": 6}
+    assert results["tiers"]["medium"]["success_rate"] == 0.5 and results["average"]["success_rate"] == 0.5
+    # a task given twice (as itself and within its tier) is one row, its episodes pooled
+    info = _eval_info({"easy": [[T, T]], first[0]: [[F, F]]})
+    results = read_eval_info(_dump(info, tmp_path / "twice"))
+    assert list(results["tasks"]) == [first[0]] and results["tasks"][first[0]]["num_episodes"] == 4
+    assert results["tasks"][first[0]]["success_rate"] == 0.5
+    assert [e["success"] for e in results["tasks"][first[0]]["episodes"]] == [T, T, F, F]
+    # a task id past the tier's list is no Meta-World run: read as groups, as LIBERO's
+    info = _eval_info({"easy": [[T]] * (len(TIERS["easy"]) + 1)})
+    assert "easy/28" in read_eval_info(_dump(info, tmp_path / "beyond"))["tasks"]
+
+
 def test_scalar_metrics_count_as_lerobot_accumulates_them(tmp_path, monkeypatch):
     """lerobot's eval_policy_all aggregates canned task metrics, one of them scalars (older eval_one)."""
     from lerobot.scripts import lerobot_eval
@@ -158,7 +181,10 @@ def test_a_file_written_by_lerobots_own_eval_agrees_with_lerobots_figures(tmp_pa
 
     # reach-v3's expert succeeds from seed 0 within 48 steps but not from seed 1 (tests/test_metaworld.py);
     # nothing succeeds in 3 steps
-    envs = {"easy": {0: vec("reach-v3", 48), 1: vec("reach-v3", 3)}, "push-v3": {0: vec("push-v3", 3)}}
+    # as lerobot builds `--env.task=easy,push-v3` (a tier: its tasks by id; a task: a group of its own), two of the
+    # tier's 28 tasks only
+    easy = TIERS["easy"].index("reach-v3")
+    envs = {"easy": {easy: vec("reach-v3", 48), 0: vec(TIERS["easy"][0], 3)}, "push-v3": {0: vec("push-v3", 3)}}
     same = lambda x: x  # noqa: E731 (no pre/post-processing: the stand-in ignores observations)
     try:
         info = eval_policy_all(envs, StandIn(), same, same, same, same, n_episodes=2, start_seed=0)
@@ -169,19 +195,23 @@ def test_a_file_written_by_lerobots_own_eval_agrees_with_lerobots_figures(tmp_pa
     info = json.loads(json.dumps(info))  # what eval_main's json.dump writes is what is read
     results = read_eval_info(_dump(info, tmp_path))
 
-    assert info["per_task"][0]["metrics"]["successes"] == [True, False]  # the data are not all failures
-    assert set(results["tiers"]) == set(info["per_group"]) == {"easy", "push-v3"}
-    for group, theirs in info["per_group"].items():
-        assert results["tiers"][group]["success_rate"] == pytest.approx(theirs["pc_success"] / 100)
-        assert results["tiers"][group]["num_episodes"] == theirs["n_episodes"]
+    reach = next(t for t in info["per_task"] if t["task_group"] == "easy" and t["task_id"] == easy)
+    assert reach["metrics"]["successes"] == [True, False]  # the data are not all failures
+    tasks = results["tasks"]
+    assert sorted(tasks) == sorted(["reach-v3", TIERS["easy"][0], "push-v3"])  # by name, as phrvla-eval's
+    assert tasks["reach-v3"]["success_rate"] == 0.5 and tasks["reach-v3"]["tier"] == "easy"
+    assert tasks["push-v3"]["tier"] == "hard"
+    # a tier lerobot evaluated as one group is that group (equal episodes per task); a task named alone is its tier
+    for tier, group in (("easy", "easy"), ("hard", "push-v3")):
+        theirs = info["per_group"][group]
+        assert results["tiers"][tier]["success_rate"] == pytest.approx(theirs["pc_success"] / 100)
+        assert results["tiers"][tier]["num_episodes"] == theirs["n_episodes"]
     assert results["tiers"]["easy"]["success_rate"] == 0.25  # 1 success in 4 episodes
-    assert sorted(results["tasks"]) == ["easy/0", "easy/1", "push-v3/0"]
-    assert results["tasks"]["easy/0"]["success_rate"] == 0.5
+    assert results["average"]["success_rate"] == 0.125  # the mean of the tiers
     assert results["average"]["num_episodes"] == info["overall"]["n_episodes"] == 6
     assert results["average"]["lerobot_overall"]["success_rate"] == pytest.approx(info["overall"]["pc_success"] / 100)
     table = compare_tables({"x": results})
-    assert f"| push-v3 | {info['per_group']['push-v3']['pc_success']:.1f}% |" in table
-    assert "| Easy | 25.0% |" in table  # a Meta-World tier name keeps its Meta-World label
+    assert "| Easy | 25.0% |" in table and "| reach-v3 (Easy) | 50.0% |" in table and "| Hard | 0.0% |" in table
 
 
 def _pipeline(tmp_path: Path):

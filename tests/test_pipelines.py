@@ -165,6 +165,24 @@ DATA = '[data]\nrepo_id = "{repo}"\nroot = "{root}"\n'.format(repo=REPO_ID, root
         (RUNS, RUNS + '[eval]\ntasks = ["reach-v3"]\nepisodes = 0\n',
          "step 'evaluate phr-s0': --episodes 0 and --batch-size 1 must be >= 1"),
         (RUNS, RUNS + '[eval]\ncommand = "lerobot-eval"\n', "`eval.command` must be an array of strings"),
+        # options the pipeline gives the other steps (were: given twice, the config's winning: every run evaluated
+        # one checkpoint, or precompute reading another dataset than training)
+        (RUNS, RUNS + '[eval]\ntasks = ["reach-v3"]\npolicy_path = "/x"\n',
+         "[eval] sets `policy_path`, which the pipeline sets itself (policy_path: each run's last checkpoint"),
+        (RUNS, RUNS + '[eval]\ntasks = ["reach-v3"]\nout = "/x"\n', "[eval] sets `out`, which the pipeline sets"),
+        ('store.zarr"\n', 'store.zarr"\nroot = "/elsewhere"\n', "[precompute] sets `root`, which the pipeline sets "
+                                                              "itself (dataset and root: [data])"),
+        ('root = "/data"', 'root = "/data"\nrecord = { tasks = ["reach-v3"], out = "/x" }',
+         "[data] record sets `out`, which the pipeline sets itself (out: [data] root"),
+        ("steps = 2", 'steps = 2\noutput-dir = "/x"', "[train] sets `output_dir`, which the pipeline sets itself"),
+        (RUNS, RUNS + '[eval]\ncommand = ["lerobot-eval", "--output_dir={out}"]\n',  # was: one policy for every run
+         "`eval.command` never uses {policy_path}; it must place each run's checkpoint"),
+        (RUNS, RUNS + '[eval]\ncommand = ["lerobot-eval", "--policy.path={policy_path}"]\n',  # was: results never found
+         "`eval.command` never uses {out}; it must place the run's evaluation directory"),
+        (RUNS, RUNS + '[eval]\ncommand = ["lerobot-eval", "--policy.path={policy_path}", "--output_dir={out}"]\n'
+         "episodes = 10\n", "[eval] has `command` and `episodes`; with a command, its evaluator's options go in"),
+        ('store.zarr"\n', 'store.zarr"\nepisodes = false\n',  # was: an IndexError
+         '`precompute.episodes` must be a string like "0-9,15", an integer or an array of them, got true or false'),
         (RUNS, RUNS + '[eval]\ncommand = ["lerobot-eval", "--x={policy}"]\n',
          "`eval.command` argument '--x={policy}': unknown placeholder or stray brace ('policy'); the placeholders are "
          "{policy_path} and {out}"),
@@ -177,6 +195,43 @@ def test_a_config_of_the_wrong_shape_is_one_line_naming_the_key(tmp_path, capsys
     line = _error(rc, err)
     assert line.startswith(f"phrvla-pipeline: error: pipeline config {tmp_path / 'exp.toml'}") and why in line
     assert printed == ""  # refused before any step
+
+
+def test_a_config_that_is_not_utf8_is_one_line(tmp_path, capsys):
+    config = tmp_path / "exp.toml"
+    config.write_bytes('name = "exp"  # café\n'.encode("latin-1"))  # was: a UnicodeDecodeError traceback
+    rc, printed, err = _cli(capsys, config, "--dry-run")
+    assert f"cannot read pipeline config {config}: 'utf-8' codec can't decode" in _error(rc, err)
+
+
+def test_a_runs_policy_set_adds_to_the_train_sections(tmp_path):
+    text = BASE.format(out="/o", repo=REPO_ID, root="/data", siglip="x", vlm="y", policy_set=_policy_set())
+    own = 'name = "phr"\nlambda = 0.02\npolicy_set = { chunk_size = 8, freeze_vision_encoder = false }\n'
+    p = load(_write(tmp_path, text.replace('name = "phr"\nlambda = 0.02\n', own)))
+
+    def fields(step: str) -> set[str]:
+        argv = next(s.argv for s in p.steps if s.name == step)
+        return {argv[i + 1] for i, a in enumerate(argv) if a == "--policy-set"}
+
+    phr, baseline = fields("train phr-s0"), fields("train baseline-s0")
+    assert {"chunk_size=8", "freeze_vision_encoder=false"} <= phr and "chunk_size=10" in baseline
+    # every other [train] field is kept (was: the run's table replaced [train]'s: chunk 50, 512 px images)
+    assert phr - {"chunk_size=8", "freeze_vision_encoder=false"} == baseline - {"chunk_size=10"}
+    assert len(baseline) == len(_policy_set().split(" = ")) - 1
+
+
+def test_an_external_evaluator_is_found_beside_this_python_or_refused_when_loaded(tmp_path, monkeypatch):
+    from phrvla.pipeline import external_command
+
+    command = '[eval]\ncommand = ["lerobot-eval", "--policy.path={policy_path}", "--output_dir={out}"]\n'
+    text = BASE.format(out="/o", repo=REPO_ID, root="/data", siglip="x", vlm="y", policy_set=_policy_set()) + command
+    monkeypatch.setenv("PATH", str(tmp_path))  # as `.venv/bin/phrvla-pipeline` runs without the venv on PATH
+    beside = Path(sys.executable).parent / "lerobot-eval"
+    assert external_command("lerobot-eval") == str(beside)  # was: a FileNotFoundError traceback, after training
+    assert [s.cli for s in load(_write(tmp_path, text)).steps].count("lerobot-eval") == 2
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "bin" / "python"))
+    with pytest.raises(PhrvlaError, match=r"step 'evaluate phr-s0': lerobot-eval is neither on PATH nor in "):
+        load(_write(tmp_path, text))  # before any step runs
 
 
 def test_a_target_camera_the_store_will_not_hold_is_refused_before_any_step(
@@ -440,6 +495,21 @@ def test_a_run_whose_first_save_was_cut_is_trained_again_as_the_trainer_would(re
     assert rc == 0 and "pipeline exp: train phr-s0\n" in printed and "skip (done): train baseline-s0" in printed
     rc, printed, _ = _cli(capsys, rerun())
     assert rc == 0 and json.loads((ckpts / "last" / "training_state" / "training_step.json").read_text())["step"] == 2
+
+
+@pytest.mark.slow
+def test_a_dataset_the_config_records_is_not_required_before_its_recording(rerun, tmp_path, dataset_root, capsys):
+    gone = tmp_path / "gone"
+    record = f'root = "{gone}"\nrecord = {{ tasks = ["reach-v3"], episodes_per_task = 1 }}'
+    rc, printed, err = _cli(capsys, rerun((f'root = "{dataset_root}"', record)), "--dry-run")
+    assert rc == 0, err  # was: refused, "dataset root ... does not exist", so the recording never ran
+    steps = [line for line in printed.splitlines() if line.startswith("pipeline exp: ")]
+    assert steps[1] == "pipeline exp: record demonstrations"  # after the "sized for" line
+    assert "pipeline exp: train phr-s0 (or skip: decided once the dataset is recorded)" in steps
+    # with no recording to make it, the refusal names the step it comes from (was: no step, a CLI flag's advice)
+    rc, _, err = _cli(capsys, rerun((f'root = "{dataset_root}"', f'root = "{gone}"')), "--dry-run")
+    line = _error(rc, err)
+    assert "step 'train phr-s0': " in line and f"{gone} does not exist" in line
 
 
 @pytest.mark.slow
