@@ -153,8 +153,11 @@ def _load_metadata(repo_id: str, root: Path | None):
         if not info.get("total_episodes") or not (local / "meta" / "episodes").is_dir():
             raise PhrvlaError(f"dataset {local} has no episodes; record or convert some first")
         fps = info.get("fps")
-        if isinstance(fps, bool) or not isinstance(fps, int | float) or not fps > 0:
-            raise PhrvlaError(f"{local / 'meta' / 'info.json'}: fps must be a positive number, got {fps!r}; repair it")
+        if isinstance(fps, bool) or not isinstance(fps, int | float) or not fps > 0 or fps != int(fps):
+            raise PhrvlaError(  # a fraction was truncated (0.1 recorded as 0, 10.5 as 10)
+                f"{local / 'meta' / 'info.json'}: fps must be a positive whole number, as LeRobot records it, got "
+                f"{fps!r}; repair it"
+            )
         missing = [p for p in ("tasks.parquet", "episodes/*/*.parquet") if not any((local / "meta").glob(p))]
         incomplete = (
             f"dataset {local} is incomplete: no meta/{missing[0]}; restore it from the dataset's source, or download "
@@ -397,6 +400,13 @@ class LeRobotSource:
         when the run reaches it."""
         for cam in cameras:
             if self.cameras[cam].stored_as != "video":
+                path = self._data_paths[self.episodes[0].index]
+                if path.is_file() and cam not in pq.read_schema(path).names:  # was: every episode failing alone
+                    raise PhrvlaError(
+                        f"dataset {self.root}: meta/info.json declares camera '{cam}' as images in the data files, "
+                        f"but {path.relative_to(self.root)} has no such column; fix its dtype in meta/info.json "
+                        "(a video camera's is 'video')"
+                    )
                 try:
                     self.decode(self.episodes[0], cam, 0, 1)
                 except UnsupportedImages:
@@ -440,6 +450,10 @@ class LeRobotSource:
                     raise ValueError(part)  # e.g. "1--2" or "-2-1" (no negative episode numbers), or ""
                 if "-" in part:
                     a, b = (x.strip() for x in part.split("-", 1))
+                    if not a and b:  # "-1" read as Python's last item would be another selection
+                        log.warning(
+                            "--episodes '%s' is the range 0-%s (for the last episode, give its number)", part, b
+                        )
                     lo, hi = int(a) if a else 0, int(b) if b else last
                     if lo > hi and b:
                         raise PhrvlaError(f"--episodes '{spec}': range '{part}' is reversed; write it as '{hi}-{lo}'")
@@ -461,18 +475,24 @@ class LeRobotSource:
             raise PhrvlaError(f"--episodes names episodes {listed(missing)} that the dataset lacks (it has 0..{last})")
         return [e for e in self.episodes if e.index in wanted]
 
-    def missing_files(self, episodes: list[int]) -> list[Path]:
-        """The data and video files of `episodes` that are not on disk (a `LeRobotDataset` would go to the hub
-        for them)."""
+    def episode_files(self, episodes: list[int]) -> dict[int, list[Path]]:
+        """The data file and video files of each of `episodes`."""
         wanted = set(episodes)
         cols = self.meta.episodes.select_columns(["episode_index", "data/chunk_index", "data/file_index"]).to_dict()
         files = {
-            self.root / self.meta.data_path.format(chunk_index=int(c), file_index=int(f))
+            int(i): [self.root / self.meta.data_path.format(chunk_index=int(c), file_index=int(f))]
             for i, c, f in zip(cols["episode_index"], cols["data/chunk_index"], cols["data/file_index"], strict=True)
             if int(i) in wanted
         }
-        files |= {path for (e, _), path in self._video_paths.items() if e in wanted}
-        return sorted(p for p in files if not p.is_file())
+        for (e, _), path in self._video_paths.items():
+            if e in wanted:
+                files[e].append(path)
+        return files
+
+    def missing_files(self, episodes: list[int]) -> list[Path]:
+        """The data and video files of `episodes` that are not on disk (a `LeRobotDataset` would go to the hub
+        for them)."""
+        return sorted({p for files in self.episode_files(episodes).values() for p in files if not p.is_file()})
 
     def video_path(self, episode: Episode, camera: str) -> Path:
         return self._video_paths[(episode.index, camera)]

@@ -174,8 +174,8 @@ def mark_with_frames(store: TargetStore, src: LeRobotSource, positions: list[int
 def _encoder_mismatch(store: TargetStore, info: dict) -> str | None:
     e = store.attrs["encoder"]
     for key in ("name", "weights_sha256", "config_sha256", "image_size", "num_patches", "dim"):
-        if key not in e:  # config_sha256: stores made before session 11 lack it
-            continue
+        if key == "config_sha256" and key not in e:  # stores made before session 11 lack it; the others are
+            continue  # required when the store opens (was: any key absent skipped, so other weights resumed it)
         if e[key] != info[key]:
             return (
                 f"encoder {e['name']} from {e['checkpoint']} ({key} {e[key]}), "
@@ -186,6 +186,21 @@ def _encoder_mismatch(store: TargetStore, info: dict) -> str | None:
 
 def _refuse(out: Path, why: str) -> PhrvlaError:
     return PhrvlaError(f"{out} was made with {why}; pass --overwrite to replace it, or choose another --out")
+
+
+def _check_files_present(src: LeRobotSource, episodes: list[Episode]) -> None:
+    """Refuses a selection none of whose episodes has all its files (was: an empty store, every episode failed);
+    an episode missing a file while others are whole fails alone, as a damaged one does."""
+    files = src.episode_files([e.index for e in episodes])
+    gone = {p for p in set().union(*files.values()) if not p.is_file()}
+    if gone and all(gone.intersection(f) for f in files.values()):
+        first = min(gone)
+        more = f" (and {len(gone) - 1} more)" if len(gone) > 1 else ""
+        raise PhrvlaError(
+            f"dataset {src.root} is incomplete: {first.relative_to(src.root)}{more} is missing, so none of the "
+            f"{len(episodes)} selected episodes can be encoded; restore the files from the dataset's source, or fix "
+            "the paths in meta/info.json"
+        )
 
 
 def _check_out_path(out: Path) -> None:
@@ -692,6 +707,7 @@ def open_source(cfg: PrecomputeConfig) -> tuple[LeRobotSource, list[str], list[E
             if why:
                 raise _refuse(out, why)
         src.check_frames(cameras)
+        _check_files_present(src, episodes)
         lacking = [k for k in ("observation.state", "action") if k not in src.meta.features]
         if lacking:  # the store is fine, but the time spent on it would be lost on this dataset
             log.warning(

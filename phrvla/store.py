@@ -20,6 +20,7 @@ Rows of episodes not computed yet are unwritten and read as NaN (the fill value)
 from __future__ import annotations
 
 import errno
+import json
 import os
 import re
 import shutil
@@ -47,6 +48,15 @@ PATCH_ARRAYS = ("patch", "delta_patch")
 MEAN_ARRAYS = ("mean", "delta_mean")
 ARRAYS = PATCH_ARRAYS + MEAN_ARRAYS
 META_EPISODE_ARRAYS = ("episode_index", "first_index", "last_index", "complete")
+# the keys of the root attributes' tables that every store records (format 1 on); a table's other keys are
+# optional: encoder.config_sha256 (since format 3), layout.cname (since format 2; zstd before)
+ROOT_TABLES = {
+    "dataset": ("repo_id", "root", "codebase_version", "fps", "total_frames", "total_episodes", "fingerprint"),
+    "encoder": ("name", "checkpoint", "source", "resolved_path", "revision", "weights_sha256", "random_init",
+                "model_class", "preprocessing", "num_parameters", "image_size", "patch_size", "patch_grid", "dim",
+                "frame_latent", "num_patches"),
+    "layout": ("chunk_rows", "shard_rows", "clevel", "dtype"),
+}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -370,7 +380,9 @@ class TargetStore:
         if a.get("format") != FORMAT:
             raise PhrvlaError(f"{where} is not a phrvla target store")
         version = a.get("format_version")
-        if not isinstance(version, int) or version > FORMAT_VERSION:
+        if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+            raise damaged(self.path, f"its format_version {json.dumps(version)} is not a version number")
+        if version > FORMAT_VERSION:
             raise PhrvlaError(
                 f"{where} has format version {version}, newer than this phrvla reads ({FORMAT_VERSION}); upgrade phrvla"
             )
@@ -379,8 +391,14 @@ class TargetStore:
             for k in ("dataset", "encoder", "cameras", "num_frames", "num_patches", "dim", "dtype", "layout")
             if k not in a
         ]
+        for table, keys in ROOT_TABLES.items():  # what every phrvla-made store records (was: a KeyError, later)
+            if table in a and not isinstance(a[table], dict):
+                raise damaged(self.path, f"its root attribute {table} is {json.dumps(a[table])[:40]}, not a table")
+            missing += [f"{table}.{k}" for k in keys if table in a and k not in a[table]]
         if missing:
             raise damaged(self.path, f"its root attributes lack {', '.join(missing)}")
+        if a["dtype"] not in ("float16", "float32"):
+            raise damaged(self.path, f"its dtype {json.dumps(a['dtype'])} is neither float16 nor float32")
         if version >= 3 and FRAMES_DIGEST not in self.root.get("meta", {}):
             raise DamagedStoreError(
                 f"{where} is incomplete: missing 'meta/{FRAMES_DIGEST}'; recreate it with --overwrite"
@@ -407,6 +425,9 @@ class TargetStore:
             want = (n, p, d) if name in PATCH_ARRAYS else (n, d)
             if shape != want:
                 raise damaged(self.path, f"{cam}/{name} has shape {shape}, expected {want}")
+            dtype = self.root[cam][name].dtype
+            if dtype != np.dtype(a["dtype"]):  # was: a reshape error on resume, false problems under --check
+                raise damaged(self.path, f"{cam}/{name} holds {dtype}, but the store says {a['dtype']}")
         last = self.read("meta", "last_index")
         if num_eps and int(last[-1]) + 1 != n:
             raise damaged(self.path, f"its episodes end at row {int(last[-1])}, but it has {n} rows")

@@ -53,6 +53,19 @@ def build_siglip(
     return path
 
 
+def synthetic_encoder(num_patches: int, dim: int) -> dict:
+    """The store attributes of an encoder that never ran, for stores of synthetic latents (benchmarks, unit tests):
+    every field a store records, named `synthetic` and marked random_init, so no summary takes them for a model's."""
+    from phrvla.encoders.base import EncoderInfo
+
+    none = "none (synthetic latents, no encoder ran)"
+    return EncoderInfo(
+        name="synthetic", checkpoint=none, source="local", resolved_path=none, revision=None, weights_sha256=none,
+        config_sha256=none, random_init=True, model_class=none, preprocessing=none, num_parameters=0,
+        image_size=(1, num_patches), patch_size=1, patch_grid=(1, num_patches), dim=dim, frame_latent=none,
+    ).to_json()  # fmt: skip
+
+
 def build_vjepa2(
     path: str | Path,
     *,

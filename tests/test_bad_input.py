@@ -469,6 +469,15 @@ def _cut_root_metadata(store: Path) -> None:
     (store / "zarr.json").write_text(text[: len(text) // 2])
 
 
+def _drop_attr(table: str, key: str):
+    def drop(store: Path) -> None:
+        root = json.loads((store / "zarr.json").read_text())
+        del root["attributes"][table][key]
+        (store / "zarr.json").write_text(json.dumps(root))
+
+    return drop
+
+
 def _reshape_mean(store: Path) -> None:
     meta = json.loads((store / WRIST / "mean" / "zarr.json").read_text())
     meta["shape"][0] -= 1
@@ -487,8 +496,19 @@ def _reshape_mean(store: Path) -> None:
         # cut before its format: was "exists and is not a phrvla target store" (never deleted, even with --overwrite)
         (lambda store: (store / "zarr.json").write_text(""), "is damaged: its root zarr.json is empty"),
         (lambda store: (store / "zarr.json").unlink(), "is damaged: its root zarr.json is missing"),
+        # were: a resume with any weights (nothing to compare them with), and a KeyError even with --overwrite
+        (_drop_attr("encoder", "weights_sha256"), "is damaged: its root attributes lack encoder.weights_sha256"),
+        (_drop_attr("dataset", "fingerprint"), "is damaged: its root attributes lack dataset.fingerprint"),
     ],
-    ids=["array-lost", "root-metadata-cut", "array-shape-changed", "root-metadata-empty", "root-metadata-lost"],
+    ids=[
+        "array-lost",
+        "root-metadata-cut",
+        "array-shape-changed",
+        "root-metadata-empty",
+        "root-metadata-lost",
+        "weights-hash-lost",
+        "fingerprint-lost",
+    ],  # fmt: skip
 )
 def test_overwrite_replaces_a_store_that_cannot_be_opened(
     tmp_path, dataset_root, siglip_store, siglip_dir, capsys, damage, message
@@ -603,9 +623,11 @@ def test_missing_metadata_files_and_a_bad_fps_are_named_not_blamed_on_the_hub(tm
         assert f"dataset {bad} is incomplete: no meta/{want}; restore it" in _error_line(capsys, "phrvla-inspect")
     bad = copy_tree(dataset_root, tmp_path / "fps")
     info = json.loads((bad / "meta" / "info.json").read_text())
-    (bad / "meta" / "info.json").write_text(json.dumps({**info, "fps": "ten"}))  # was: int('ten') traceback
-    assert inspect(bad) == 2
-    assert "meta/info.json: fps must be a positive number, got 'ten'" in _error_line(capsys, "phrvla-inspect")
+    for fps in ("ten", 10.5, 0.1):  # were: int('ten') traceback; 10 and 0 recorded
+        (bad / "meta" / "info.json").write_text(json.dumps({**info, "fps": fps}))
+        assert inspect(bad) == 2
+        want = f"meta/info.json: fps must be a positive whole number, as LeRobot records it, got {fps!r}"
+        assert want in _error_line(capsys, "phrvla-inspect")
 
 
 def test_episode_indices_that_are_not_their_positions_are_refused(tmp_path, dataset_root, siglip_dir, capsys):
@@ -717,3 +739,45 @@ def test_check_of_a_store_whose_camera_became_images_is_one_report(tmp_path, dat
     assert inspect(siglip_store, "--check", "--root", images) == 1  # was: a KeyError traceback
     out = capsys.readouterr()
     assert "Traceback" not in out.err and "dataset fingerprint differs" in out.out
+
+
+def test_a_camera_declared_images_without_their_column_is_refused_before_the_store(
+    tmp_path, dataset_root, siglip_dir, capsys
+):
+    images = copy_tree(dataset_root, tmp_path / "images")
+    info = json.loads((images / "meta" / "info.json").read_text())
+    info["features"][FRONT]["dtype"] = "image"  # a video camera edited: its frames are in no data column
+    (images / "meta" / "info.json").write_text(json.dumps(info))
+    out = tmp_path / "s.zarr"
+    assert precompute(*_base(images, siglip_dir, out)) == 2  # was: every episode failed (IndexError), exit 1
+    line = _error_line(capsys)
+    assert f"meta/info.json declares camera '{FRONT}' as images in the data files, but data/chunk-000/" in line
+    assert "has no such column; fix its dtype in meta/info.json" in line and not out.exists()  # no empty store
+
+
+def test_a_selection_whose_episodes_all_lack_a_file_is_refused_before_the_store(
+    tmp_path, split_dataset_root, siglip_dir, capsys
+):
+    root = copy_tree(split_dataset_root, tmp_path / "split")
+    videos = sorted((root / "videos" / WRIST).rglob("*.mp4"))  # one per episode
+    for video in videos[:2]:
+        video.unlink()  # e.g. not downloaded (yet)
+    args = ["--dataset", "phrvla/split", "--root", root, "--encoder", "siglip", "--encoder-path", siglip_dir]
+    out = tmp_path / "s.zarr"
+    assert precompute(*args, "--out", out, "--episodes", "0-1") == 2  # was: an empty store, both episodes failed
+    line = _error_line(capsys)
+    assert (
+        f"dataset {root} is incomplete: {videos[0].relative_to(root)} (and 1 more) is missing, so none of the 2" in line
+    )
+    assert not out.exists()
+    assert precompute(*args, "--out", out, "--episodes", "0-2") == 1  # one whole episode: written, the others fail
+    assert zarr.open_group(out, mode="r")["meta"]["complete"][:].tolist() == [False, False, True, False, False, False]
+
+
+def test_an_open_start_episode_range_is_said_to_start_at_0(dataset_root, caplog):
+    from phrvla.dataset import LeRobotSource
+
+    with caplog.at_level("WARNING", logger="phrvla.dataset"):
+        chosen = LeRobotSource(REPO_ID, dataset_root).select_episodes("-1")
+    assert [e.index for e in chosen] == [0, 1]  # as documented, not Python's last episode (2)
+    assert "--episodes '-1' is the range 0-1 (for the last episode, give its number)" in caplog.text

@@ -198,6 +198,23 @@ def _without(*keys):
     return edit
 
 
+def _attrs(edit):
+    """An edit of the root attributes, as a hand edit of zarr.json would make it."""
+
+    def apply(s):
+        meta = json.loads((s / "zarr.json").read_text())
+        edit(meta["attributes"])
+        (s / "zarr.json").write_text(json.dumps(meta))
+
+    return apply
+
+
+def _array_dtype(s):
+    meta = json.loads((s / WRIST / "patch" / "zarr.json").read_text())
+    meta["data_type"] = "float32"
+    (s / WRIST / "patch" / "zarr.json").write_text(json.dumps(meta))
+
+
 def _cut_before_the_format(s):
     text = (s / "zarr.json").read_text()
     (s / "zarr.json").write_text(text[: text.index('"phrvla-targets"')])
@@ -211,6 +228,17 @@ def _cut_before_the_format(s):
         (_without("num_frames"), "its root attributes lack num_frames"),
         (_without("encoder"), "its root attributes lack encoder"),  # was: KeyError: 'encoder'
         (_without("dataset", "encoder"), "its root attributes lack dataset, encoder"),
+        # each was a KeyError or TypeError traceback (under --check too, after the check), or a resume with other
+        # weights (no weights_sha256 to compare), or a wrong message
+        (_attrs(lambda a: a["encoder"].pop("name")), "its root attributes lack encoder.name"),
+        (_attrs(lambda a: a["encoder"].pop("weights_sha256")), "its root attributes lack encoder.weights_sha256"),
+        (_attrs(lambda a: a["dataset"].pop("fingerprint")), "its root attributes lack dataset.fingerprint"),
+        (_attrs(lambda a: a["layout"].pop("shard_rows")), "its root attributes lack layout.shard_rows"),
+        (_attrs(lambda a: a.update(dataset=None)), "its root attribute dataset is null, not a table"),
+        (_attrs(lambda a: a.update(encoder="siglip")), 'its root attribute encoder is "siglip", not a table'),
+        (_attrs(lambda a: a.update(dtype="bfloat16")), 'its dtype "bfloat16" is neither float16 nor float32'),
+        (_attrs(lambda a: a.update(format_version="3")), 'its format_version "3" is not a version number'),
+        (_array_dtype, f"{WRIST}/patch holds float32, but the store says float16"),
         (lambda s: (s / "zarr.json").write_text(""), "its root zarr.json is empty"),  # was: "neither a ... store"
         (_cut_before_the_format, "its root zarr.json has no format 'phrvla-targets' (cut short or overwritten)"),
         (lambda s: (s / "zarr.json").unlink(), "its root zarr.json is missing"),

@@ -229,6 +229,12 @@ def test_bad_input_is_one_line_and_exit_2(grid_store, dataset_root, runs, tmp_pa
     assert "is a dataset" in _error(capsys, dataset_root, "--plot", tmp_path / "p")
     assert "that the dataset lacks" in _error(capsys, grid_store, "--plot", tmp_path / "p", "--episodes", "7")
     assert "--frames must be positive" in _error(capsys, grid_store, "--plot", tmp_path / "p", "--frames", "0")
+    # into a store or a dataset, which --overwrite or a new recording deletes (were: written there, exit 0)
+    err = _error(capsys, grid_store, "--plot", grid_store / "plots")
+    assert err.endswith(f"--plot {grid_store / 'plots'} is inside target store {grid_store}; choose a path outside it")
+    err = _error(capsys, grid_store, "--html", dataset_root / "meta" / "r.html")
+    assert f"--html {dataset_root / 'meta' / 'r.html'} is inside dataset {dataset_root};" in err
+    assert not (grid_store / "plots").exists() and not (dataset_root / "meta" / "r.html").exists()
 
 
 @pytest.mark.parametrize("name", ["delta_patch", "delta_mean"])
@@ -255,6 +261,11 @@ def test_check_with_plot_keeps_the_checks_problems_when_the_figures_are_refused(
     assert problems[-1].startswith("  - no figures written: episode 0, camera") and "non-finite" in problems[-1]
     assert f"check: {len(problems)} problems" in out
     assert list((tmp_path / "p").iterdir()) == []
+    (store / "zarr.json").unlink()  # damaged where it opens: the figures' absence is said too (was: no reason)
+    assert inspect(store, "--check", "--plot", tmp_path / "p", "--no-progress") == 1
+    out = capsys.readouterr().out
+    assert f"  - target store {store} is damaged: its root zarr.json is missing" in out
+    assert out.rstrip().endswith("  - no figures written: the store cannot be opened") and "check: 2 problems" in out
 
 
 def test_a_corrupt_shard_of_what_is_plotted_is_refused_in_one_line(grid_store, tmp_path, capsys):

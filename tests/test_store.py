@@ -11,6 +11,7 @@ import pytest
 import zarr
 from conftest import FRONT, LENGTHS, REPO_ID, WRIST, precompute
 
+from phrvla import tiny
 from phrvla.dataset import LeRobotSource
 from phrvla.errors import PhrvlaError
 from phrvla.store import DamagedStoreError, StoreLayout, TargetStore
@@ -157,13 +158,20 @@ def test_layout_rejects_bad_values():
         StoreLayout(dtype="bfloat16")
 
 
+def _unit_attrs(num_patches: int, dim: int) -> dict:
+    """Root attributes of a store made here by hand: a stand-in dataset identity and a synthetic encoder."""
+    from phrvla.store import ROOT_TABLES
+
+    return {"dataset": dict.fromkeys(ROOT_TABLES["dataset"], 0), "encoder": tiny.synthetic_encoder(num_patches, dim)}
+
+
 @pytest.mark.parametrize(("cname", "clevel"), [("lz4", 5), ("zstd", 3)])
 def test_compressor_choice_reaches_the_arrays_and_the_layout_attribute(tmp_path, cname, clevel):
     from phrvla.dataset import Episode
 
     eps = [Episode(0, 0, 9, ())]
     store = TargetStore.create(
-        tmp_path / "s.zarr", attrs={"dataset": {}, "encoder": {}}, episodes=eps, num_frames=10, cameras=["cam"],
+        tmp_path / "s.zarr", attrs=_unit_attrs(4, 8), episodes=eps, num_frames=10, cameras=["cam"],
         num_patches=4, dim=8, layout=StoreLayout(cname=cname),
     )  # fmt: skip
     for name in ("patch", "mean"):
@@ -181,7 +189,7 @@ def test_a_new_store_writes_its_completion_flags(tmp_path, dataset_root):
 
     src = LeRobotSource(REPO_ID, dataset_root)
     store = TargetStore.create(
-        tmp_path / "new.zarr", attrs={"dataset": src.identity(), "encoder": {}}, episodes=src.episodes,
+        tmp_path / "new.zarr", attrs={**_unit_attrs(4, 8), "dataset": src.identity()}, episodes=src.episodes,
         num_frames=src.total_frames, cameras=[WRIST], num_patches=4, dim=8, layout=StoreLayout(),
     )  # fmt: skip
     assert (store.path / "meta" / "complete" / "c" / "0").is_file()  # all False, yet written: a lost one is damage
@@ -194,7 +202,7 @@ def test_a_camera_named_like_the_stores_own_group_is_refused_before_anything_is_
     with pytest.raises(PhrvlaError, match="a camera named 'meta' cannot be stored: the store keeps its episode table"):
         TargetStore.create(
             tmp_path / "s.zarr",
-            attrs={"dataset": {}, "encoder": {}},
+            attrs=_unit_attrs(4, 8),
             episodes=[Episode(0, 0, 9, ())],
             num_frames=10,
             cameras=["observation.images.wrist", "meta"],

@@ -120,7 +120,7 @@ def _store(path: Path, src, num_patches: int = 196, dim: int = 768) -> None:
     """A complete target store of synthetic SigLIP-base-shaped latents (timing only)."""
     from phrvla.store import StoreLayout, TargetStore
 
-    attrs = {"dataset": src.identity(), "encoder": {"name": "synthetic", "random_init": True}}
+    attrs = {"dataset": src.identity(), "encoder": tiny.synthetic_encoder(num_patches, dim)}
     store = TargetStore.create(
         path, attrs=attrs, episodes=src.episodes, num_frames=src.total_frames, cameras=[CAM],
         num_patches=num_patches, dim=dim, layout=StoreLayout(),

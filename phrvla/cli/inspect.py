@@ -77,7 +77,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DamagedStoreError as e:
         if not args.check:
             raise
-        summary = {"kind": "damaged store", "path": args.path[0], "check": {"ok": False, "problems": [str(e)]}}
+        problems = [str(e)] + (["no figures written: the store cannot be opened"] if _wants_figures(args) else [])
+        summary = {"kind": "damaged store", "path": args.path[0], "check": {"ok": False, "problems": problems}}
         figures = tables = []
     _write_outputs(args, summary, figures, tables)
     print(json.dumps(summary, indent=1) if args.json else _text(summary))
@@ -111,8 +112,13 @@ def _prepare_outputs(args: argparse.Namespace) -> None:
     """Fails before any work when an output location cannot be written."""
     from pathlib import Path
 
+    from phrvla.paths import enclosing_data
     from phrvla.report import prepare_dir
 
+    for flag, value in (("--plot", args.plot), ("--html", args.html)):
+        inside = enclosing_data(Path(value).expanduser(), itself=True) if value else None
+        if inside:  # was: written there, where re-recording the dataset or --overwrite of the store deletes it
+            raise PhrvlaError(f"{flag} {value} is inside {inside}; choose a path outside it")
     if args.plot:
         prepare_dir(args.plot, what="plots")
     if args.html:
