@@ -152,16 +152,36 @@ def _check_dataset_fits(config: PHRVLAConfig, inputs: dict, outputs: dict) -> No
         raise PhrvlaError("SmolVLA needs camera images; the dataset has no camera the policy sees")
 
 
+# the PHR config fields phrvla-train sets itself: --policy-set may not set them too
+SET_ELSEWHERE = {
+    "lambda_align": "--lambda",
+    "target_cameras": "--camera",
+    "target_granularity": "--granularity",
+    "target_type": "--target",
+    "target_horizon": "--horizon",
+    "target_stride": "--stride",
+    "target_num_patches": "the target store (its encoder's patch count)",
+    "target_dim": "the target store (its encoder's latent width)",
+    "device": "--device",
+    "input_features": "the dataset (with --policy-cameras)",
+    "output_features": "the dataset",
+    "load_vlm_weights": "phrvla (a VLM's weights are always loaded, never left random)",
+}
+
+
 def policy_overrides(cfg: TrainConfig) -> dict:
     """`--policy-set` as config fields, each checked (the last of a field given twice wins)."""
     known = {f.name for f in fields(PHRVLAConfig) if f.init}
     unknown = [k for k, _ in cfg.policy_overrides if k not in known]
     if unknown:
         raise PhrvlaError(f"--policy-set: '{unknown[0]}' is not a SmolVLA/PHR config field; see PHRVLAConfig")
+    taken = [k for k, _ in cfg.policy_overrides if k in SET_ELSEWHERE]
+    if taken:  # was: the checkpoint recording what was not trained, a traceback, or a broadcast against the targets
+        raise PhrvlaError(f"--policy-set: {taken[0]} is set by {SET_ELSEWHERE[taken[0]]}; give it there")
     for name, value in cfg.policy_overrides:
         _check_override(name, value)
     overrides = dict(cfg.policy_overrides)
-    own = {k: v for k, v in overrides.items() if k.startswith(("optimizer_", "head_"))}
+    own = {k: v for k, v in overrides.items() if k.startswith(("optimizer_", "head_", "scheduler_", "attention_"))}
     if own:  # their ranges, as the config judges them: here, not once the run is built (torch's AdamW)
         try:
             PHRVLAConfig(device="cpu", target_horizon=1, **own)

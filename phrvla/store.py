@@ -431,6 +431,14 @@ class TargetStore:
         last = self.read("meta", "last_index")
         if num_eps and int(last[-1]) + 1 != n:
             raise damaged(self.path, f"its episodes end at row {int(last[-1])}, but it has {n} rows")
+        index, first = self.read("meta", "episode_index"), self.read("meta", "first_index")  # (E,) each
+        tiled = num_eps == 0 or (first[0] == 0 and (first[1:] == last[:-1] + 1).all() and (last >= first).all())
+        if not tiled or len(set(index.tolist())) != num_eps or (index < 0).any():  # e.g. a lost chunk, read as 0s
+            raise damaged(  # (was: every episode taken to start at row 0, training across episode boundaries)
+                self.path,
+                "its episode table (meta/episode_index, first_index, last_index) does not list distinct "
+                "episodes tiling its rows in order",
+            )
 
     # -- properties -------------------------------------------------------------------------------------------------
     @property

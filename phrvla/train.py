@@ -35,6 +35,7 @@ from tqdm import tqdm
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
 from phrvla.dataset import fetching_missing, recorded_elsewhere, store_source, wrist_like
 from phrvla.errors import PhrvlaError, check_device, listed, naming_out_of_memory, spans
+from phrvla.locks import beside, exclusive
 from phrvla.paths import enclosing_data, writable_dir
 from phrvla.policy.export import to_smolvla
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK, PHRVLAPolicy
@@ -727,10 +728,28 @@ def _link_last(ckpt: Path) -> None:
 
 
 def train(cfg: TrainConfig) -> list[dict]:
-    """Runs (or resumes) training; returns the metrics of the steps run (on every process). The store's readers
-    lock is held throughout: no phrvla-precompute --overwrite replaces the targets under the run."""
-    with reading(cfg.targets):
+    """Runs (or resumes) training; returns the metrics of the steps run (on every process). The output directory's
+    lock and the store's readers lock are held throughout: no second phrvla-train writes into the run, and no
+    phrvla-precompute --overwrite replaces the targets under it."""
+    with owning(cfg.output_dir), reading(cfg.targets):
         return _train(cfg)
+
+
+def owning(output_dir: Path):
+    """The output directory's lock, taken by the first process of a run (`RANK` 0; the others write nothing):
+    a second run into the same directory, or a --resume of it while it runs, is refused (was: both ran to exit 0,
+    one's checkpoints overwriting the other's files and its metrics lost)."""
+    if int(os.environ.get("RANK", "0")) != 0:
+        return nullcontext()
+    try:
+        output_dir.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:  # nothing can be written there: the run's own checks say so
+        return nullcontext()
+    busy = (
+        f"another phrvla-train is writing {output_dir} now; let it finish (or stop it, then --resume): two runs in "
+        "one output directory overwrite each other's checkpoints and metrics"
+    )
+    return exclusive(beside(output_dir, "train"), busy)
 
 
 def _out_of_memory_in_step(run: Run, steps_run: int, why: str) -> str:

@@ -239,6 +239,12 @@ def _cut_before_the_format(s):
         (_attrs(lambda a: a.update(dtype="bfloat16")), 'its dtype "bfloat16" is neither float16 nor float32'),
         (_attrs(lambda a: a.update(format_version="3")), 'its format_version "3" is not a version number'),
         (_array_dtype, f"{WRIST}/patch holds float32, but the store says float16"),
+        # a lost chunk of the episode table reads as 0s (was: every episode starting at row 0, trained across
+        # episode boundaries; or blamed on changed videos)
+        *(
+            (lambda s, a=name: (s / "meta" / a / "c" / "0").unlink(), "its episode table (meta/episode_index, ")
+            for name in ("first_index", "episode_index")
+        ),
         (lambda s: (s / "zarr.json").write_text(""), "its root zarr.json is empty"),  # was: "neither a ... store"
         (_cut_before_the_format, "its root zarr.json has no format 'phrvla-targets' (cut short or overwritten)"),
         (lambda s: (s / "zarr.json").unlink(), "its root zarr.json is missing"),

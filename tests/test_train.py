@@ -289,6 +289,29 @@ def test_training_is_refused_while_its_store_is_being_replaced_and_not_while_ano
     assert (tmp_path / "shared" / "checkpoints" / "last").is_dir()
 
 
+def test_a_second_trainer_into_a_running_runs_directory_is_refused(
+    tmp_path, siglip_store, vlm_dir, capsys, monkeypatch
+):
+    import phrvla.train as train_mod
+    from phrvla.locks import beside, held
+
+    out = tmp_path / "run"
+    args = ["--targets", siglip_store, "--vlm-path", vlm_dir, "--steps", 1, "--batch-size", 4, "--horizon", 3]
+    other = hold_lock(beside(out, "train"))  # as a running phrvla-train holds it
+    try:
+        for extra in ((), ("--resume",)):  # a new run, or a --resume of the running one
+            rc, err = _cli(capsys, *args, "--output-dir", out, *extra, *_policy_set(TINY_POLICY))
+            assert rc == 2 and f"another phrvla-train is writing {out} now; let it finish (or stop it, then" in err
+    finally:
+        stop_holder(other)
+    assert not out.exists()  # was: both ran to exit 0, their checkpoints and metrics mixed
+    seen = []
+    real = train_mod._train
+    monkeypatch.setattr(train_mod, "_train", lambda cfg: (seen.append(held(beside(out, "train"))), real(cfg))[1])
+    rc, err = _cli(capsys, *args, "--output-dir", out, *_policy_set(TINY_POLICY))
+    assert rc == 0 and seen == [True] and not held(beside(out, "train")), err  # held for the run, then let go
+
+
 def test_episodes_completed_while_a_run_starts_are_left_for_the_next_run(tmp_path, siglip_store, vlm_dir, monkeypatch):
     import zarr
 
@@ -428,6 +451,19 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys, 
             "optimizer_grad_clip_norm must be a finite number >= 0 (0: no clipping), got -1",
         ),
         ("head_width=0", "head_width and head_num_heads must be positive, got 0, 4"),
+        # a ZeroDivisionError at the first step; a name lerobot would have taken for self-attention
+        ("scheduler_decay_steps=0", "scheduler_decay_steps must be a positive integer, got 0"),
+        ("scheduler_warmup_steps=-1", "scheduler_warmup_steps must be an integer >= 0, got -1"),
+        ('attention_mode="foo"', "attention_mode must be one of cross_attn, self_attn, got 'foo'"),
+        # fields the trainer sets from its own flags or the store (were: a checkpoint recording other targets than
+        # it trained on, a mean head broadcast against patch targets, plain SmolVLA under --lambda 0.02, tracebacks)
+        ('target_cameras=["observation.images.front"]', "target_cameras is set by --camera; give it there"),
+        ('target_granularity="mean"', "target_granularity is set by --granularity; give it there"),
+        ("target_stride=2", "target_stride is set by --stride; give it there"),
+        ("lambda_align=0", "lambda_align is set by --lambda; give it there"),
+        ("target_horizon=4", "target_horizon is set by --horizon; give it there"),
+        ("target_dim=5", "target_dim is set by the target store (its encoder's latent width); give it there"),
+        ("load_vlm_weights=false", "load_vlm_weights is set by phrvla (a VLM's weights are always loaded"),
     ):
         rc, err = _cli(capsys, *base, "--policy-set", field)
         assert rc == 2 and f"--policy-set: {message}" in err, err

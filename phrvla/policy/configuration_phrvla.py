@@ -12,6 +12,7 @@ from phrvla.policy.future_head import default_head_width
 
 GRANULARITIES = ("patch", "mean")
 TARGET_TYPES = ("dynamics", "absolute")
+ATTENTION_MODES = ("cross_attn", "self_attn")  # SmolVLA's two (lerobot: self-attention for any name without "cross")
 
 
 @PreTrainedConfig.register_subclass("phrvla")
@@ -71,7 +72,8 @@ class PHRVLAConfig(SmolVLAConfig):
             raise ValueError(f"head_width ({self.head_width}) must be a multiple of head_num_heads")
 
     def _check_optimizer(self) -> None:
-        """What torch's AdamW would refuse only once the whole run is built, refused with the config."""
+        """What torch's AdamW and lerobot's schedule would refuse only once the whole run is built (or not at all),
+        refused with the config."""
         finite = lambda v: isinstance(v, int | float) and math.isfinite(v)  # noqa: E731
         if not (finite(self.optimizer_lr) and self.optimizer_lr > 0):
             raise ValueError(f"optimizer_lr must be a finite number > 0, got {self.optimizer_lr}")
@@ -86,6 +88,15 @@ class PHRVLAConfig(SmolVLAConfig):
                 f"optimizer_grad_clip_norm must be a finite number >= 0 (0: no clipping), got "
                 f"{self.optimizer_grad_clip_norm}"
             )
+        # lerobot's cosine schedule divides by the decay steps (a ZeroDivisionError at the first step)
+        if not (isinstance(self.scheduler_decay_steps, int) and self.scheduler_decay_steps > 0):
+            raise ValueError(f"scheduler_decay_steps must be a positive integer, got {self.scheduler_decay_steps}")
+        if not (isinstance(self.scheduler_warmup_steps, int) and self.scheduler_warmup_steps >= 0):
+            raise ValueError(f"scheduler_warmup_steps must be an integer >= 0, got {self.scheduler_warmup_steps}")
+        if not (finite(self.scheduler_decay_lr) and self.scheduler_decay_lr >= 0):
+            raise ValueError(f"scheduler_decay_lr must be a finite number >= 0, got {self.scheduler_decay_lr}")
+        if self.attention_mode not in ATTENTION_MODES:  # lerobot takes any name without "cross" as self_attn
+            raise ValueError(f"attention_mode must be one of {', '.join(ATTENTION_MODES)}, got {self.attention_mode!r}")
 
     def resolve_head_width(self, expert_width: int) -> None:
         """An unset `head_width` of a run with a head becomes `default_head_width` of the action expert's width (what
