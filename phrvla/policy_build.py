@@ -35,7 +35,7 @@ def build_policy(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str,
     vlm = check_vlm(config.vlm_model_name, given)
     check_image_size(config, vlm)
     if cfg.policy_path is None:
-        return PHRVLAPolicy(config)
+        return _around_vlm(config, given)
     from phrvla.policy.loading import load_smolvla
 
     policy = without_vlm_weights(PHRVLAPolicy, config)
@@ -54,6 +54,21 @@ def build_policy(cfg: TrainConfig, store: TargetStore, meta, cameras: tuple[str,
     if unexpected or any(not k.startswith("future_head.") for k in missing):
         raise PhrvlaError(f"weights of {cfg.policy_path} do not fit SmolVLA ({(unexpected or missing)[0]})")
     return policy
+
+
+def _around_vlm(config: PHRVLAConfig, given: str) -> PHRVLAPolicy:
+    """SmolVLA built around the VLM's pretrained weights, tokenizer and processor; a VLM directory missing or
+    cutting one of them short is one line (were: transformers' OSError / KeyError / SafetensorError tracebacks)."""
+    from safetensors import SafetensorError
+
+    try:
+        return PHRVLAPolicy(config)
+    except (OSError, ValueError, KeyError, SafetensorError) as e:
+        raise PhrvlaError(
+            f"{given} {config.vlm_model_name}: cannot load its weights, tokenizer or processor ({type(e).__name__}: "
+            f"{first_line(e) or 'no message'}); download or save the VLM again (save_pretrained of model, tokenizer "
+            "and processor)"
+        ) from e
 
 
 def as_built(config: PHRVLAConfig, vlm=None) -> PHRVLAConfig:
@@ -320,6 +335,12 @@ def pretrained_config(path: str):
         raise PhrvlaError(
             f"--policy-path {path}: no such directory; give a SmolVLA checkpoint directory, e.g. "
             "OUTPUT_DIR/checkpoints/last/pretrained_model, or a hub id like lerobot/smolvla_base"
+        )
+    where = Path(path).expanduser()
+    if where.is_dir() and not (where / "config.json").is_file():  # said here, not also in lerobot's ERROR log line
+        raise PhrvlaError(
+            f"--policy-path {path}: no config.json there; --policy-path takes a SmolVLA checkpoint, e.g. "
+            "OUTPUT_DIR/checkpoints/last/pretrained_model or the hub id lerobot/smolvla_base"
         )
     try:
         with _quiet_hub_retries():

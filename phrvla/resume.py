@@ -31,11 +31,14 @@ def last_checkpoint(output_dir: Path) -> Path | None:
 @contextmanager
 def reading_checkpoint(checkpoint: Path):
     """Files of a checkpoint that are missing, cut short or unreadable become one line."""
+    from draccus.utils import DecodingError
     from safetensors import SafetensorError
 
     try:
         yield
-    except (OSError, ValueError, KeyError, SafetensorError) as e:  # json.JSONDecodeError is a ValueError
+    # json.JSONDecodeError is a ValueError; TypeError, AttributeError: a file of the wrong JSON shape; DecodingError:
+    # a policy config lerobot cannot decode (e.g. its type edited)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, SafetensorError, DecodingError) as e:
         raise PhrvlaError(
             f"--resume: checkpoint {checkpoint} is damaged or incomplete ({type(e).__name__}: {first_line(e)}); point "
             f"checkpoints/last at an earlier checkpoint to resume from it, or start a new --output-dir"
@@ -142,6 +145,11 @@ def check_resumable(cfg: TrainConfig, accelerator, state: Path, store: TargetSto
         log.warning("the checkpoint predates %s: its batch, seed and held-out episodes are not checked", saved.name)
         return None
     record, ours = json.loads(saved.read_text()), run_settings(cfg, accelerator)
+    if not isinstance(record, dict):
+        raise ValueError(f"{RUN_SETTINGS} is not a JSON object")
+    missing = [k for k in ("train_episodes", "heldout_episodes") if "store" in record and k not in record]
+    if missing:  # what the run's split is read from (was: a KeyError once the dataset was opened)
+        raise KeyError(f"{RUN_SETTINGS} lacks {missing[0]}")
     theirs = {k: record.get(k) for k in ours}
     if theirs != ours:
         raise PhrvlaError(

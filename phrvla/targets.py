@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from phrvla.buffers import BUFFER, batch_tensors, for_transport, worker_pool
-from phrvla.errors import PhrvlaError
+from phrvla.errors import PhrvlaError, first_line
 from phrvla.policy.configuration_phrvla import GRANULARITIES, TARGET_TYPES
 from phrvla.policy.modeling_phrvla import TARGET, TARGET_MASK
 from phrvla.shards import RowReader
@@ -204,7 +204,7 @@ class PHRDataset(torch.utils.data.Dataset):
         return len(self.dataset)
 
     def __getitem__(self, i: int) -> dict:
-        item = self.dataset[i]
+        item = self._sample(i)
         target, mask = self.reader(self._row(i, item))
         item[TARGET], item[TARGET_MASK] = target, mask
         return item
@@ -212,12 +212,29 @@ class PHRDataset(torch.utils.data.Dataset):
     def __getitems__(self, indices: list[int]) -> _Samples:
         """A batch's samples; their targets are read straight into one batch tensor, which `collate` passes on
         instead of stacking the samples' views of it (one 12 MB copy and its page faults less per batch)."""
-        items = [self.dataset[i] for i in indices]
+        items = [self._sample(i) for i in indices]
         rows = [self._row(i, item) for i, item in zip(indices, items, strict=True)]
         batched = self.reader.read_batch(rows)
         for b, item in enumerate(items):  # views: any collate_fn still works (it copies them, so no release is due)
             item[TARGET], item[TARGET_MASK] = batched[TARGET][b], batched[TARGET_MASK][b]
         return _Samples(items, batched)
+
+    def _sample(self, i: int) -> dict:
+        """Sample i of the lerobot dataset; one whose frames cannot be decoded (a video cut short after its header)
+        is one line naming its episode and video files (was: torchcodec's error, in a worker's traceback)."""
+        try:
+            return self.dataset[i]
+        except PhrvlaError:
+            raise
+        except Exception as e:
+            ds = self.dataset
+            episode = int(ds.hf_dataset[int(i)]["episode_index"])
+            files = [str(ds.root / ds.meta.get_video_file_path(episode, key)) for key in ds.meta.video_keys]
+            raise PhrvlaError(
+                f"sample {i} of episode {episode} cannot be read ({type(e).__name__}: {first_line(e)}); its video "
+                f"files ({', '.join(files) or 'none: image frames'}) may be damaged or cut short: restore them from "
+                "the dataset's source (checkpoints saved are kept: --resume then)"
+            ) from e
 
     def _row(self, i: int, item: dict) -> int:
         """The global row whose targets sample i gets (its own, or another's with --shuffle-targets)."""

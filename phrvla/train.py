@@ -25,16 +25,18 @@ import logging
 import math
 import os
 import time
-from contextlib import nullcontext
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
 from phrvla.dataset import fetching_missing, recorded_elsewhere, store_source, wrist_like
-from phrvla.errors import PhrvlaError, check_device, listed, naming_out_of_memory, spans
+from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory, spans
 from phrvla.locks import beside, exclusive
 from phrvla.paths import enclosing_data, writable_dir
 from phrvla.policy.export import to_smolvla
@@ -58,6 +60,7 @@ from phrvla.targets import PHRDataset, TargetReader, TargetSpec, collate
 
 log = logging.getLogger(__name__)
 MIXED_PRECISION = ("bf16", "no")  # accelerate's names; fp16 would need a loss scaler
+SEED_LIMIT = 2**32  # seeds within +-2^32 keep seed * 1_000_003 + step (`step_noise`) an int64
 
 
 @dataclass(frozen=True)
@@ -103,6 +106,8 @@ class TrainConfig:
                             ("--holdout-episodes", self.holdout_episodes)):  # fmt: skip
             if value < 0:
                 raise PhrvlaError(f"{flag} must be >= 0, got {value}")
+        if not -SEED_LIMIT <= self.seed < SEED_LIMIT:  # (seed, step) seed generators: was an overflow at step 1
+            raise PhrvlaError(f"--seed must be in [-2^32, 2^32), got {self.seed}")
         if self.shuffle_targets and self.lambda_align == 0:
             raise PhrvlaError("--shuffle-targets is a control of the future head; it needs --lambda > 0")
         if (self.vlm_path is None) == (self.policy_path is None):
@@ -430,6 +435,12 @@ def _complete_episodes(store: TargetStore, accelerator) -> list[int]:
     if accelerator.num_processes > 1:
         episodes = broadcast_object_list([episodes], from_process=0)[0]
     if not episodes:
+        flags = store.root["meta"]["complete"]
+        if flags.nchunks_initialized < flags.nchunks:  # written when the store is made: its file was lost since
+            raise PhrvlaError(
+                f"target store {store.path}: meta/complete has lost its chunk file, so every episode reads as "
+                "incomplete; re-run phrvla-precompute on it to recompute them"
+            )
         raise PhrvlaError(
             f"target store {store.path} has no complete episode yet; run (or finish) phrvla-precompute on it first"
         )
@@ -446,7 +457,19 @@ def _check_stats(config, src) -> None:
         k for k, f in features.items()
         if config.normalization_mapping.get(f.type.value, NormalizationMode.IDENTITY) != NormalizationMode.IDENTITY
     ]  # fmt: skip
-    lacking = [k for k in normalised if not (src.meta.stats or {}).get(k)]
+    stats = src.meta.stats or {}
+    keys = {NormalizationMode.MEAN_STD: ("mean", "std"), NormalizationMode.MIN_MAX: ("min", "max")}
+    for k in normalised:  # was: a shape RuntimeError at step 1, or a NaN loss blamed on the targets
+        mode = config.normalization_mapping.get(features[k].type.value)
+        for name in keys.get(mode, ()) if stats.get(k) else ():
+            value = np.asarray(stats[k].get(name, np.nan), dtype=np.float64)
+            if value.shape != tuple(features[k].shape) or not np.isfinite(value).all():
+                what = f"has shape {list(value.shape)}" if value.shape != tuple(features[k].shape) else "is not finite"
+                raise PhrvlaError(
+                    f"dataset {src.root}: meta/stats.json's {k} {name} {what}, for a feature of shape "
+                    f"{list(features[k].shape)}; recompute the stats (lerobot.datasets.compute_stats)"
+                )
+    lacking = [k for k in normalised if not stats.get(k)]
     if lacking:  # as lerobot-train would run it; said, not refused
         log.warning(
             "dataset %s has no normalisation stats for %s (meta/stats.json): SmolVLA trains on them unnormalised, "
@@ -466,6 +489,12 @@ def _check_output_dir(cfg: TrainConfig) -> None:
     steps = sorted((p.name for p in ckpts.iterdir() if p.name.isdigit()), key=int) if ckpts.is_dir() else []
     complete = [s for s in steps if (ckpts / s / "training_state" / RUN_SETTINGS).is_file()]  # written last
     link = ckpts / "last"
+    if link.is_dir() and not link.is_symlink():  # a copy that followed links (cp -rL, rsync -L): was trained on,
+        to = f"ln -s {complete[-1]} {link}" if complete else "--resume from a checkpoint's copy"  # then a traceback
+        raise PhrvlaError(
+            f"{link} is a directory, not the link to a checkpoint that lerobot and phrvla keep there (copied with "
+            f"links followed?); replace it by the link: rm -r {link} && {to}"
+        )
     if complete and not link.exists():  # removed or dangling by hand: never read as "no checkpoint" (and started over)
         what = f"points to {os.readlink(link)}, which does not exist" if link.is_symlink() else "is missing"
         raise PhrvlaError(
@@ -752,6 +781,24 @@ def owning(output_dir: Path):
     return exclusive(beside(output_dir, "train"), busy)
 
 
+@contextmanager
+def writing_failed(cfg: TrainConfig, step: int, what: str) -> Iterator[None]:
+    """A failed write (a full disk, a lost mount) as one line saying what is kept (was: safetensors' or the OS's
+    traceback). A checkpoint cut short is never linked as checkpoints/last, so a resume starts from the one before."""
+    from safetensors import SafetensorError
+
+    try:
+        yield
+    except (OSError, SafetensorError) as e:
+        last = last_checkpoint(cfg.output_dir)
+        kept = (
+            f"checkpoints/last is still {last.name}: free space, then --resume"
+            if last
+            else "no checkpoint was saved yet: free space, then run again"
+        )
+        raise PhrvlaError(f"{what} in {cfg.output_dir} failed at step {step} ({first_line(e)}); {kept}") from e
+
+
 def _out_of_memory_in_step(run: Run, steps_run: int, why: str) -> str:
     cfg = run.cfg
     todo = (
@@ -787,9 +834,16 @@ def _train(cfg: TrainConfig) -> list[dict]:
             t0 = time.perf_counter()
             m = {"step": step, **train_step(run, batch, step)}
             if not math.isfinite(m["loss"]):  # nothing to learn from: stop before a broken checkpoint is saved
+                parts = math.isfinite(m["loss_vla"]) and math.isfinite(m["loss_align"])
+                weighted = parts and not cfg.lambda_align * m["loss_align"] < torch.finfo(torch.float32).max
                 raise PhrvlaError(
                     f"the loss is {m['loss']} at step {step} (action {m['loss_vla']}, alignment {m['loss_align']}); "
-                    f"check the targets with phrvla-inspect {cfg.targets} --check, or lower the learning rate"
+                    + (
+                        f"lower --lambda ({cfg.lambda_align})"
+                        if weighted
+                        else f"check the targets with phrvla-inspect {cfg.targets} --check, the dataset's "
+                        "meta/stats.json, or lower the learning rate"
+                    )
                 )
             m["samples_per_s"] = cfg.batch_size * acc.num_processes / max(time.perf_counter() - t0 + data_wait, 1e-9)
             m["data_wait_s"] = data_wait
@@ -800,13 +854,15 @@ def _train(cfg: TrainConfig) -> list[dict]:
                     m.update(heldout_r2(run))
             history.append(m)
             if main and (step % cfg.log_every == 0 or step == cfg.steps):
-                metrics_file.write(json.dumps(m) + "\n")
-                metrics_file.flush()
+                with writing_failed(cfg, step, "writing metrics.jsonl"):
+                    metrics_file.write(json.dumps(m) + "\n")
+                    metrics_file.flush()
             bar.update(1)
             bar.set_postfix(loss=f"{m['loss']:.4f}", align=f"{m['loss_align']:.4f}", refresh=False)
             if (cfg.save_every and step % cfg.save_every == 0) or step == cfg.steps:
                 if main:
-                    save(run, step)
+                    with writing_failed(cfg, step, f"saving the checkpoint of step {step}"):
+                        save(run, step)
                 acc.wait_for_everyone()
             t_data = time.perf_counter()
     return history

@@ -229,6 +229,20 @@ def test_resume_logs_each_step_once_and_a_new_run_cannot_write_into_an_old_ones_
         f.write_bytes(f.read_bytes()[:10])  # cut short
         with pytest.raises(PhrvlaError, match=r"000004 is damaged or incomplete \(.*point checkpoints/last at an"):
             train(_cfg(siglip_store, broken, vlm_dir, steps=6, resume=True))
+    # edited by hand, or of the wrong JSON shape (were: KeyError, AttributeError, TypeError, DecodingError tracebacks)
+    state = Path("training_state")
+    for name, (damage, edit) in enumerate((
+        (state / "phrvla_run.json", lambda d: {k: v for k, v in d.items() if k != "train_episodes"}),
+        (state / "phrvla_run.json", lambda d: [d]),
+        (state / "training_step.json", lambda d: {**d, "step": str(d["step"])}),
+        (state / "phrvla_policy" / "config.json", lambda d: {**d, "type": "smolvla"}),
+    )):  # fmt: skip
+        broken = tmp_path / f"edited{name}"
+        shutil.copytree(out, broken, symlinks=True)
+        f = broken / "checkpoints" / "000004" / damage
+        f.write_text(json.dumps(edit(json.loads(f.read_text()))))
+        with pytest.raises(PhrvlaError, match=r"000004 is damaged or incomplete \(.*point checkpoints/last at an"):
+            train(_cfg(siglip_store, broken, vlm_dir, steps=6, resume=True))
 
 
 def test_a_running_trainer_keeps_overwrite_from_replacing_its_store_but_not_a_resume_from_adding_episodes(
@@ -338,10 +352,14 @@ def test_a_store_without_a_complete_episode_and_a_diverging_loss_stop_in_one_lin
     import zarr
 
     empty = copy_tree(siglip_store, tmp_path / "empty.zarr")
-    flags = zarr.open_array(empty / "meta" / "complete", mode="r+")
-    flags[:] = False  # as right after phrvla-precompute started
+    flags = zarr.open_array(empty / "meta" / "complete", mode="r+").with_config({"write_empty_chunks": True})
+    flags[:] = False  # as right after phrvla-precompute started (its chunk file kept, as the store writes it)
     with pytest.raises(PhrvlaError, match="has no complete episode yet; run \\(or finish\\) phrvla-precompute"):
         train(_cfg(empty, tmp_path / "a", vlm_dir))
+    lost = copy_tree(siglip_store, tmp_path / "lost.zarr")
+    (lost / "meta" / "complete" / "c" / "0").unlink()  # was: "no complete episode yet", as if never computed
+    with pytest.raises(PhrvlaError, match="meta/complete has lost its chunk file, so every episode reads as incomp"):
+        train(_cfg(lost, tmp_path / "b", vlm_dir))
 
     import phrvla.train as tr
 
@@ -351,6 +369,9 @@ def test_a_store_without_a_complete_episode_and_a_diverging_loss_stop_in_one_lin
     with pytest.raises(PhrvlaError, match="the loss is nan at step 1 .*phrvla-inspect .* --check"):
         train(_cfg(siglip_store, out, vlm_dir, save_every=1))
     assert not (out / "checkpoints").exists()  # no checkpoint of a broken model
+    monkeypatch.setattr(tr, "train_step", real)
+    with pytest.raises(PhrvlaError, match=r"the loss is inf at step 1 .*; lower --lambda \(1e\+308\)$"):
+        train(_cfg(siglip_store, tmp_path / "huge", vlm_dir, lambda_align=1e308))  # was: blamed on the targets
 
 
 def test_training_needs_no_encoder(tmp_path, dataset_root, siglip_dir, vlm_dir):
@@ -473,6 +494,8 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys, 
         err = capsys.readouterr().err
         assert exit_.value.code == 2 and err.splitlines()[-1].endswith(f"argument {flag}: is empty (an unset shell var"
                                                                         "iable?)")  # fmt: skip
+    rc, err = _cli(capsys, *base, "--seed", 2**44)  # was: an int64 overflow at step 1, a traceback
+    assert rc == 2 and f"--seed must be in [-2^32, 2^32), got {2**44}" in err
     rc, err = _cli(capsys, *base, "--num-workers", -1)  # was: "--steps and --batch-size must be positive, ..."
     assert rc == 2 and "--num-workers must be at least 0, got -1" in err
     rc, err = _cli(capsys, *base, "--policy-set", "n_action_steps=0")
@@ -503,6 +526,7 @@ def test_bad_input(tmp_path, siglip_store, split_dataset_root, vlm_dir, capsys, 
     assert rc == 2 and "cannot load a SmolVLM config (model type none: the directory has no config.json)" in err
     rc, err = _cli(capsys, "--targets", siglip_store, "--policy-path", opt, "--output-dir", tmp_path / "o")
     assert rc == 2 and "--policy-path takes a SmolVLA checkpoint, e.g. OUTPUT_DIR/checkpoints/last" in err
+    assert len(err.strip().splitlines()) == 1  # was: lerobot's "ERROR:... config.json not found" line before it
     rc, err = _cli(capsys, "--targets", tmp_path / "none" / "s.zarr", *base[2:])
     assert rc == 2 and err.splitlines() == [
         f"phrvla-train: error: target store {tmp_path / 'none' / 's.zarr'} does not exist"
@@ -581,6 +605,90 @@ def test_out_of_memory_in_a_step_is_one_line_and_keeps_the_checkpoints(
     monkeypatch.undo()
     rc, _ = _cli(capsys, *args, "--resume")
     assert rc == 0 and [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines()] == [1, 2, 3]
+
+
+def test_a_full_disk_while_saving_is_one_line_and_the_copied_last_directory_is_refused(
+    tmp_path, siglip_store, vlm_dir, monkeypatch, capsys
+):
+    import errno
+
+    from lerobot.utils import train_utils
+
+    real, saves = train_utils.save_training_state, []
+
+    def full(ckpt, *a, **kw):
+        saves.append(ckpt.name)
+        if len(saves) == 2:  # the second checkpoint: its weights are written, its training state is not
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(ckpt, *a, **kw)
+
+    monkeypatch.setattr(train_utils, "save_training_state", full)
+    out = tmp_path / "run"
+    args = ["--targets", siglip_store, "--vlm-path", vlm_dir, "--output-dir", out, "--steps", 3, "--horizon", 3,
+            "--num-workers", 0, "--save-every", 1, *_policy_set(TINY_POLICY)]  # fmt: skip
+    rc, err = _cli(capsys, *args)  # was: safetensors' or the OS's traceback
+    assert rc == 2 and err.strip().endswith(
+        f"saving the checkpoint of step 2 in {out} failed at step 2 ([Errno 28] No space left on device); "
+        "checkpoints/last is still 000001: free space, then --resume"
+    )
+    monkeypatch.undo()
+    assert _cli(capsys, *args, "--resume")[0] == 0  # from 000001, over the cut 000002
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy, symlinks=False)  # as cp -rL: checkpoints/last becomes a directory
+    i = args.index(out)
+    rc, err = _cli(capsys, *args[:i], copy, *args[i + 1 :], "--steps", 4, "--resume")
+    link = copy / "checkpoints" / "last"  # was: trained to the end, then an IsADirectoryError
+    assert rc == 2 and f"{link} is a directory, not the link to a checkpoint" in err
+    assert f"rm -r {link} && ln -s 000003 {link}" in err and not (copy / "checkpoints" / "000004").exists()
+
+
+@pytest.mark.parametrize("damage", ["weights-lost", "weights-cut", "tokenizer-lost", "processor-lost"])
+def test_an_incomplete_vlm_directory_is_one_line(tmp_path, siglip_store, vlm_dir, capsys, damage):
+    vlm = copy_tree(vlm_dir, tmp_path / "vlm")
+    weights = vlm / "model.safetensors"
+    if damage == "weights-lost":
+        weights.unlink()
+    elif damage == "weights-cut":  # a download cut short
+        weights.write_bytes(weights.read_bytes()[:10_000])
+    else:
+        for f in vlm.glob("tokenizer*" if damage == "tokenizer-lost" else "*processor_config.json"):
+            f.unlink()
+    out = tmp_path / "run"
+    rc, err = _cli(capsys, "--targets", siglip_store, "--vlm-path", vlm, "--output-dir", out, "--steps", 1,
+                   *_policy_set(TINY_POLICY))  # fmt: skip
+    assert rc == 2 and f"--vlm-path {vlm}: cannot load its weights, tokenizer or processor (" in err, err
+    assert "download or save the VLM again" in err and not out.exists()  # were: transformers' tracebacks
+
+
+def test_normalisation_stats_of_the_wrong_shape_or_not_finite_are_one_line(
+    tmp_path, siglip_store, dataset_root, vlm_dir, capsys
+):
+    data = copy_tree(dataset_root, tmp_path / "data")
+    stats_file = data / "meta" / "stats.json"
+    good = json.loads(stats_file.read_text())
+    args = ["--targets", siglip_store, "--root", data, "--vlm-path", vlm_dir, "--steps", 1, *_policy_set(TINY_POLICY)]
+    for edit, what in (  # were: a shape RuntimeError at step 1; a NaN loss blamed on the targets
+        (lambda st: st["observation.state"].update(mean=[0.0, 0.0]), "observation.state mean has shape [2]"),
+        (lambda st: st["action"]["std"].__setitem__(0, float("nan")), "action std is not finite"),
+    ):
+        stats = json.loads(json.dumps(good))
+        edit(stats)
+        stats_file.write_text(json.dumps(stats))
+        rc, err = _cli(capsys, *args, "--output-dir", tmp_path / "run")
+        assert rc == 2 and f"dataset {data}: meta/stats.json's {what}, for a feature of shape [4]; recompute" in err
+
+
+def test_a_video_cut_short_after_its_header_is_one_line_naming_its_files(
+    tmp_path, siglip_store, dataset_root, vlm_dir, capsys
+):
+    data = copy_tree(dataset_root, tmp_path / "data")
+    (video,) = (data / "videos" / FRONT).rglob("*.mp4")  # every episode of the camera in one file
+    video.write_bytes(video.read_bytes()[:2000])  # its header whole: the start-up checks pass
+    rc, err = _cli(capsys, "--targets", siglip_store, "--root", data, "--vlm-path", vlm_dir, "--steps", 2,
+                   "--output-dir", tmp_path / "run", "--num-workers", 2, *_policy_set(TINY_POLICY))  # fmt: skip
+    line = err.strip().splitlines()[-1]  # was: torchcodec's RuntimeError in a loader worker's traceback
+    assert rc == 2 and re.search(r"phrvla-train: error: sample \d+ of episode \d cannot be read \(RuntimeError: ", line)
+    assert f"{video}" in line and "may be damaged or cut short: restore them from the dataset's source" in line
 
 
 class _Damaged(torch.utils.data.Dataset):
