@@ -153,7 +153,7 @@ def _load_metadata(repo_id: str, root: Path | None):
         if not info.get("total_episodes") or not (local / "meta" / "episodes").is_dir():
             raise PhrvlaError(f"dataset {local} has no episodes; record or convert some first")
         fps = info.get("fps")
-        if isinstance(fps, bool) or not isinstance(fps, int | float) or not fps > 0 or fps != int(fps):
+        if isinstance(fps, bool) or not isinstance(fps, int | float) or not 0 < fps < float("inf") or fps != int(fps):
             raise PhrvlaError(  # a fraction was truncated (0.1 recorded as 0, 10.5 as 10)
                 f"{local / 'meta' / 'info.json'}: fps must be a positive whole number, as LeRobot records it, got "
                 f"{fps!r}; repair it"
@@ -475,8 +475,9 @@ class LeRobotSource:
             raise PhrvlaError(f"--episodes names episodes {listed(missing)} that the dataset lacks (it has 0..{last})")
         return [e for e in self.episodes if e.index in wanted]
 
-    def episode_files(self, episodes: list[int]) -> dict[int, list[Path]]:
-        """The data file and video files of each of `episodes`."""
+    def episode_files(self, episodes: list[int], cameras: list[str] | None = None) -> dict[int, list[Path]]:
+        """The data file and video files of each of `episodes`; with `cameras`, the files those cameras' frames are
+        read from only (their videos, and the data file where one of them is stored as images)."""
         wanted = set(episodes)
         cols = self.meta.episodes.select_columns(["episode_index", "data/chunk_index", "data/file_index"]).to_dict()
         files = {
@@ -484,8 +485,10 @@ class LeRobotSource:
             for i, c, f in zip(cols["episode_index"], cols["data/chunk_index"], cols["data/file_index"], strict=True)
             if int(i) in wanted
         }
-        for (e, _), path in self._video_paths.items():
-            if e in wanted:
+        if cameras is not None and all(self.cameras[c].stored_as == "video" for c in cameras):
+            files = {e: [] for e in files}  # the frames are in the videos alone
+        for (e, cam), path in self._video_paths.items():
+            if e in wanted and (cameras is None or cam in cameras):
                 files[e].append(path)
         return files
 

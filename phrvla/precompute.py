@@ -188,10 +188,10 @@ def _refuse(out: Path, why: str) -> PhrvlaError:
     return PhrvlaError(f"{out} was made with {why}; pass --overwrite to replace it, or choose another --out")
 
 
-def _check_files_present(src: LeRobotSource, episodes: list[Episode]) -> None:
-    """Refuses a selection none of whose episodes has all its files (was: an empty store, every episode failed);
-    an episode missing a file while others are whole fails alone, as a damaged one does."""
-    files = src.episode_files([e.index for e in episodes])
+def _check_files_present(src: LeRobotSource, episodes: list[Episode], cameras: list[str]) -> None:
+    """Refuses a selection none of whose episodes has all the files of `cameras`' frames (was: an empty store,
+    every episode failed); an episode missing a file while others are whole fails alone, as a damaged one does."""
+    files = src.episode_files([e.index for e in episodes], cameras)
     gone = {p for p in set().union(*files.values()) if not p.is_file()}
     if gone and all(gone.intersection(f) for f in files.values()):
         first = min(gone)
@@ -707,7 +707,7 @@ def open_source(cfg: PrecomputeConfig) -> tuple[LeRobotSource, list[str], list[E
             if why:
                 raise _refuse(out, why)
         src.check_frames(cameras)
-        _check_files_present(src, episodes)
+        _check_files_present(src, episodes, cameras)
         lacking = [k for k in ("observation.state", "action") if k not in src.meta.features]
         if lacking:  # the store is fine, but the time spent on it would be lost on this dataset
             log.warning(

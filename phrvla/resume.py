@@ -36,9 +36,8 @@ def reading_checkpoint(checkpoint: Path):
 
     try:
         yield
-    # json.JSONDecodeError is a ValueError; TypeError, AttributeError: a file of the wrong JSON shape; DecodingError:
-    # a policy config lerobot cannot decode (e.g. its type edited)
-    except (OSError, ValueError, KeyError, TypeError, AttributeError, SafetensorError, DecodingError) as e:
+    # json.JSONDecodeError is a ValueError; DecodingError: a policy config lerobot cannot decode (e.g. its type edited)
+    except (OSError, ValueError, KeyError, SafetensorError, DecodingError) as e:
         raise PhrvlaError(
             f"--resume: checkpoint {checkpoint} is damaged or incomplete ({type(e).__name__}: {first_line(e)}); point "
             f"checkpoints/last at an earlier checkpoint to resume from it, or start a new --output-dir"
@@ -138,6 +137,8 @@ def check_resumable(cfg: TrainConfig, accelerator, state: Path, store: TargetSto
     from lerobot.utils.train_utils import load_training_step
 
     step = load_training_step(state)
+    if not isinstance(step, int) or isinstance(step, bool):  # a hand edit (was: a TypeError traceback)
+        raise ValueError(f"training_step.json's step {json.dumps(step)} is not an integer")
     if step >= cfg.steps:
         raise PhrvlaError(f"--resume: the checkpoint is at step {step}, --steps {cfg.steps} leaves nothing to run")
     saved = state / RUN_SETTINGS

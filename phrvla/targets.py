@@ -227,8 +227,9 @@ class PHRDataset(torch.utils.data.Dataset):
         except PhrvlaError:
             raise
         except Exception as e:
-            ds = self.dataset
-            episode = int(ds.hf_dataset[int(i)]["episode_index"])
+            ds = self.dataset  # the row's episode from its column alone: decoding the row (its images) fails again
+            episode = ds.hf_dataset.select_columns(["episode_index"]).with_format("arrow")[int(i)]["episode_index"]
+            episode = int(episode[0].as_py())
             files = [str(ds.root / ds.meta.get_video_file_path(episode, key)) for key in ds.meta.video_keys]
             raise PhrvlaError(
                 f"sample {i} of episode {episode} cannot be read ({type(e).__name__}: {first_line(e)}); its video "

@@ -531,6 +531,22 @@ def _open_metrics(path: Path, start: int):
     return path.open("a")
 
 
+@contextmanager
+def _metrics_log(path: Path, start: int) -> Iterator:
+    """`_open_metrics`, closed on the way out; after an error (e.g. a write that found the disk full) a close that
+    fails again to flush what is buffered does not replace that error's one line with its traceback."""
+    f = _open_metrics(path, start)
+    try:
+        yield f
+    except BaseException:
+        try:
+            f.close()
+        except OSError:
+            pass
+        raise
+    f.close()
+
+
 def _split_episodes(
     cfg: TrainConfig, store: TargetStore, episodes: list[int], saved: dict | None
 ) -> tuple[list[int], list[int]]:
@@ -765,10 +781,13 @@ def train(cfg: TrainConfig) -> list[dict]:
 
 
 def owning(output_dir: Path):
-    """The output directory's lock, taken by the first process of a run (`RANK` 0; the others write nothing):
+    """The output directory's lock, taken by the first process of a run (rank 0, read from the environment as
+    accelerate reads it, torchrun's or MPI's; the others write nothing):
     a second run into the same directory, or a --resume of it while it runs, is refused (was: both ran to exit 0,
     one's checkpoints overwriting the other's files and its metrics lost)."""
-    if int(os.environ.get("RANK", "0")) != 0:
+    from accelerate.utils.environment import get_int_from_env
+
+    if get_int_from_env(["RANK", "PMI_RANK", "OMPI_COMM_WORLD_RANK", "MV2_COMM_WORLD_RANK"], 0) != 0:  # accelerate's
         return nullcontext()
     try:
         output_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -825,7 +844,7 @@ def _train(cfg: TrainConfig) -> list[dict]:
         cfg.output_dir.mkdir(parents=True, exist_ok=True)
     history = []
     bar = tqdm(total=cfg.steps, initial=run.start_step, disable=not (cfg.progress and main), desc="train", unit="step")
-    metrics = _open_metrics(cfg.output_dir / "metrics.jsonl", run.start_step) if main else nullcontext()
+    metrics = _metrics_log(cfg.output_dir / "metrics.jsonl", run.start_step) if main else nullcontext()
     t_data = time.perf_counter()
     # a failed allocation in a step or its held-out check is named, inside: the bar and the log are closed after it
     with bar, metrics as metrics_file, naming_out_of_memory(lambda why: _out_of_memory_in_step(run, len(history), why)):

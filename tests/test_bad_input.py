@@ -781,3 +781,11 @@ def test_an_open_start_episode_range_is_said_to_start_at_0(dataset_root, caplog)
         chosen = LeRobotSource(REPO_ID, dataset_root).select_episodes("-1")
     assert [e.index for e in chosen] == [0, 1]  # as documented, not Python's last episode (2)
     assert "--episodes '-1' is the range 0-1 (for the last episode, give its number)" in caplog.text
+
+
+def test_the_videos_of_a_camera_left_out_are_not_needed(tmp_path, dataset_root, siglip_dir, capsys):
+    data = copy_tree(dataset_root, tmp_path / "data")
+    shutil.rmtree(data / "videos" / FRONT)  # e.g. a download of the wrist videos alone
+    out = tmp_path / "s.zarr"
+    assert precompute(*_base(data, siglip_dir, out), "--cameras", WRIST) == 0  # was refused by the check of files
+    assert zarr.open_group(out, mode="r")["meta"]["complete"][:].all()

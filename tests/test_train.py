@@ -633,6 +633,14 @@ def test_a_full_disk_while_saving_is_one_line_and_the_copied_last_directory_is_r
     )
     monkeypatch.undo()
     assert _cli(capsys, *args, "--resume")[0] == 0  # from 000001, over the cut 000002
+    import phrvla.train as tr
+
+    monkeypatch.setattr(tr, "_open_metrics", lambda path, start: open("/dev/full", "a"))  # every flush: ENOSPC
+    rc, err = _cli(capsys, *args[: args.index(out)], tmp_path / "log", *args[args.index(out) + 1 :])
+    assert rc == 2 and err.strip().splitlines()[-1].startswith(  # was: the close's OSError traceback after it
+        f"phrvla-train: error: writing metrics.jsonl in {tmp_path / 'log'} failed at step 1 ([Errno 28] No space"
+    )
+    monkeypatch.undo()
     copy = tmp_path / "copy"
     shutil.copytree(out, copy, symlinks=False)  # as cp -rL: checkpoints/last becomes a directory
     i = args.index(out)
@@ -689,6 +697,28 @@ def test_a_video_cut_short_after_its_header_is_one_line_naming_its_files(
     line = err.strip().splitlines()[-1]  # was: torchcodec's RuntimeError in a loader worker's traceback
     assert rc == 2 and re.search(r"phrvla-train: error: sample \d+ of episode \d cannot be read \(RuntimeError: ", line)
     assert f"{video}" in line and "may be damaged or cut short: restore them from the dataset's source" in line
+
+
+def test_a_damaged_image_frame_is_one_line_naming_its_episode(tmp_path, image_dataset_root):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from phrvla.targets import PHRDataset
+
+    data = copy_tree(image_dataset_root, tmp_path / "images")
+    for f in sorted((data / "data").rglob("*.parquet")):
+        table = pq.read_table(f)
+        if 1 in table.column("index").to_pylist():  # global frame 1: episode 0, frame 1
+            row = table.column("index").to_pylist().index(1)
+            images = table.column(WRIST).to_pylist()
+            images[row] = {"bytes": b"not a png", "path": None}
+            column = pa.array(images, type=table.schema.field(WRIST).type)
+            pq.write_table(table.set_column(table.schema.get_field_index(WRIST), WRIST, column), f)
+    samples = PHRDataset.__new__(PHRDataset)  # its lerobot side alone: no store needed to read a sample
+    samples.dataset = LeRobotDataset(REPO_ID, root=data)
+    with pytest.raises(PhrvlaError, match=r"^sample 1 of episode 0 cannot be read \(\w+Error: .*; its video files \("):
+        samples._sample(1)  # was: the image's decode error again, raised while naming the episode
 
 
 class _Damaged(torch.utils.data.Dataset):
