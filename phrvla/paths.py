@@ -18,6 +18,12 @@ def writable_dir(path: str | Path, flag: str, *, create: bool = True) -> Path:
     Called before the work whose results go there, so a run never finishes only to fail at writing them.
     """
     path = Path(path)
+    dangling = next((p for p in (path, *path.parents) if p.is_symlink() and not p.exists()), None)
+    if dangling is not None:  # was: taken for a directory to make, and refused (or a traceback) once the work was done
+        raise PhrvlaError(
+            f"{flag} {path}: {dangling} is a link to {os.readlink(dangling)}, which does not exist; create that "
+            "directory, or choose another path"
+        )
     ancestor = next(p for p in (path, *path.parents) if p.exists() or p == Path(p.anchor or "."))
     if ancestor.exists() and not ancestor.is_dir():
         where = "is a file" if ancestor == path else f"is under {ancestor}, a file"

@@ -190,7 +190,7 @@ def _check_argv(cli: str, argv: list[str], where: str) -> None:
 
         try:
             tasks = resolve_tasks(args.tasks, args.tier)
-            check_settings(tasks, args.episodes, args.batch_size, args.image_size, args.max_steps)
+            check_settings(tasks, args.episodes, args.batch_size, args.image_size, args.max_steps, args.seed)
         except PhrvlaError as e:
             raise PhrvlaError(f"{where}: {e}") from e
 

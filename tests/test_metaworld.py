@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from phrvla import tiny
 from phrvla.cli import eval as eval_cli
 from phrvla.cli import make_metaworld as record_cli
-from phrvla.errors import run_cli
+from phrvla.errors import PhrvlaError, run_cli
 from phrvla.metaworld import env as mw
 from phrvla.metaworld.evaluate import EvalConfig, compare_tables, evaluate, read_results, summarize
 from phrvla.metaworld.record import read_attempts
@@ -348,3 +349,102 @@ def test_bad_input(tmp_path, checkpoint, vlm_dir, recorded, capsys):
     assert _eval("--policy-path", checkpoint, "--tasks", "reach-v3", "--out", data, "--episodes", 1) == 2
     assert f"--out {data} is inside dataset {data}" in _one_line_error(capsys, "phrvla-eval")
     assert not (tmp_path / "r").exists() and not (data / "sub").exists() and not (data / "results.json").exists()
+
+
+def test_bad_input_found_before_any_rollout(tmp_path, checkpoint, capsys):
+    """Each was a traceback after (or during) the work, or lost it: found by a fuzzing helper in session 19."""
+    rec = ["--tasks", "reach-v3", "--episodes-per-task", 1, "--max-steps", 5, "--repo-id", "a/b"]
+    assert _record(*rec, "--image-size", 24, "--out", tmp_path / "small")[0] == 2  # the AV1 encoder crashed
+    assert "--image-size 24 is out of range; use 32 to 480 pixels (the video encoder fails on smaller frames)" in (
+        _one_line_error(capsys, "phrvla-make-metaworld")
+    )
+    assert _record(*rec, "--seed", -1, "--out", tmp_path / "neg")[0] == 2  # gymnasium's error, after the dataset
+    assert "--seed -1: the episodes' seeds (seed to seed + 0) must lie in 0 to 2^32 - 1" in _one_line_error(
+        capsys, "phrvla-make-metaworld"
+    )
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")  # was: recorded in full, then refused at the rename
+    assert _record(*rec, "--out", tmp_path / "dangling")[0] == 2
+    assert f"is a link to {tmp_path / 'nowhere'}, which does not exist" in _one_line_error(
+        capsys, "phrvla-make-metaworld"
+    )
+    mine = tmp_path / "mine.recording"  # someone's own directory beside --out (was: deleted as a partial recording)
+    (mine / "notes").mkdir(parents=True)
+    (mine / "notes" / "lab.txt").write_text("precious")
+    assert _record(*rec, "--out", tmp_path / "mine")[0] == 2
+    assert f"{mine} exists and is no interrupted recording of {tmp_path / 'mine'}" in _one_line_error(
+        capsys, "phrvla-make-metaworld"
+    )
+    assert (mine / "notes" / "lab.txt").read_text() == "precious"
+    with pytest.raises(SystemExit):  # argparse: an empty repo id (an unset shell variable)
+        _record("--tasks", "reach-v3", "--out", tmp_path / "e", "--repo-id", "")
+    ev = ["--policy-path", checkpoint, "--tasks", "reach-v3", "--episodes", 2]
+    assert _eval(*ev, "--out", tmp_path / "r", "--seed", 2**32 - 1) == 2  # numpy's ValueError, after loading
+    assert "--seed 4294967295: the episodes' seeds (seed to seed + 1) must lie in 0 to 2^32 - 1" in _one_line_error(
+        capsys, "phrvla-eval"
+    )
+    assert _eval(*ev, "--out", tmp_path / "r", "--device", "gpu") == 2  # safetensors' "device gpu is invalid"
+    assert "--device must be cpu, cuda or cuda:N, got 'gpu'" in _one_line_error(capsys, "phrvla-eval")
+    assert _eval(*ev, "--out", tmp_path / "dangling") == 2  # was: the rollouts run, then a FileExistsError
+    assert f"{tmp_path / 'dangling'} is a link to {tmp_path / 'nowhere'}, which does not exist" in _one_line_error(
+        capsys, "phrvla-eval"
+    )
+    for name, damage in (("model.safetensors", 2), ("policy_preprocessor.json", 2)):  # cut short
+        broken = tmp_path / f"cut-{name}"
+        shutil.copytree(checkpoint, broken)
+        f = broken / name
+        f.write_bytes(f.read_bytes()[: len(f.read_bytes()) // damage])
+        assert _eval("--policy-path", broken, "--tasks", "reach-v3", "--episodes", 1, "--out", tmp_path / "r") == 2
+        err = _one_line_error(capsys, "phrvla-eval")  # were: SafetensorError, JSONDecodeError tracebacks
+        assert "copy the checkpoint whole again" in err and ("is damaged" in err or "cannot load the processors" in err)
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_results_file_the_table_cannot_read_is_one_line(tmp_path):
+    good = {"tasks": {"reach-v3": {"tier": "easy", "success_rate": 0.5, "num_episodes": 2}},
+            "tiers": {"easy": {"success_rate": 0.5, "num_tasks": 1, "num_episodes": 2}},
+            "average": {"success_rate": 0.5, "num_tasks": 1, "num_episodes": 2}}  # fmt: skip
+    (tmp_path / "results.json").write_text(json.dumps(good))
+    assert read_results(tmp_path) == good
+    for edit, why in (  # were: KeyError, TypeError, AttributeError tracebacks in the pipeline's results step
+        (lambda r: r["tasks"]["reach-v3"].pop("num_episodes"), "tasks.reach-v3.num_episodes null is not an integer"),
+        (lambda r: r["average"].update(success_rate="50%"), 'average.success_rate "50%" is not a fraction in 0..1'),
+        (lambda r: r.update(tiers={"easy": 0.5}), "tiers.easy is not an object"),
+        (lambda r: r["tasks"]["reach-v3"].update(success_rate=7.0), "tasks.reach-v3.success_rate 7.0 is not a fract"),
+    ):
+        results = json.loads(json.dumps(good))
+        edit(results)
+        (tmp_path / "results.json").write_text(json.dumps(results))
+        with pytest.raises(PhrvlaError, match=f"is not phrvla-eval's results.json \\({re.escape(why)}"):
+            read_results(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("cli", "said"),
+    [
+        (record_cli, "nothing is kept: the next run removes the partial recording (OUT.recording) and records from"),
+        (eval_cli, "no results were written (what --out held before is unchanged); re-run the same command"),
+    ],
+)
+def test_an_interrupt_says_what_is_kept(monkeypatch, capsys, cli, said):
+    def interrupted(argv):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "main", interrupted)
+    with pytest.raises(SystemExit) as exit_:
+        cli.entry()
+    assert exit_.value.code == 130  # was: "completed work is kept, re-run the same command to resume"
+    assert f"interrupted; {said}" in capsys.readouterr().err
+
+
+def test_a_task_without_a_kept_demonstration_is_warned_about(tmp_path, monkeypatch, capsys):
+    import phrvla.metaworld.record as rec
+
+    def recorded(cfg):  # reach-v3 kept one of two attempts, push-v3 none
+        attempts = [rec.Attempt("reach-v3", 0, 5, True, 0), rec.Attempt("reach-v3", 1, 5, False)]
+        return rec.RecordReport(root=cfg.out, attempts=[*attempts, rec.Attempt("push-v3", 0, 5, False)], seconds=1.0)
+
+    monkeypatch.setattr(rec, "record", recorded)
+    args = ["--tasks", "reach-v3,push-v3", "--episodes-per-task", 2, "--out", tmp_path / "d", "--repo-id", "a/b"]
+    rc, out = _record(*args)
+    assert rc == 0 and "kept per task: reach-v3 1, push-v3 0" in out
+    assert "WARNING: no demonstration of push-v3 was kept, so the dataset lacks them" in capsys.readouterr().err

@@ -1,1 +1,2 @@
-"""Benchmarks: `python -m phrvla.bench {precompute,layout}`; each prints ratios measured in one run."""
+"""Benchmarks: `python -m phrvla.bench {precompute,layout,strided,train,scale}`; each prints ratios measured in
+one run."""

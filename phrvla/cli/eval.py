@@ -61,7 +61,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def entry() -> None:
-    sys.exit(run_cli("phrvla-eval", main, None))
+    # results are written once every task has run: an interrupt writes none (an earlier run's stay in --out)
+    hint = "no results were written (what --out held before is unchanged); re-run the same command to evaluate"
+    sys.exit(run_cli("phrvla-eval", main, None, hint))
 
 
 if __name__ == "__main__":

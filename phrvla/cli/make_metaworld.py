@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from phrvla.cli import path
+from phrvla.cli import given, path
 from phrvla.errors import run_cli
 from phrvla.metaworld import add_task_arguments
 
@@ -24,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=128, help="render size of both cameras (default 128)")
     p.add_argument("--max-steps", type=int, default=500, help="steps per attempt before it fails (default 500)")
     p.add_argument("--out", type=path, required=True, help="dataset directory to create")
-    p.add_argument("--repo-id", required=True, help="the dataset's repo id, e.g. local/metaworld-easy")
+    p.add_argument("--repo-id", type=given, required=True, help="the dataset's repo id, e.g. local/metaworld-easy")
     p.add_argument("--keep-failed", action="store_true", help="keep unsuccessful attempts too")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -51,6 +51,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if len(cfg.tasks) > 1:
         kept = {t: sum(a.task == t and a.episode_index is not None for a in report.attempts) for t in cfg.tasks}
         print("phrvla-make-metaworld: kept per task: " + ", ".join(f"{t} {n}" for t, n in kept.items()))
+        none = [t for t, n in kept.items() if n == 0]
+        if none:  # was: said only in the counts, and a pipeline trained and evaluated as if they were there
+            print(
+                f"phrvla-make-metaworld: WARNING: no demonstration of {', '.join(none)} was kept, so the dataset "
+                "lacks them; raise --max-steps or --episodes-per-task, or pass --keep-failed",
+                file=sys.stderr,
+            )
     print(
         f"phrvla-make-metaworld: {report.num_kept} episodes kept, {report.num_dropped} dropped "
         f"({len(cfg.tasks)} tasks, {report.num_steps} steps in {report.seconds:.0f} s, "
@@ -60,7 +67,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def entry() -> None:
-    sys.exit(run_cli("phrvla-make-metaworld", main, None))
+    # what an interrupt leaves: the next run records from the start, after removing the partial recording
+    hint = "nothing is kept: the next run removes the partial recording (OUT.recording) and records from the start"
+    sys.exit(run_cli("phrvla-make-metaworld", main, None, hint))
 
 
 if __name__ == "__main__":

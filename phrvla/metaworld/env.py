@@ -36,9 +36,22 @@ MAX_STEPS = 500  # Meta-World's max_path_length: stepping further raises inside 
 TIER_NAMES = {"easy": "Easy", "medium": "Medium", "hard": "Hard", "very_hard": "Very Hard"}
 
 
-def check_image_size(image_size: int) -> None:
-    if not 16 <= image_size <= 480:  # 480: lerobot's size, and the height of Meta-World's offscreen buffer
-        raise PhrvlaError(f"--image-size {image_size} is out of range; use 16 to 480 pixels (lerobot uses 480)")
+RECORD_MIN_SIZE = 32  # lerobot's AV1 encoder (SVT-AV1) crashed on 16-24 px videos (measured, session 19)
+
+
+def check_image_size(image_size: int, low: int = 16) -> None:
+    """`low`: 16 for rendering alone, `RECORD_MIN_SIZE` for frames that are encoded to video."""
+    if not low <= image_size <= 480:  # 480: lerobot's size, and the height of Meta-World's offscreen buffer
+        why = " (the video encoder fails on smaller frames)" if low > 16 else ""
+        raise PhrvlaError(f"--image-size {image_size} is out of range; use {low} to 480 pixels{why} (lerobot uses 480)")
+
+
+def check_seed(seed: int, num_episodes: int) -> None:
+    """Episode k is reset with seed + k: gymnasium and numpy take seeds in 0 .. 2^32 - 1."""
+    if seed < 0 or seed + num_episodes - 1 >= 2**32:
+        raise PhrvlaError(
+            f"--seed {seed}: the episodes' seeds (seed to seed + {num_episodes - 1}) must lie in 0 to 2^32 - 1"
+        )
 
 
 def check_max_steps(max_steps: int) -> None:

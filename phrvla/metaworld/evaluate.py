@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-from phrvla.errors import PhrvlaError, first_line
+from phrvla.errors import PhrvlaError, check_device, first_line
 from phrvla.metaworld.env import (
     IMAGE_KEY,
     MAX_STEPS,
@@ -29,6 +29,7 @@ from phrvla.metaworld.env import (
     TIERS,
     check_image_size,
     check_max_steps,
+    check_seed,
     make_env,
     tier_of,
 )
@@ -62,13 +63,18 @@ class EvalConfig:
                 f"--policy-path {self.policy_path}: no config.json there; "
                 "point it at an exported checkpoint, e.g. OUTPUT_DIR/checkpoints/last/pretrained_model"
             )
-        check_settings(self.tasks, self.num_episodes, self.batch_size, self.image_size, self.max_steps)
+        check_settings(self.tasks, self.num_episodes, self.batch_size, self.image_size, self.max_steps, self.seed)
+        check_device(self.device)  # was: safetensors' or torch's traceback once the policy loaded
+        if self.device.startswith("cuda") and not torch_cuda_available():
+            raise PhrvlaError(f"--device {self.device} was given but no CUDA device is available; use --device cpu")
         inside = enclosing_data(self.out, itself=True)  # results written into a dataset or a store
         if inside:
             raise PhrvlaError(f"--out {self.out} is inside {inside}; choose a directory outside it")
 
 
-def check_settings(tasks: list[str], num_episodes: int, batch_size: int, image_size: int, max_steps: int) -> None:
+def check_settings(
+    tasks: list[str], num_episodes: int, batch_size: int, image_size: int, max_steps: int, seed: int
+) -> None:
     """The evaluation's values, without its checkpoint (a pipeline checks them before the checkpoint exists)."""
     if not tasks:
         raise PhrvlaError("no tasks to evaluate; give --tasks or --tier")
@@ -77,6 +83,13 @@ def check_settings(tasks: list[str], num_episodes: int, batch_size: int, image_s
     if image_size is not None:
         check_image_size(image_size)
     check_max_steps(max_steps)
+    check_seed(seed, num_episodes)  # was: numpy's ValueError once the policy had loaded
+
+
+def torch_cuda_available() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
 
 
 def load_policy(path: Path, device: str):
@@ -130,8 +143,14 @@ def load_policy(path: Path, device: str):
     if not (path / WEIGHTS).is_file():
         raise PhrvlaError(f"{path} has no {WEIGHTS}: the checkpoint lacks its weights; copy it whole")
     config.device = device
+    from safetensors import SafetensorError
+
     try:
         policy = load_smolvla(path, config)
+    except SafetensorError as e:  # was: a traceback (e.g. a copy cut short)
+        raise PhrvlaError(
+            f"{path / WEIGHTS} is damaged ({first_line(e)[:160]}); copy the checkpoint whole again"
+        ) from e
     except (OSError, ValueError) as e:  # e.g. the VLM it is built around cannot be found (hub offline, moved)
         why = f"{type(e).__name__}: {first_line(e)[:160]}"
         vlm = config.vlm_model_name
@@ -143,9 +162,18 @@ def load_policy(path: Path, device: str):
             else f"lerobot reads the VLM's processor from {vlm}: make it reachable"
         )
         raise PhrvlaError(f"cannot load the policy in {path} ({why}); {hint}") from e
-    pre, post = make_pre_post_processors(
-        policy_cfg=config, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}}
-    )
+    try:
+        pre, post = make_pre_post_processors(
+            policy_cfg=config,
+            pretrained_path=str(path),
+            preprocessor_overrides={"device_processor": {"device": device}},
+        )
+    except (OSError, ValueError, SafetensorError) as e:  # a processor file cut short, or one of its state files lost
+        raise PhrvlaError(  # (was: a JSONDecodeError traceback, or huggingface_hub's error about the hub)
+            f"cannot load the processors saved in {path} ({type(e).__name__}: {first_line(e)[:160]}); the "
+            f"checkpoint's {' / '.join(PROCESSORS)} or the state files they name are damaged or missing: copy the "
+            "checkpoint whole again"
+        ) from e
     return policy, pre, post
 
 
@@ -180,8 +208,19 @@ def evaluate(cfg: EvalConfig) -> dict:
     start = time.perf_counter()
     writable_dir(cfg.out, "--out", create=False)  # before the rollouts, whose results would otherwise be lost
     policy, pre, post = load_policy(cfg.policy_path, cfg.device)
-    trained_at = policy.config.input_features[IMAGE_KEY].shape[-1]  # (3, H, W), as recorded
+    shape = tuple(policy.config.input_features[IMAGE_KEY].shape)  # (3, H, W), as recorded
+    if len(shape) != 3 or shape[0] != 3 or shape[1] != shape[2]:  # was: its last number taken as the size
+        raise PhrvlaError(
+            f"{cfg.policy_path} records {IMAGE_KEY} frames of shape {list(shape)}; Meta-World renders square RGB "
+            "frames (3, H, H): evaluate a policy trained on phrvla-make-metaworld data"
+        )
+    trained_at = shape[-1]
     image_size = cfg.image_size or trained_at
+    if cfg.image_size is None and not 16 <= trained_at <= 480:  # was: blamed on an --image-size never given
+        raise PhrvlaError(
+            f"the policy was trained on {trained_at} px frames, which Meta-World cannot render here; pass --image-size "
+            "16 to 480"
+        )
     check_image_size(image_size)
     if image_size != trained_at:
         log.warning(
@@ -322,7 +361,25 @@ def read_results(out: str | Path) -> dict:
         why = f"{type(e).__name__}: {first_line(e)}"
     else:
         missing = [k for k in ("tasks", "tiers", "average") if not isinstance(results, dict) or k not in results]
-        if not missing:
+        why = f"no {missing[0]}" if missing else _shape_problem(results)
+        if why is None:
             return results
-        why = f"no {missing[0]}"
     raise PhrvlaError(f"{path} is not phrvla-eval's results.json ({why}); run phrvla-eval --out {out} again")
+
+
+def _shape_problem(results: dict) -> str | None:
+    """What in a results.json the results table could not read (was: a KeyError or TypeError traceback in the
+    pipeline's results step), or a success rate outside 0..1; None when it reads."""
+    for name in ("tasks", "tiers"):
+        if not isinstance(results[name], dict):
+            return f"{name} is not an object"
+    rows = [(f"{name}.{k}", v) for name in ("tasks", "tiers") for k, v in results[name].items()]
+    for where, row in [*rows, ("average", results["average"])]:
+        if not isinstance(row, dict):
+            return f"{where} is not an object"
+        rate, count = row.get("success_rate"), row.get("num_episodes")
+        if rate is not None and not (isinstance(rate, int | float) and not isinstance(rate, bool) and 0 <= rate <= 1):
+            return f"{where}.success_rate {json.dumps(rate)} is not a fraction in 0..1"
+        if not isinstance(count, int) or isinstance(count, bool):
+            return f"{where}.num_episodes {json.dumps(count)} is not an integer"
+    return None

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 import time
 import warnings
@@ -30,10 +31,12 @@ from phrvla.metaworld.env import (
     GRIPPER_KEY,
     IMAGE_KEY,
     MAX_STEPS,
+    RECORD_MIN_SIZE,
     STATE_KEY,
     MetaworldSim,
     check_image_size,
     check_max_steps,
+    check_seed,
     make_env,
 )
 from phrvla.paths import writable_dir
@@ -62,19 +65,35 @@ class RecordConfig:
             raise PhrvlaError("no tasks to record; give --tasks or --tier")
         if self.num_episodes_per_task < 1:
             raise PhrvlaError(f"--episodes-per-task {self.num_episodes_per_task}: record at least 1")
-        check_image_size(self.image_size)
+        check_image_size(self.image_size, RECORD_MIN_SIZE)
         check_max_steps(self.max_steps)
+        check_seed(self.seed, self.num_episodes_per_task)
         _check_out_free(self.out)
 
 
 def _check_out_free(out: Path) -> None:
     from phrvla.paths import enclosing_data
 
+    if out.is_symlink() and not out.exists():  # was: recorded in full, then refused at the rename
+        raise PhrvlaError(f"--out {out} is a link to {os.readlink(out)}, which does not exist; choose another path")
     if out.exists():
         raise PhrvlaError(f"--out {out} exists; choose a new directory or delete it")
+    partial = partial_dir(out)
+    if (partial.exists() or partial.is_symlink()) and not _is_recording(partial):  # was: deleted without a look
+        raise PhrvlaError(
+            f"{partial} exists and is no interrupted recording of {out} (no LeRobot meta/info.json in it); move it "
+            "away, or choose another --out"
+        )
     inside = enclosing_data(out)  # a dataset nested in another, or in a store, goes with it when that is remade
     if inside:
         raise PhrvlaError(f"--out {out} is inside {inside}; choose a directory outside it")
+
+
+def _is_recording(partial: Path) -> bool:
+    """A directory an interrupted recording left: LeRobot's metadata written first, or nothing yet."""
+    if partial.is_symlink() or not partial.is_dir():
+        return False
+    return (partial / "meta" / "info.json").is_file() or not any(partial.iterdir())
 
 
 @dataclass
