@@ -33,7 +33,7 @@ from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
 from phrvla.encoders.base import config_sha256, weights_sha256
 from phrvla.errors import PhrvlaError, first_line
-from phrvla.leases import Lease, LeaseWatch, held_lease
+from phrvla.leases import TIMEOUT_S, Lease, LeaseWatch, held_lease
 from phrvla.precompute import (
     PrecomputeConfig,
     PrecomputeReport,
@@ -141,6 +141,7 @@ def _prepare_worker(cfg: PrecomputeConfig, cameras: list[str], episodes: list[in
     as {"error": message}, not raised: the worker would log it with a traceback before the driver's one line.
     """
     try:
+        _check_may_start_processes(cfg)  # here, before the store is made (was: every task failed, exit 1)
         encoder = _worker_encoder(cfg, recheck=True)
         src = LeRobotSource(cfg.dataset, cfg.root)
         try:
@@ -150,6 +151,14 @@ def _prepare_worker(cfg: PrecomputeConfig, cameras: list[str], episodes: list[in
     except PhrvlaError as e:
         return {"error": str(e)}
     return encoder.info.to_json()
+
+
+def _check_may_start_processes(cfg: PrecomputeConfig) -> None:
+    if (cfg.num_decode_workers or 0) > 0 and multiprocessing.current_process().daemon:
+        raise PhrvlaError(
+            "--decode-workers needs Dask workers that may start processes: start them with "
+            "DASK_DISTRIBUTED__WORKER__DAEMON=False, or pass --decode-workers 0"
+        )
 
 
 def _collector(durable: list[int], positions: dict[int, int]):
@@ -179,11 +188,7 @@ def _run_task(cfg: PrecomputeConfig, indices: list[int], lease: str | None = Non
         result["stopped"] = watch.why
         return result
     try:
-        if (cfg.num_decode_workers or 0) > 0 and multiprocessing.current_process().daemon:
-            raise PhrvlaError(
-                "--decode-workers needs Dask workers that may start processes: start them with "
-                "DASK_DISTRIBUTED__WORKER__DAEMON=False, or pass --decode-workers 0"
-            )
+        _check_may_start_processes(cfg)
         encoder = _worker_encoder(cfg)
         src = LeRobotSource(cfg.dataset, cfg.root)
         try:
@@ -340,8 +345,9 @@ def _failure_message(task: Task, error: BaseException | str, durable: set[int] =
     return f"{left.describe()} ({left.num_frames} frames): {why}"
 
 
-def _worker_infos(client, cfg: PrecomputeConfig, cameras: list[str], episodes: list[int]) -> dict:
-    """Prepares every worker (`_prepare_worker`); returns the encoder info, refusing workers that disagree on it."""
+def _worker_infos(client, cfg: PrecomputeConfig, cameras: list[str], episodes: list[int], remote: bool) -> dict:
+    """Prepares every worker (`_prepare_worker`); returns the encoder info, refusing workers that disagree on it.
+    `remote`: the workers are a cluster of the user's (`--scheduler`), maybe on other machines."""
     workers = list(client.scheduler_info()["workers"])
     if not workers:
         wait = cfg.connect_timeout * 6
@@ -362,10 +368,21 @@ def _worker_infos(client, cfg: PrecomputeConfig, cameras: list[str], episodes: l
     except PhrvlaError:
         raise
     except Exception as e:
-        raise PhrvlaError(f"preparing the Dask workers failed ({type(e).__name__}: {first_line(e)})") from e
-    refused = next((info["error"] for info in infos if "error" in info), None)
+        if type(e).__name__ == "KilledWorker":  # distributed's; its message is a paragraph with a link
+            raise PhrvlaError(
+                "a Dask worker died while it loaded the encoder (out of memory?); re-run the same command, with fewer "
+                "--workers if it happens again"
+            ) from e
+        raise PhrvlaError(f"preparing the Dask workers failed ({type(e).__name__}: {first_line(e)[:200]})") from e
+    refused = next(((w, info["error"]) for w, info in zip(workers, infos, strict=True) if "error" in info), None)
     if refused is not None:
-        raise PhrvlaError(refused)
+        w, why = refused
+        if not remote:
+            raise PhrvlaError(why)
+        raise PhrvlaError(  # was: a path named missing that the driver had just read, as if on this machine
+            f"on Dask worker {w}: {why}; --root, --out and --encoder-path must name the same files on every worker "
+            "as here"
+        )
     for w, info in zip(workers[1:], infos[1:], strict=True):
         for key, what in (("weights_sha256", "weights"), ("config_sha256", "model or preprocessing configs")):
             if info[key] != infos[0][key]:
@@ -495,7 +512,8 @@ class _Driver:
             return _LostScheduler(
                 f"lost the Dask scheduler{' at ' + scheduler if scheduler else ''} (the task of {task.describe()} "
                 f"was {status}); completed episodes are kept: start it and its workers again, then re-run the same "
-                "command to resume"
+                f"command to resume (within {2 * TIMEOUT_S:g} s it is refused while the tasks it left may still write, "
+                "unless you delete their lease once those workers are gone)"
             )
 
         if status == "finished":
@@ -543,7 +561,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
     task_cfg = replace(
         cfg,
         out=Path(cfg.out).resolve(),  # workers may run in another directory
-        root=Path(cfg.root).expanduser().resolve() if cfg.root is not None else None,
+        root=src.root,  # the dataset the driver opened (was: without --root, each worker's own lerobot cache)
         encoder_path=_absolute_if_local(cfg.encoder_path),
         progress=False,
         num_workers=None,
@@ -552,7 +570,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
     )
     try:
         with writing(cfg.out), nullcontext(client) if client is not None else connect(cfg) as client:
-            info = _worker_infos(client, task_cfg, cameras, [e.index for e in episodes[:3]])
+            info = _worker_infos(client, task_cfg, cameras, [e.index for e in episodes[:3]], cfg.scheduler is not None)
             if cfg.encoder_path is not None:  # recorded as given, as a single-process run records it
                 info = {**info, "checkpoint": cfg.encoder_path}
             store = open_or_create_store(cfg, src, cameras, info)

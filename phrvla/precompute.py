@@ -88,6 +88,17 @@ class PrecomputeConfig:
             raise PhrvlaError(f"--decode-workers must be at least 0, got {self.num_decode_workers}")
         if self.num_workers is not None and self.num_workers <= 0:
             raise PhrvlaError(f"--workers must be positive, got {self.num_workers}")
+        cores = os.cpu_count() or 1
+        if self.num_workers is not None and self.num_workers > 4 * cores:  # e.g. a typo: each loads the encoder
+            raise PhrvlaError(
+                f"--workers {self.num_workers} is more than 4 x the {cores} cores here, and every worker loads its own "
+                "encoder; a local cluster gains nothing past the core count (use --scheduler for several machines)"
+            )
+        if self.num_workers is not None and self.num_workers > cores:
+            log.warning(
+                "--workers %d on %d cores: the workers share the cores, and each holds its own encoder in memory",
+                self.num_workers, cores,
+            )  # fmt: skip
         if self.num_workers is not None and self.scheduler is not None:
             raise PhrvlaError(
                 "--workers starts a local Dask cluster and --scheduler uses an existing one; pass only one"

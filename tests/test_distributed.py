@@ -18,6 +18,7 @@ from conftest import REPO_ID, assert_same_store, precompute, sigint_default
 
 from phrvla.dataset import Episode, LeRobotSource
 from phrvla.distributed import CRASH_ENV, plan_tasks
+from phrvla.errors import PhrvlaError
 from phrvla.inspect import check_store
 from phrvla.store import TargetStore
 
@@ -142,6 +143,37 @@ def test_image_cameras_on_separate_workers_give_the_single_process_store(
 
 
 @pytest.mark.slow
+def test_workers_read_the_dataset_the_driver_found_and_name_themselves_in_a_refusal(
+    tmp_path, split_dataset_root, siglip_dir, loopback_cluster, monkeypatch, capsys
+):
+    import shutil
+
+    import lerobot.utils.constants as constants
+
+    home = tmp_path / "home"  # this process's lerobot cache, not the workers' (was: each worker looked in its own)
+    shutil.copytree(split_dataset_root, home / "phrvla" / "split")
+    monkeypatch.setattr(constants, "HF_LEROBOT_HOME", home)
+    args = ["--dataset", "phrvla/split", "--encoder", "siglip", "--encoder-path", siglip_dir, *LAYOUT]
+    assert precompute(*args, "--out", tmp_path / "s.zarr", "--scheduler", loopback_cluster) == 0
+    _check(home / "phrvla" / "split", tmp_path / "s.zarr")
+    # a refusal on a worker of the user's cluster says where (was: as if on this machine, where the path exists)
+    model = tmp_path / "siglip-48"
+    shutil.copytree(siglip_dir, model)
+    config = json.loads((model / "preprocessor_config.json").read_text())
+    (model / "preprocessor_config.json").write_text(json.dumps({**config, "size": {"height": 48, "width": 48}}))
+    bad = ["--dataset", "phrvla/split", "--encoder", "siglip", "--encoder-path", model, *LAYOUT]
+    assert precompute(*bad, "--out", tmp_path / "b.zarr", "--scheduler", loopback_cluster) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("phrvla-precompute: error: on Dask worker tcp://127.0.0.1:") and "fails on it" in line
+    assert line.endswith("--root, --out and --encoder-path must name the same files on every worker as here")
+    assert not (tmp_path / "b.zarr").exists()
+    # decode workers on workers that may not start processes: refused before the store (was: every task failed, exit 1)
+    out = tmp_path / "d.zarr"
+    assert precompute(*args, "--out", out, "--scheduler", loopback_cluster, "--decode-workers", "2") == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--decode-workers needs Dask workers that may start processes" in line and not out.exists()
+
+
 def test_a_killed_worker_loses_only_its_task(
     tmp_path, split_dataset_root, siglip_dir, reference, loopback_cluster, monkeypatch, capsys
 ):
@@ -182,6 +214,7 @@ def test_unreachable_scheduler_fails_within_seconds(tmp_path, split_dataset_root
         (["--workers", "0"], "--workers must be positive"),
         (["--workers", "2", "--scheduler", "tcp://127.0.0.1:9"], "pass only one"),
         (["--decode-workers", "-1"], "--decode-workers must be at least 0"),
+        (["--workers", str(4 * (os.cpu_count() or 1) + 1)], "is more than 4 x the"),  # a typo: each loads the encoder
         (["--scheduler", "tcp://127.0.0.1:9", "--scheduler-timeout", "nan"], "--scheduler-timeout must be positive"),
         (["--scheduler", "notaurl"], "--scheduler 'notaurl' is not a Dask scheduler address (missing port number"),
         (["--scheduler", "foo://h:1"], "is not a Dask scheduler address (unknown protocol 'foo')"),
@@ -538,3 +571,26 @@ def test_ctrl_c_or_a_lost_scheduler_leaves_no_task_writing_the_store(
     assert precompute(*_args(split_dataset_root, siglip_dir, out), *LAYOUT) == 0  # resumed here, in-process
     assert not left.exists()
     assert_same_store(out, reference)
+
+
+def test_a_worker_that_dies_while_loading_the_encoder_is_said_in_one_short_line():
+    from distributed.scheduler import KilledWorker
+
+    from phrvla.distributed import _worker_infos
+
+    class Dying:  # a client whose only worker is killed while it prepares (e.g. out of memory)
+        def scheduler_info(self):
+            return {"workers": {"tcp://127.0.0.1:1": {}}}
+
+        def submit(self, *args, **kwargs):
+            return None
+
+        def gather(self, futures):
+            raise KilledWorker("_prepare_worker-1", "tcp://127.0.0.1:1", 0)
+
+    with pytest.raises(PhrvlaError) as refused:  # was: distributed's paragraph with its link, on one line
+        _worker_infos(Dying(), None, [], [], remote=False)
+    assert str(refused.value) == (
+        "a Dask worker died while it loaded the encoder (out of memory?); re-run the same command, with fewer "
+        "--workers if it happens again"
+    )
