@@ -24,7 +24,7 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 import torch
 
-from phrvla.errors import PhrvlaError, first_line, listed
+from phrvla.errors import MissingPathError, PhrvlaError, first_line, listed
 from phrvla.image_frames import DataFile, UnsupportedImages, decode_images
 
 log = logging.getLogger(__name__)
@@ -137,9 +137,11 @@ def _load_metadata(repo_id: str, root: Path | None):
     local = root if root is not None else HF_LEROBOT_HOME / repo_id
     if root is not None:
         if not root.exists():
-            raise PhrvlaError(f"dataset root {root} does not exist; pass --root with a LeRobot v3.0 dataset directory")
+            raise MissingPathError(
+                f"dataset root {root} does not exist; pass --root with a LeRobot v3.0 dataset directory"
+            )
         if not (root / "meta" / "info.json").is_file():
-            raise PhrvlaError(
+            raise MissingPathError(
                 f"{root} is not a LeRobot dataset (no meta/info.json); pass --root with a LeRobot v3.0 dataset"
             )
     if (local / "meta" / "info.json").is_file():
@@ -177,7 +179,7 @@ def _load_metadata(repo_id: str, root: Path | None):
 
         return LeRobotDataset(repo_id, root=root).meta
     except Exception as e:
-        raise PhrvlaError(
+        raise MissingPathError(
             f"dataset '{repo_id}' is not at {local} and could not be fetched from the hub "
             f"({type(e).__name__}); pass --root with a local LeRobot v3.0 dataset"
         ) from e

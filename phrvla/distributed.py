@@ -32,7 +32,7 @@ from tqdm import tqdm
 from phrvla.dataset import Episode, LeRobotSource
 from phrvla.encoders import FrameEncoder, load_encoder
 from phrvla.encoders.base import config_sha256, weights_sha256
-from phrvla.errors import PhrvlaError, first_line
+from phrvla.errors import MissingPathError, PhrvlaError, first_line
 from phrvla.leases import TIMEOUT_S, Lease, LeaseWatch, held_lease
 from phrvla.precompute import (
     PrecomputeConfig,
@@ -133,23 +133,34 @@ def _replaced(encoder: FrameEncoder, path: str | None) -> bool:
     return (weights_sha256(Path(path)), config_sha256(Path(path))) != (info.weights_sha256, info.config_sha256)
 
 
-def _prepare_worker(cfg: PrecomputeConfig, cameras: list[str], episodes: list[int]) -> dict:
+def _prepare_worker(cfg: PrecomputeConfig, cameras: list[str], episodes: list[int], fingerprint: str) -> dict:
     """Loads the encoder (kept for the worker's tasks), checks the dataset is readable here and the encoder's output
     on each camera's first frame (`check_encoder_output`); returns the encoder info.
 
-    Opening the dataset once also pays lerobot's first-use imports before any task is timed. A refusal is returned
-    as {"error": message}, not raised: the worker would log it with a traceback before the driver's one line.
+    Opening the dataset once also pays lerobot's first-use imports before any task is timed; it must be the driver's
+    (`fingerprint`): without --root each worker reads its own lerobot cache. A refusal is returned as
+    {"error": message, "path": whether a path is missing here}, not raised: the worker would log it with a traceback
+    before the driver's one line.
     """
     try:
         _check_may_start_processes(cfg)  # here, before the store is made (was: every task failed, exit 1)
         encoder = _worker_encoder(cfg, recheck=True)
         src = LeRobotSource(cfg.dataset, cfg.root)
+        if src.fingerprint() != fingerprint:  # e.g. another revision in this worker's cache
+            src.close()
+            return {
+                "error": f"the dataset this worker reads at {src.root} is not the one the driver read (its "
+                "fingerprint differs); pass --root with a directory every worker reads the same",
+                "path": False,
+            }
         try:
             check_encoder_output(encoder, src, cameras, src.episodes_of(episodes))
         finally:
             src.close()
+    except MissingPathError as e:
+        return {"error": str(e), "path": True}
     except PhrvlaError as e:
-        return {"error": str(e)}
+        return {"error": str(e), "path": False}
     return encoder.info.to_json()
 
 
@@ -345,7 +356,9 @@ def _failure_message(task: Task, error: BaseException | str, durable: set[int] =
     return f"{left.describe()} ({left.num_frames} frames): {why}"
 
 
-def _worker_infos(client, cfg: PrecomputeConfig, cameras: list[str], episodes: list[int], remote: bool) -> dict:
+def _worker_infos(
+    client, cfg: PrecomputeConfig, cameras: list[str], episodes: list[int], remote: bool, fingerprint: str = ""
+) -> dict:
     """Prepares every worker (`_prepare_worker`); returns the encoder info, refusing workers that disagree on it.
     `remote`: the workers are a cluster of the user's (`--scheduler`), maybe on other machines."""
     workers = list(client.scheduler_info()["workers"])
@@ -360,7 +373,9 @@ def _worker_infos(client, cfg: PrecomputeConfig, cameras: list[str], episodes: l
             ) from e
         workers = list(client.scheduler_info()["workers"])
     futures = [
-        client.submit(_prepare_worker, cfg, cameras, episodes, workers=[w], allow_other_workers=False, pure=False)
+        client.submit(
+            _prepare_worker, cfg, cameras, episodes, fingerprint, workers=[w], allow_other_workers=False, pure=False
+        )
         for w in workers
     ]
     try:
@@ -374,15 +389,17 @@ def _worker_infos(client, cfg: PrecomputeConfig, cameras: list[str], episodes: l
                 "--workers if it happens again"
             ) from e
         raise PhrvlaError(f"preparing the Dask workers failed ({type(e).__name__}: {first_line(e)[:200]})") from e
-    refused = next(((w, info["error"]) for w, info in zip(workers, infos, strict=True) if "error" in info), None)
+    refused = next(((w, info) for w, info in zip(workers, infos, strict=True) if "error" in info), None)
     if refused is not None:
-        w, why = refused
+        w, info = refused
         if not remote:
-            raise PhrvlaError(why)
-        raise PhrvlaError(  # was: a path named missing that the driver had just read, as if on this machine
-            f"on Dask worker {w}: {why}; --root, --out and --encoder-path must name the same files on every worker "
-            "as here"
+            raise PhrvlaError(info["error"])
+        same = (
+            "; --root, --out and --encoder-path must name the same files on every worker as here"
+            if info["path"]
+            else ""
         )
+        raise PhrvlaError(f"on Dask worker {w}: {info['error']}{same}")  # was: as if on this machine
     for w, info in zip(workers[1:], infos[1:], strict=True):
         for key, what in (("weights_sha256", "weights"), ("config_sha256", "model or preprocessing configs")):
             if info[key] != infos[0][key]:
@@ -561,7 +578,7 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
     task_cfg = replace(
         cfg,
         out=Path(cfg.out).resolve(),  # workers may run in another directory
-        root=src.root,  # the dataset the driver opened (was: without --root, each worker's own lerobot cache)
+        root=Path(cfg.root).expanduser().resolve() if cfg.root is not None else None,
         encoder_path=_absolute_if_local(cfg.encoder_path),
         progress=False,
         num_workers=None,
@@ -570,7 +587,8 @@ def run_distributed(cfg: PrecomputeConfig, *, client=None) -> PrecomputeReport:
     )
     try:
         with writing(cfg.out), nullcontext(client) if client is not None else connect(cfg) as client:
-            info = _worker_infos(client, task_cfg, cameras, [e.index for e in episodes[:3]], cfg.scheduler is not None)
+            remote = cfg.scheduler is not None
+            info = _worker_infos(client, task_cfg, cameras, [e.index for e in episodes[:3]], remote, src.fingerprint())
             if cfg.encoder_path is not None:  # recorded as given, as a single-process run records it
                 info = {**info, "checkpoint": cfg.encoder_path}
             store = open_or_create_store(cfg, src, cameras, info)

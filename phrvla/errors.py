@@ -14,6 +14,10 @@ class PhrvlaError(Exception):
     """An error caused by the user's input; its message says what is wrong and what to do."""
 
 
+class MissingPathError(PhrvlaError):
+    """A dataset or checkpoint path that is not there (on a Dask worker: where the driver's paths differ)."""
+
+
 class _StderrHandler(logging.StreamHandler):
     """Writes to whatever `sys.stderr` is at the time of each record (works under pytest capture)."""
 

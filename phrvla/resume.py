@@ -31,13 +31,24 @@ def last_checkpoint(output_dir: Path) -> Path | None:
 @contextmanager
 def reading_checkpoint(checkpoint: Path):
     """Files of a checkpoint that are missing, cut short or unreadable become one line."""
-    from draccus.utils import DecodingError
+    from draccus.utils import DecodingError, ParsingError
     from safetensors import SafetensorError
 
     try:
         yield
-    # json.JSONDecodeError is a ValueError; DecodingError: a policy config lerobot cannot decode (e.g. its type edited)
-    except (OSError, ValueError, KeyError, SafetensorError, DecodingError) as e:
+    # json.JSONDecodeError is a ValueError; TypeError, AttributeError: a file of another JSON shape (lerobot's
+    # deserialize_json_into_object raises TypeError on any mismatch); DecodingError, ParsingError: a policy config
+    # draccus cannot read (its type edited, not an object)
+    except (
+        OSError,
+        ValueError,
+        KeyError,
+        TypeError,
+        AttributeError,
+        SafetensorError,
+        DecodingError,
+        ParsingError,
+    ) as e:
         raise PhrvlaError(
             f"--resume: checkpoint {checkpoint} is damaged or incomplete ({type(e).__name__}: {first_line(e)}); point "
             f"checkpoints/last at an earlier checkpoint to resume from it, or start a new --output-dir"

@@ -143,35 +143,63 @@ def test_image_cameras_on_separate_workers_give_the_single_process_store(
 
 
 @pytest.mark.slow
-def test_workers_read_the_dataset_the_driver_found_and_name_themselves_in_a_refusal(
+def test_a_refusal_on_a_users_worker_names_the_worker_and_the_same_paths_rule_where_a_path_is_missing(
     tmp_path, split_dataset_root, siglip_dir, loopback_cluster, monkeypatch, capsys
 ):
     import shutil
 
     import lerobot.utils.constants as constants
 
-    home = tmp_path / "home"  # this process's lerobot cache, not the workers' (was: each worker looked in its own)
+    home = tmp_path / "home"  # this process's lerobot cache, not the workers' (they read their own without --root)
     shutil.copytree(split_dataset_root, home / "phrvla" / "split")
     monkeypatch.setattr(constants, "HF_LEROBOT_HOME", home)
     args = ["--dataset", "phrvla/split", "--encoder", "siglip", "--encoder-path", siglip_dir, *LAYOUT]
-    assert precompute(*args, "--out", tmp_path / "s.zarr", "--scheduler", loopback_cluster) == 0
-    _check(home / "phrvla" / "split", tmp_path / "s.zarr")
-    # a refusal on a worker of the user's cluster says where (was: as if on this machine, where the path exists)
+    assert precompute(*args, "--out", tmp_path / "s.zarr", "--scheduler", loopback_cluster) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]  # was: as if missing here, where the driver read it
+    assert (
+        line.startswith("phrvla-precompute: error: on Dask worker tcp://127.0.0.1:")
+        and "dataset 'phrvla/split'" in line
+    )
+    assert line.endswith("--root, --out and --encoder-path must name the same files on every worker as here")
+    assert not (tmp_path / "s.zarr").exists()
+    # a refusal that is not about paths names the worker, without the rule
     model = tmp_path / "siglip-48"
     shutil.copytree(siglip_dir, model)
     config = json.loads((model / "preprocessor_config.json").read_text())
     (model / "preprocessor_config.json").write_text(json.dumps({**config, "size": {"height": 48, "width": 48}}))
-    bad = ["--dataset", "phrvla/split", "--encoder", "siglip", "--encoder-path", model, *LAYOUT]
-    assert precompute(*bad, "--out", tmp_path / "b.zarr", "--scheduler", loopback_cluster) == 2
+    bad = ["--dataset", "phrvla/split", "--root", split_dataset_root, "--encoder", "siglip", "--encoder-path", model]
+    assert precompute(*bad, *LAYOUT, "--out", tmp_path / "b.zarr", "--scheduler", loopback_cluster) == 2
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert line.startswith("phrvla-precompute: error: on Dask worker tcp://127.0.0.1:") and "fails on it" in line
-    assert line.endswith("--root, --out and --encoder-path must name the same files on every worker as here")
-    assert not (tmp_path / "b.zarr").exists()
+    assert "must name the same files" not in line and not (tmp_path / "b.zarr").exists()
     # decode workers on workers that may not start processes: refused before the store (was: every task failed, exit 1)
+    good = [
+        "--dataset",
+        "phrvla/split",
+        "--root",
+        split_dataset_root,
+        "--encoder",
+        "siglip",
+        "--encoder-path",
+        siglip_dir,
+    ]
     out = tmp_path / "d.zarr"
-    assert precompute(*args, "--out", out, "--scheduler", loopback_cluster, "--decode-workers", "2") == 2
+    assert precompute(*good, *LAYOUT, "--out", out, "--scheduler", loopback_cluster, "--decode-workers", "2") == 2
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert "--decode-workers needs Dask workers that may start processes" in line and not out.exists()
+
+
+def test_a_worker_reading_another_dataset_than_the_drivers_refuses(tmp_path, split_dataset_root, siglip_dir):
+    from phrvla.distributed import _prepare_worker
+    from phrvla.precompute import PrecomputeConfig
+
+    cfg = PrecomputeConfig(dataset="phrvla/split", out=tmp_path / "s.zarr", root=split_dataset_root,
+                           encoder_path=str(siglip_dir), num_decode_workers=0)  # fmt: skip
+    src = LeRobotSource("phrvla/split", split_dataset_root)
+    cams = list(src.cameras)
+    assert "error" not in _prepare_worker(cfg, cams, [0], src.fingerprint())  # the driver's: the encoder info
+    refused = _prepare_worker(cfg, cams, [0], "sha256:another")  # e.g. another revision in the worker's own cache
+    assert refused["path"] is False and "is not the one the driver read (its fingerprint differs)" in refused["error"]
 
 
 def test_a_killed_worker_loses_only_its_task(

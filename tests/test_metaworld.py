@@ -359,9 +359,7 @@ def test_bad_input_found_before_any_rollout(tmp_path, checkpoint, capsys):
         _one_line_error(capsys, "phrvla-make-metaworld")
     )
     assert _record(*rec, "--seed", -1, "--out", tmp_path / "neg")[0] == 2  # gymnasium's error, after the dataset
-    assert "--seed -1: the episodes' seeds (seed to seed + 0) must lie in 0 to 2^32 - 1" in _one_line_error(
-        capsys, "phrvla-make-metaworld"
-    )
+    assert "--seed -1 is out of range; use 0 to 2^32 - 1" in _one_line_error(capsys, "phrvla-make-metaworld")
     (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")  # was: recorded in full, then refused at the rename
     assert _record(*rec, "--out", tmp_path / "dangling")[0] == 2
     assert f"is a link to {tmp_path / 'nowhere'}, which does not exist" in _one_line_error(
@@ -375,13 +373,16 @@ def test_bad_input_found_before_any_rollout(tmp_path, checkpoint, capsys):
         capsys, "phrvla-make-metaworld"
     )
     assert (mine / "notes" / "lab.txt").read_text() == "precious"
+    cut = tmp_path / "cut.recording"  # a recording killed as lerobot made meta/, before info.json: still ours
+    (cut / "meta").mkdir(parents=True)
+    assert _record(*rec, "--out", tmp_path / "cut")[0] == 2  # taken over; 5 steps keep no demonstration
+    assert "no successful demonstration in 1 attempts" in _one_line_error(capsys, "phrvla-make-metaworld")
+    assert not cut.exists()
     with pytest.raises(SystemExit):  # argparse: an empty repo id (an unset shell variable)
         _record("--tasks", "reach-v3", "--out", tmp_path / "e", "--repo-id", "")
     ev = ["--policy-path", checkpoint, "--tasks", "reach-v3", "--episodes", 2]
-    assert _eval(*ev, "--out", tmp_path / "r", "--seed", 2**32 - 1) == 2  # numpy's ValueError, after loading
-    assert "--seed 4294967295: the episodes' seeds (seed to seed + 1) must lie in 0 to 2^32 - 1" in _one_line_error(
-        capsys, "phrvla-eval"
-    )
+    assert _eval(*ev, "--out", tmp_path / "r", "--seed", 2**32) == 2  # numpy's ValueError, after loading
+    assert "--seed 4294967296 is out of range; use 0 to 2^32 - 1" in _one_line_error(capsys, "phrvla-eval")
     assert _eval(*ev, "--out", tmp_path / "r", "--device", "gpu") == 2  # safetensors' "device gpu is invalid"
     assert "--device must be cpu, cuda or cuda:N, got 'gpu'" in _one_line_error(capsys, "phrvla-eval")
     assert _eval(*ev, "--out", tmp_path / "dangling") == 2  # was: the rollouts run, then a FileExistsError

@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 
 from phrvla import RANDOM_INIT_FLAG
-from phrvla.errors import PhrvlaError
+from phrvla.errors import MissingPathError, PhrvlaError
 from phrvla.paths import missing_path
 
 log = logging.getLogger(__name__)
@@ -88,7 +88,9 @@ def resolve_checkpoint(path: str) -> tuple[Path, str, str | None]:
         (directory, "local" | "hub", hub revision or None).
     """
     if missing_path(path):
-        raise PhrvlaError(f"encoder path {path} does not exist; pass a checkpoint directory or a hub id like org/name")
+        raise MissingPathError(
+            f"encoder path {path} does not exist; pass a checkpoint directory or a hub id like org/name"
+        )
     p = Path(path).expanduser()
     if p.exists():
         if not p.is_dir():

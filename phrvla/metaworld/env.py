@@ -46,12 +46,10 @@ def check_image_size(image_size: int, low: int = 16) -> None:
         raise PhrvlaError(f"--image-size {image_size} is out of range; use {low} to 480 pixels{why} (lerobot uses 480)")
 
 
-def check_seed(seed: int, num_episodes: int) -> None:
-    """Episode k is reset with seed + k: gymnasium and numpy take seeds in 0 .. 2^32 - 1."""
-    if seed < 0 or seed + num_episodes - 1 >= 2**32:
-        raise PhrvlaError(
-            f"--seed {seed}: the episodes' seeds (seed to seed + {num_episodes - 1}) must lie in 0 to 2^32 - 1"
-        )
+def check_seed(seed: int) -> None:
+    """gymnasium refuses a negative reset seed, and lerobot's `set_seed` (numpy's) one of 2^32 or more."""
+    if not 0 <= seed < 2**32:
+        raise PhrvlaError(f"--seed {seed} is out of range; use 0 to 2^32 - 1 (numpy's and gymnasium's seeds)")
 
 
 def check_max_steps(max_steps: int) -> None:

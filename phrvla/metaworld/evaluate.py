@@ -64,7 +64,8 @@ class EvalConfig:
                 "point it at an exported checkpoint, e.g. OUTPUT_DIR/checkpoints/last/pretrained_model"
             )
         check_settings(self.tasks, self.num_episodes, self.batch_size, self.image_size, self.max_steps, self.seed)
-        check_device(self.device)  # was: safetensors' or torch's traceback once the policy loaded
+        if self.device != "mps":  # Apple's GPU: lerobot and safetensors take it too
+            check_device(self.device)  # was: safetensors' or torch's traceback once the policy loaded
         if self.device.startswith("cuda") and not torch_cuda_available():
             raise PhrvlaError(f"--device {self.device} was given but no CUDA device is available; use --device cpu")
         inside = enclosing_data(self.out, itself=True)  # results written into a dataset or a store
@@ -83,7 +84,7 @@ def check_settings(
     if image_size is not None:
         check_image_size(image_size)
     check_max_steps(max_steps)
-    check_seed(seed, num_episodes)  # was: numpy's ValueError once the policy had loaded
+    check_seed(seed)  # was: numpy's ValueError once the policy had loaded
 
 
 def torch_cuda_available() -> bool:
@@ -146,12 +147,12 @@ def load_policy(path: Path, device: str):
     from safetensors import SafetensorError
 
     try:
-        policy = load_smolvla(path, config)
-    except SafetensorError as e:  # was: a traceback (e.g. a copy cut short)
-        raise PhrvlaError(
-            f"{path / WEIGHTS} is damaged ({first_line(e)[:160]}); copy the checkpoint whole again"
-        ) from e
-    except (OSError, ValueError) as e:  # e.g. the VLM it is built around cannot be found (hub offline, moved)
+        policy = load_smolvla(path, config)  # its own weights file cut short: one line from there
+    except (
+        OSError,
+        ValueError,
+        SafetensorError,
+    ) as e:  # e.g. the VLM it is built around cannot be found (hub offline, moved)
         why = f"{type(e).__name__}: {first_line(e)[:160]}"
         vlm = config.vlm_model_name
         hint = (
@@ -209,12 +210,13 @@ def evaluate(cfg: EvalConfig) -> dict:
     writable_dir(cfg.out, "--out", create=False)  # before the rollouts, whose results would otherwise be lost
     policy, pre, post = load_policy(cfg.policy_path, cfg.device)
     shape = tuple(policy.config.input_features[IMAGE_KEY].shape)  # (3, H, W), as recorded
-    if len(shape) != 3 or shape[0] != 3 or shape[1] != shape[2]:  # was: its last number taken as the size
+    square = len(shape) == 3 and shape[0] == 3 and shape[1] == shape[2]
+    if cfg.image_size is None and not square:  # was: its last number taken as the size
         raise PhrvlaError(
             f"{cfg.policy_path} records {IMAGE_KEY} frames of shape {list(shape)}; Meta-World renders square RGB "
             "frames (3, H, H): evaluate a policy trained on phrvla-make-metaworld data"
         )
-    trained_at = shape[-1]
+    trained_at = shape[-1] if square else None
     image_size = cfg.image_size or trained_at
     if cfg.image_size is None and not 16 <= trained_at <= 480:  # was: blamed on an --image-size never given
         raise PhrvlaError(
@@ -222,7 +224,7 @@ def evaluate(cfg: EvalConfig) -> dict:
             "16 to 480"
         )
     check_image_size(image_size)
-    if image_size != trained_at:
+    if trained_at is not None and image_size != trained_at:
         log.warning(
             "rendering at %d px, but the policy was trained on %d px frames: SmolVLA resizes them, but the detail it "
             "sees differs from training (leave --image-size out to render at %d)", image_size, trained_at, trained_at

@@ -67,7 +67,7 @@ class RecordConfig:
             raise PhrvlaError(f"--episodes-per-task {self.num_episodes_per_task}: record at least 1")
         check_image_size(self.image_size, RECORD_MIN_SIZE)
         check_max_steps(self.max_steps)
-        check_seed(self.seed, self.num_episodes_per_task)
+        check_seed(self.seed)
         _check_out_free(self.out)
 
 
@@ -90,10 +90,11 @@ def _check_out_free(out: Path) -> None:
 
 
 def _is_recording(partial: Path) -> bool:
-    """A directory an interrupted recording left: LeRobot's metadata written first, or nothing yet."""
+    """A directory an interrupted recording left: LeRobot's metadata written first, or no file yet (its meta/
+    directory may be made before info.json)."""
     if partial.is_symlink() or not partial.is_dir():
         return False
-    return (partial / "meta" / "info.json").is_file() or not any(partial.iterdir())
+    return (partial / "meta" / "info.json").is_file() or not any(p.is_file() for p in partial.rglob("*"))
 
 
 @dataclass

@@ -30,7 +30,12 @@ def load_smolvla(path: str | Path, config: SmolVLAConfig) -> SmolVLAPolicy:
             file = hf_hub_download(repo_id=str(path), filename=WEIGHTS)
         except HfHubHTTPError as e:  # as lerobot words it
             raise FileNotFoundError(f"{WEIGHTS} not found on the Hugging Face Hub in {path}") from e
-    missing, _ = load_model(policy, str(file), strict=False, device=config.device)
+    from safetensors import SafetensorError
+
+    try:
+        missing, _ = load_model(policy, str(file), strict=False, device=config.device)
+    except SafetensorError as e:  # this file itself (a VLM's own damaged weights fail in building the policy above)
+        raise PhrvlaError(f"{file} is damaged ({str(e)[:160]}); copy the checkpoint whole again") from e
     if missing:
         initial = "random, or the base VLM's own" if config.load_vlm_weights else "random"
         raise PhrvlaError(
