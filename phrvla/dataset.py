@@ -481,14 +481,14 @@ class LeRobotSource:
         """The data file and video files of each of `episodes`; with `cameras`, the files those cameras' frames are
         read from only (their videos, and the data file where one of them is stored as images)."""
         wanted = set(episodes)
+        # the data file: always, or with `cameras` where one of them is stored as images in it
+        data = cameras is None or any(self.cameras[c].stored_as != "video" for c in cameras)
         cols = self.meta.episodes.select_columns(["episode_index", "data/chunk_index", "data/file_index"]).to_dict()
         files = {
-            int(i): [self.root / self.meta.data_path.format(chunk_index=int(c), file_index=int(f))]
+            int(i): [self.root / self.meta.data_path.format(chunk_index=int(c), file_index=int(f))] if data else []
             for i, c, f in zip(cols["episode_index"], cols["data/chunk_index"], cols["data/file_index"], strict=True)
             if int(i) in wanted
         }
-        if cameras is not None and all(self.cameras[c].stored_as == "video" for c in cameras):
-            files = {e: [] for e in files}  # the frames are in the videos alone
         for (e, cam), path in self._video_paths.items():
             if e in wanted and (cameras is None or cam in cameras):
                 files[e].append(path)

@@ -357,10 +357,11 @@ def _failure_message(task: Task, error: BaseException | str, durable: set[int] =
 
 
 def _worker_infos(
-    client, cfg: PrecomputeConfig, cameras: list[str], episodes: list[int], remote: bool, fingerprint: str = ""
+    client, cfg: PrecomputeConfig, cameras: list[str], episodes: list[int], remote: bool, fingerprint: str
 ) -> dict:
     """Prepares every worker (`_prepare_worker`); returns the encoder info, refusing workers that disagree on it.
-    `remote`: the workers are a cluster of the user's (`--scheduler`), maybe on other machines."""
+    `remote`: the workers are a cluster of the user's (`--scheduler`), maybe on other machines; `fingerprint`: the
+    driver's dataset's, which each worker's must equal."""
     workers = list(client.scheduler_info()["workers"])
     if not workers:
         wait = cfg.connect_timeout * 6

@@ -36,6 +36,18 @@ def check_device(device: str) -> None:
         raise PhrvlaError(f"--device must be cpu, cuda or cuda:N, got '{device}'")
 
 
+def check_device_present(device: str) -> None:
+    """`check_device`, and a CUDA device (of that index) this machine has: what a run is about to use now."""
+    import torch
+
+    check_device(device)
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise PhrvlaError(f"--device {device} was given but no CUDA device is available; use --device cpu")
+    gpus = torch.cuda.device_count() if device.startswith("cuda:") else 0
+    if gpus and torch.device(device).index >= gpus:
+        raise PhrvlaError(f"--device {device}: this machine has {gpus} GPU(s), cuda:0 to cuda:{gpus - 1}")
+
+
 def listed(items: Sequence, limit: int = 5) -> str:
     """`items` for a one-line message: "0, 1, 2", or the first `limit` and "and N more"."""
     more = f" and {len(items) - limit} more" if len(items) > limit else ""

@@ -35,7 +35,7 @@ import math
 from pathlib import Path
 
 from phrvla.errors import PhrvlaError
-from phrvla.metaworld import TIERS, tier_of  # the task lists only: no simulator import
+from phrvla.metaworld import TIERS, tier_means, tier_of  # the task lists only: no simulator import
 
 FILENAME = "eval_info.json"
 LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")  # table order
@@ -92,16 +92,7 @@ def _as_metaworld(entries: list[tuple[str, int, list[float], list | None]]) -> t
                 named[name] = {"tier": tier, "success_rate": _mean(successes), "num_episodes": len(successes)}
                 if episodes is not None:
                     named[name]["episodes"] = [{"success": bool(e)} for e in episodes]
-    tiers = {}
-    for tier in dict.fromkeys(t["tier"] for t in named.values()):
-        rows = [t for t in named.values() if t["tier"] == tier]
-        rates = [t["success_rate"] for t in rows if t["success_rate"] is not None]
-        tiers[tier] = {
-            "success_rate": sum(rates) / len(rates) if rates else None,
-            "num_tasks": len(rows),
-            "num_episodes": sum(t["num_episodes"] for t in rows),
-        }
-    return named, tiers
+    return named, tier_means(named)
 
 
 def read_eval_info(path: str | Path) -> dict:

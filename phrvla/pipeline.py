@@ -338,22 +338,19 @@ def _check_shape(doc: dict, where: str) -> None:
         if "name" not in r:
             raise PhrvlaError(f"{where}: runs[{i}] needs a `name`")
         _check_name(r["name"], f"{where}: run name")
-    for section, what in [(doc["train"], "[train]"), *((r, f"run '{r['name']}'") for r in doc["runs"])]:
-        given = sorted(
-            PIPELINE_SETS & {k.replace("-", "_") for k in section}
-            | ({"seed", "seeds"} & set(section) if section is not doc["train"] else set())
-        )
-        if given:  # was: silently overridden or ignored, or failing only when the run started
-            raise PhrvlaError(
-                f"{where}: {what} sets `{given[0]}`, which the pipeline sets itself ({PIPELINE_SETS_HELP}); remove it"
-            )
-    given_by = {"[precompute]": doc["precompute"], "[data] record": data.get("record", {}), "[eval]": {}}
-    if "command" not in doc.get("eval", {}):
-        given_by["[eval]"] = doc.get("eval", {})
-    for what, section in given_by.items():
-        keys, help_ = SECTION_SETS[what]
-        given = sorted(k for k in section if k.replace("-", "_") in keys)
-        if given:  # was: given twice on the step's command line, the config's value winning (argparse keeps the last)
+    # the options the pipeline gives each step itself, refused where a section sets them too (was: silently
+    # overridden, or given twice on the step's command line with the config's value winning: argparse keeps the last)
+    evaluated = {} if "command" in doc.get("eval", {}) else doc.get("eval", {})  # a command's options are its own
+    sections = [
+        (doc["train"], "[train]", PIPELINE_SETS, PIPELINE_SETS_HELP),
+        *((r, f"run '{r['name']}'", PIPELINE_SETS | {"seed", "seeds"}, PIPELINE_SETS_HELP) for r in doc["runs"]),
+        (doc["precompute"], "[precompute]", *SECTION_SETS["[precompute]"]),
+        (data.get("record", {}), "[data] record", *SECTION_SETS["[data] record"]),
+        (evaluated, "[eval]", *SECTION_SETS["[eval]"]),
+    ]
+    for section, what, keys, help_ in sections:
+        given = sorted({k.replace("-", "_") for k in section} & keys)
+        if given:
             raise PhrvlaError(f"{where}: {what} sets `{given[0]}`, which the pipeline sets itself ({help_}); remove it")
     episodes = doc["precompute"].get("episodes")
     if episodes is not None and not (

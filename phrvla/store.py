@@ -48,6 +48,7 @@ PATCH_ARRAYS = ("patch", "delta_patch")
 MEAN_ARRAYS = ("mean", "delta_mean")
 ARRAYS = PATCH_ARRAYS + MEAN_ARRAYS
 META_EPISODE_ARRAYS = ("episode_index", "first_index", "last_index", "complete")
+DTYPES = ("float16", "float32")  # storage dtypes of the latents
 # the keys of the root attributes' tables that every store records (format 1 on); a table's other keys are
 # optional: encoder.config_sha256 (since format 3), layout.cname (since format 2; zstd before)
 ROOT_TABLES = {
@@ -80,7 +81,7 @@ class StoreLayout:
             raise PhrvlaError(
                 f"--shard-rows ({self.shard_rows}) must be a multiple of --chunk-rows ({self.chunk_rows})"
             )
-        if self.dtype not in ("float16", "float32"):
+        if self.dtype not in DTYPES:
             raise PhrvlaError(f"--dtype (the storage dtype) must be float16 or float32, got '{self.dtype}'")
         if self.cname not in CNAMES:
             raise PhrvlaError(f"--compressor must be one of {', '.join(CNAMES)}, got '{self.cname}'")
@@ -397,7 +398,7 @@ class TargetStore:
             missing += [f"{table}.{k}" for k in keys if table in a and k not in a[table]]
         if missing:
             raise damaged(self.path, f"its root attributes lack {', '.join(missing)}")
-        if a["dtype"] not in ("float16", "float32"):
+        if a["dtype"] not in DTYPES:
             raise damaged(self.path, f"its dtype {json.dumps(a['dtype'])} is neither float16 nor float32")
         if version >= 3 and FRAMES_DIGEST not in self.root.get("meta", {}):
             raise DamagedStoreError(
@@ -405,9 +406,9 @@ class TargetStore:
             )
         n, p, d = a["num_frames"], a["num_patches"], a["dim"]
 
-        def shape(group: str, name: str) -> tuple[int, ...]:
+        def array(group: str, name: str):
             try:
-                return self.root[group][name].shape
+                return self.root[group][name]
             except KeyError as e:  # named in full: every camera has arrays of these names
                 missing = f"'{group}/{name}'" if group in self.root else f"'{group}'"
                 raise DamagedStoreError(
@@ -416,16 +417,16 @@ class TargetStore:
             except Exception as e:  # a broken zarr.json, an unreadable file
                 raise damaged(self.path, "its array metadata cannot be read", e) from e
 
-        lengths = {name: shape("meta", name) for name in (*META_EPISODE_ARRAYS, "delta_valid")}
-        shapes = {(cam, name): shape(cam, name) for cam in a["cameras"] for name in ARRAYS}
+        lengths = {name: array("meta", name).shape for name in (*META_EPISODE_ARRAYS, "delta_valid")}
+        latents = {(cam, name): array(cam, name) for cam in a["cameras"] for name in ARRAYS}
         num_eps = lengths["episode_index"][0]
         if any(lengths[k] != (num_eps,) for k in META_EPISODE_ARRAYS) or lengths["delta_valid"] != (n,):
             raise damaged(self.path, f"its meta arrays have inconsistent lengths {lengths}")
-        for (cam, name), shape in shapes.items():
+        for (cam, name), arr in latents.items():
             want = (n, p, d) if name in PATCH_ARRAYS else (n, d)
-            if shape != want:
-                raise damaged(self.path, f"{cam}/{name} has shape {shape}, expected {want}")
-            dtype = self.root[cam][name].dtype
+            if arr.shape != want:
+                raise damaged(self.path, f"{cam}/{name} has shape {arr.shape}, expected {want}")
+            dtype = arr.dtype
             if dtype != np.dtype(a["dtype"]):  # was: a reshape error on resume, false problems under --check
                 raise damaged(self.path, f"{cam}/{name} holds {dtype}, but the store says {a['dtype']}")
         last = self.read("meta", "last_index")

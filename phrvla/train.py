@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from phrvla.buffers import BUFFER, BufferPool, pooled_loader
 from phrvla.dataset import fetching_missing, recorded_elsewhere, store_source, wrist_like
-from phrvla.errors import PhrvlaError, check_device, first_line, listed, naming_out_of_memory, spans
+from phrvla.errors import PhrvlaError, check_device_present, first_line, listed, naming_out_of_memory, spans
 from phrvla.locks import beside, exclusive
 from phrvla.paths import enclosing_data, writable_dir
 from phrvla.policy.export import to_smolvla
@@ -112,12 +112,7 @@ class TrainConfig:
             raise PhrvlaError("--shuffle-targets is a control of the future head; it needs --lambda > 0")
         if (self.vlm_path is None) == (self.policy_path is None):
             raise PhrvlaError("pass exactly one of --policy-path (a pretrained SmolVLA) and --vlm-path (a SmolVLM)")
-        check_device(self.device)
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise PhrvlaError(f"--device {self.device} was given but no CUDA device is available; use --device cpu")
-        gpus = torch.cuda.device_count() if self.device.startswith("cuda:") else 0
-        if gpus and torch.device(self.device).index >= gpus:
-            raise PhrvlaError(f"--device {self.device}: this machine has {gpus} GPU(s), cuda:0 to cuda:{gpus - 1}")
+        check_device_present(self.device)
         if self.mixed_precision not in (None, *MIXED_PRECISION):
             raise PhrvlaError(f"--mixed-precision must be {' or '.join(MIXED_PRECISION)}, got '{self.mixed_precision}'")
 

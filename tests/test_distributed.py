@@ -617,7 +617,7 @@ def test_a_worker_that_dies_while_loading_the_encoder_is_said_in_one_short_line(
             raise KilledWorker("_prepare_worker-1", "tcp://127.0.0.1:1", 0)
 
     with pytest.raises(PhrvlaError) as refused:  # was: distributed's paragraph with its link, on one line
-        _worker_infos(Dying(), None, [], [], remote=False)
+        _worker_infos(Dying(), None, [], [], remote=False, fingerprint="sha256:x")
     assert str(refused.value) == (
         "a Dask worker died while it loaded the encoder (out of memory?); re-run the same command, with fewer "
         "--workers if it happens again"

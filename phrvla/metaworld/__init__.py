@@ -22,6 +22,22 @@ def tier_of(task: str) -> str | None:
     return next((tier for tier, tasks in TIERS.items() if task in tasks), None)
 
 
+def tier_means(per_task: dict[str, dict]) -> dict[str, dict]:
+    """Per difficulty tier present, in lerobot's tier order: the mean of its tasks' success rates (None where none
+    has one), its task and episode counts. `per_task`: {task: {"tier", "success_rate", "num_episodes"}}."""
+    tiers = {}
+    for tier in TIERS:
+        rows = [r for r in per_task.values() if r["tier"] == tier]
+        rates = [r["success_rate"] for r in rows if r["success_rate"] is not None]
+        if rows:
+            tiers[tier] = {
+                "success_rate": sum(rates) / len(rates) if rates else None,
+                "num_tasks": len(rows),
+                "num_episodes": sum(r["num_episodes"] for r in rows),
+            }
+    return tiers
+
+
 def add_task_arguments(parser) -> None:
     """`--tasks a,b` or `--tier NAME` (exactly one), as `resolve_tasks` reads them; no mujoco import."""
     which = parser.add_mutually_exclusive_group(required=True)

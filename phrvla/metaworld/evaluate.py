@@ -20,7 +20,8 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-from phrvla.errors import PhrvlaError, check_device, first_line
+from phrvla.errors import PhrvlaError, check_device_present, first_line
+from phrvla.metaworld import tier_means
 from phrvla.metaworld.env import (
     IMAGE_KEY,
     MAX_STEPS,
@@ -65,9 +66,7 @@ class EvalConfig:
             )
         check_settings(self.tasks, self.num_episodes, self.batch_size, self.image_size, self.max_steps, self.seed)
         if self.device != "mps":  # Apple's GPU: lerobot and safetensors take it too
-            check_device(self.device)  # was: safetensors' or torch's traceback once the policy loaded
-        if self.device.startswith("cuda") and not torch_cuda_available():
-            raise PhrvlaError(f"--device {self.device} was given but no CUDA device is available; use --device cpu")
+            check_device_present(self.device)  # was: safetensors' or torch's traceback once the policy loaded
         inside = enclosing_data(self.out, itself=True)  # results written into a dataset or a store
         if inside:
             raise PhrvlaError(f"--out {self.out} is inside {inside}; choose a directory outside it")
@@ -87,16 +86,11 @@ def check_settings(
     check_seed(seed)  # was: numpy's ValueError once the policy had loaded
 
 
-def torch_cuda_available() -> bool:
-    import torch
-
-    return torch.cuda.is_available()
-
-
 def load_policy(path: Path, device: str):
     """The SmolVLA of an exported checkpoint and its saved processors, as lerobot-eval builds them."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
+    from safetensors import SafetensorError
 
     from phrvla.policy.loading import WEIGHTS, load_smolvla
 
@@ -144,15 +138,10 @@ def load_policy(path: Path, device: str):
     if not (path / WEIGHTS).is_file():
         raise PhrvlaError(f"{path} has no {WEIGHTS}: the checkpoint lacks its weights; copy it whole")
     config.device = device
-    from safetensors import SafetensorError
-
     try:
         policy = load_smolvla(path, config)  # its own weights file cut short: one line from there
-    except (
-        OSError,
-        ValueError,
-        SafetensorError,
-    ) as e:  # e.g. the VLM it is built around cannot be found (hub offline, moved)
+    # e.g. the VLM it is built around cannot be found (hub offline, moved), or its weights are damaged
+    except (OSError, ValueError, SafetensorError) as e:
         why = f"{type(e).__name__}: {first_line(e)[:160]}"
         vlm = config.vlm_model_name
         hint = (
@@ -274,15 +263,7 @@ def evaluate(cfg: EvalConfig) -> dict:
 
 def summarize(per_task: dict[str, dict]) -> dict:
     """Adds the per-tier means and the average (the mean of the tiers present) to per-task results."""
-    tiers = {}
-    for tier in TIERS:
-        rows = [r for r in per_task.values() if r["tier"] == tier]
-        if rows:
-            tiers[tier] = {
-                "success_rate": sum(r["success_rate"] for r in rows) / len(rows),
-                "num_tasks": len(rows),
-                "num_episodes": sum(r["num_episodes"] for r in rows),
-            }
+    tiers = tier_means(per_task)
     average = {
         "success_rate": sum(t["success_rate"] for t in tiers.values()) / len(tiers),
         "num_tasks": len(per_task),
